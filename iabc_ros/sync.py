@@ -1,0 +1,146 @@
+"""Tool position at the profile stamps: linear interpolation between encoder samples.
+
+Profiles before the first / after the last encoder sample, or whose bracketing samples
+are further apart than ``max_gap_s``, are dropped and counted, never guessed. Times are
+handled as int64 ns differences to the first encoder sample, converted to float64 only
+after the subtraction, so nanosecond precision is kept for any epoch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import SyncError
+from .types import EncoderTrack
+
+__all__ = ["SyncResult", "tool_positions", "validate_encoders"]
+
+
+@dataclass
+class SyncResult:
+    """Interpolated tool positions at the profile stamps.
+
+    Attributes:
+        position: (P, 3) float64 tool position p_T in mm; NaN rows where ``ok`` is false.
+        ok: (P,) bool, the profile has an interpolated position.
+        n_outside: profiles before the first or after the last encoder sample.
+        n_gap: profiles whose two bracketing encoder samples are more than max_gap_s apart.
+    """
+
+    position: np.ndarray
+    ok: np.ndarray
+    n_outside: int
+    n_gap: int
+
+    @property
+    def n_ok(self) -> int:
+        return int(np.count_nonzero(self.ok))
+
+    @property
+    def n_dropped(self) -> int:
+        return self.n_outside + self.n_gap
+
+
+def _fmt_ns(t_ns: int) -> str:
+    """Exact 'sec.nnnnnnnnn s' (no float rounding of epoch stamps)."""
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return f"{sec}.{nsec:09d} s"
+
+
+def validate_encoders(track: EncoderTrack) -> EncoderTrack:
+    """Check that encoder stamps increase; drop exact repeats.
+
+    Policy: a sample repeating the previous stamp with identical positions is a duplicate
+    and removed; the same stamp with different positions, or a stamp earlier than the
+    previous one, raises SyncError naming the time.
+
+    Args:
+        track: samples in recorded order.
+
+    Returns:
+        EncoderTrack with strictly increasing stamps (the input itself if nothing changed).
+
+    Raises:
+        SyncError: stamps going backwards or conflicting repeated stamps.
+    """
+    t = track.stamp_ns
+    if t.shape[0] < 2:
+        return track
+    d = np.diff(t)
+    back = np.flatnonzero(d < 0)
+    if back.size:
+        i = int(back[0])
+        raise SyncError(
+            f"encoder stamps go backwards at sample {i + 1}: {_fmt_ns(t[i + 1])} after "
+            f"{_fmt_ns(t[i])}"
+        )
+    rep = np.flatnonzero(d == 0)
+    if rep.size == 0:
+        return track
+    p = track.position
+    same = np.all((p[rep] == p[rep + 1]) | (np.isnan(p[rep]) & np.isnan(p[rep + 1])), axis=1)
+    if not same.all():
+        i = int(rep[np.flatnonzero(~same)[0]])
+        raise SyncError(
+            f"two encoder samples share the stamp {_fmt_ns(t[i])} with different positions"
+        )
+    keep = np.ones(t.shape[0], dtype=bool)
+    keep[rep + 1] = False
+    return EncoderTrack(t[keep], p[keep])
+
+
+def tool_positions(
+    profile_stamp_ns: np.ndarray,
+    encoders: EncoderTrack,
+    *,
+    offset_s: float = 0.0,
+    max_gap_s: float = 0.01,
+) -> SyncResult:
+    """Linearly interpolate the tool position at each profile stamp (+ offset_s).
+
+    Args:
+        profile_stamp_ns: (P,) int64 profile stamps, any order.
+        encoders: validated track (strictly increasing stamps), positions in mm.
+        offset_s: constant added to every profile stamp, seconds.
+        max_gap_s: largest allowed distance between the two bracketing samples, seconds.
+
+    Returns:
+        SyncResult; a profile exactly on an encoder stamp uses that sample (even when
+        the neighbouring interval is a gap).
+
+    Raises:
+        SyncError: encoder stamps not strictly increasing.
+    """
+    stamps = np.asarray(profile_stamp_ns, dtype=np.int64).reshape(-1)
+    n = stamps.shape[0]
+    pos = np.full((n, 3), np.nan)
+    ok = np.zeros(n, dtype=bool)
+    m = len(encoders)
+    if m == 0 or n == 0:
+        return SyncResult(pos, ok, n, 0)
+    te_i = encoders.stamp_ns
+    if m > 1 and np.any(np.diff(te_i) <= 0):
+        raise SyncError("encoder stamps are not strictly increasing (run validate_encoders)")
+    t0 = te_i[0]
+    te = (te_i - t0).astype(np.float64)
+    tp = (stamps - t0).astype(np.float64) + float(offset_s) * 1e9
+    inside = (tp >= te[0]) & (tp <= te[-1])
+    n_outside = int(n - np.count_nonzero(inside))
+    if m == 1:
+        pos[inside] = encoders.position[0]
+        return SyncResult(pos, inside, n_outside, 0)
+    idx = np.flatnonzero(inside)
+    tpi = tp[idx]
+    i = np.clip(np.searchsorted(te, tpi, side="right") - 1, 0, m - 2)
+    span = te[i + 1] - te[i]
+    # a stamp exactly on a sample is known even next to a gap
+    good = (span <= float(max_gap_s) * 1e9) | (tpi == te[i]) | (tpi == te[i + 1])
+    n_gap = int(np.count_nonzero(~good))
+    idx, i, span, tpi = idx[good], i[good], span[good], tpi[good]
+    w = ((tpi - te[i]) / span)[:, None]
+    p = encoders.position
+    pos[idx] = p[i] + w * (p[i + 1] - p[i])
+    ok[idx] = True
+    return SyncResult(pos, ok, n_outside, n_gap)
