@@ -1,0 +1,1 @@
+"""rclpy nodes of iabc_ros (the only modules that import rclpy)."""
