@@ -15,9 +15,14 @@ import numpy as np
 from .bagio import BagReport, read_cell_bag
 from .errors import CalibrationError, SyncError
 from .sync import SyncResult, tool_positions
-from .types import EncoderTrack, Scan
+from .types import EncoderTrack, HandEye, Scan
 
 __all__ = [
+    "CalibrationSettings",
+    "CalibrationOutcome",
+    "run_calibration",
+    "save_outcome",
+    "compensate_cell_points",
     "CellPoints",
     "synchronise",
     "load_cell_points",
@@ -127,3 +132,223 @@ def output_clouds(scan: Scan, points_mm: np.ndarray) -> Iterator[tuple[int, int,
         a, b = scan.offsets[i], scan.offsets[i + 1]
         out[scan.pixel[a:b]] = pts_m[a:b]
         yield int(scan.stamp_ns[i]), h, w, out
+
+
+# ----------------------------------------------------------------------------- calibration
+@dataclass
+class CalibrationSettings:
+    """What a calibration run needs besides the points (library units: mm, rad).
+
+    The node parameters and the ``iabc calibrate`` options map one to one onto these.
+    """
+
+    sphere_radius_mm: float
+    sphere_center_mm: tuple = (0.0, 0.0, 0.0)
+    emitter_z_mm: float = 80.0
+    preset: str = "fast"
+    max_points: int = 250_000
+    cv_folds: int = 3
+    max_iterations: int = 5
+    seed: int = 0
+    workers: int = 1
+    dask_scheduler: str | None = None
+    residual: str = "tls"
+    loss: str = "linear"
+    method: str = "trf"
+    time_offset_s: float = 0.0
+    policy: str = "clip"
+    max_angle: float | None = None
+
+    def validate(self) -> None:
+        """Raise CalibrationError with a one-line reason for an impossible setting."""
+        if not np.isfinite(self.sphere_radius_mm) or self.sphere_radius_mm <= 0:
+            raise CalibrationError(f"sphere radius must be positive, got {self.sphere_radius_mm / 1000:g} m")
+        if self.sphere_radius_mm > 500:
+            raise CalibrationError(
+                f"sphere radius {self.sphere_radius_mm / 1000:g} m is implausible: give metres, not millimetres")
+        if self.preset not in ("fast", "paper"):
+            raise CalibrationError(f"unknown preset {self.preset!r}: use fast or paper")
+        if self.max_points < 1000:
+            raise CalibrationError(f"max_points must be at least 1000, got {self.max_points}")
+        if self.cv_folds < 2:
+            raise CalibrationError(f"cv_folds must be at least 2, got {self.cv_folds}")
+        if self.max_iterations < 0:
+            raise CalibrationError("max_iterations must be >= 0")
+        if self.workers < 1 and self.workers != -1:
+            raise CalibrationError("workers must be >= 1 (or -1 for all cores)")
+        if not 1.0 <= self.emitter_z_mm <= 10_000.0:
+            raise CalibrationError(f"emitter_z {self.emitter_z_mm / 1000:g} m is implausible (metres expected)")
+
+
+@dataclass
+class CalibrationOutcome:
+    """A finished calibration: the file-ready Calibration, the raw IABC result, a summary."""
+
+    calibration: object  # calibfile.Calibration
+    result: object  # iabc.IabcResult
+    summary: dict
+
+
+def _he_summary(he: HandEye, std=None) -> dict:
+    from .geometry import matrix_to_quaternion_xyzw
+
+    d = {"translation_m": [float(v) * 1e-3 for v in he.translation],
+         "euler_xyz_rad": [float(v) for v in he.angles],
+         "quaternion_xyzw": [float(v) for v in matrix_to_quaternion_xyzw(he.rotation)]}
+    if std is not None:
+        d["std_translation_m"] = [float(v) * 1e-3 for v in np.asarray(std)[:3]]
+        d["std_euler_xyz_rad"] = [float(v) for v in np.asarray(std)[3:6]]
+    return d
+
+
+def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progress=None,
+                    cancel=None, source: dict | None = None) -> CalibrationOutcome:
+    """IABC on synchronised sphere-scan points → a Calibration ready to save.
+
+    Args:
+        points: from :func:`synchronise` / :func:`load_cell_points`.
+        settings: radius, centre, emitter, AutoML options (mm).
+        progress: ``progress(stage, fraction, message)``.
+        cancel: ``threading.Event``; set → :class:`~iabc_ros.errors.Cancelled`.
+        source: optional {bags, profile_topic, encoder_topic, axis_names} for the YAML.
+    """
+    from . import calibfile
+    from .iabc import IabcConfig, run_iabc
+
+    settings.validate()
+    cfg = IabcConfig(
+        radius=float(settings.sphere_radius_mm), center=tuple(float(v) for v in settings.sphere_center_mm),
+        z_l=float(settings.emitter_z_mm), preset=settings.preset, max_points=int(settings.max_points),
+        cv_folds=int(settings.cv_folds), max_iterations=int(settings.max_iterations), seed=int(settings.seed),
+        workers=int(settings.workers), residual=settings.residual, loss=settings.loss, method=settings.method,
+    )
+    automl = None
+    if settings.dask_scheduler:
+        automl = _dask_automl(settings.dask_scheduler)
+    res = run_iabc(points.x_s, points.z_s, points.tool_position, cfg, progress=progress, cancel=cancel,
+                   automl=automl)
+
+    def std_he(std):
+        std = np.asarray(std, dtype=float)
+        return HandEye(std[:3], std[3:6])
+
+    iters = [
+        calibfile.IterationRecord(
+            iteration=r.iteration, rmse=float(r.rmse), hand_eye=r.hand_eye, model_name=r.best_model,
+            cv_rmse=r.cv_rmse, n_points=int(r.n_train) or None,
+            time_s=float(sum(r.times.values())) if r.times else None,
+            note=r.reason or "", extra={"ill_conditioned": bool(r.ill_conditioned),
+                                        "kernel1_rmse_m": float(r.kernel1_rmse) * 1e-3},
+        )
+        for r in res.iterations
+    ]
+    model_info = None
+    if res.error_model is not None:
+        fr = np.asarray(res.feature_ranges, dtype=float)
+        family = next((row.get("family", "") for row in res.leaderboard
+                       if row.get("name") == res.best_model_name), "")
+        params = next((row.get("params", {}) for row in res.leaderboard
+                       if row.get("name") == res.best_model_name), {})
+        model_info = calibfile.ErrorModelInfo(
+            kind=family or "unknown", name=res.best_model_name or "",
+            trained_ranges={n: (float(fr[i, 0]), float(fr[i, 1])) for i, n in enumerate(calibfile.FEATURE_NAMES)},
+            policy=settings.policy, max_angle=settings.max_angle, params=params,
+        )
+    src = source or {}
+    best = res.iterations[res.best_iteration]
+    cal = calibfile.Calibration(
+        hand_eye=res.hand_eye, traditional=res.traditional.hand_eye,
+        sphere_radius=settings.sphere_radius_mm, sphere_center=np.asarray(settings.sphere_center_mm, float),
+        emitter_z=settings.emitter_z_mm,
+        hand_eye_std=std_he(best.std_errors), traditional_std=std_he(res.iterations[0].std_errors),
+        rmse_traditional=float(res.rmse_traditional), rmse_final=float(res.rmse_final),
+        iterations=iters, time_offset_s=float(settings.time_offset_s),
+        source=calibfile.SourceInfo(
+            bags=[str(b) for b in src.get("bags", [])],
+            bag_metadata_sha256=[calibfile.bag_metadata_sha256(b) for b in src.get("bags", [])],
+            profile_topic=src.get("profile_topic", "/lds/profile"),
+            encoder_topic=src.get("encoder_topic", "/axes/joint_states"),
+            axis_names=list(src.get("axis_names", ["x", "y", "z"])),
+            n_profiles=int(points.scan.n_profiles), n_points=int(points.n_points),
+            extra={"profiles_dropped_outside": points.n_outside, "profiles_dropped_gap": points.n_gap,
+                   "preset": settings.preset, "seed": settings.seed, "max_points": settings.max_points,
+                   "cv_folds": settings.cv_folds, "stop_reason": res.stop_reason},
+        ),
+        error_model=model_info, model=res.error_model,
+    )
+    summary = {
+        "final": _he_summary(res.hand_eye, best.std_errors),
+        "traditional": _he_summary(res.traditional.hand_eye, res.iterations[0].std_errors),
+        "rmse_traditional_m": float(res.rmse_traditional) * 1e-3,
+        "rmse_final_m": float(res.rmse_final) * 1e-3,
+        "rmse_ratio": float(res.rmse_final / res.rmse_traditional) if res.rmse_traditional else None,
+        "best_iteration": int(res.best_iteration),
+        "best_model": res.best_model_name,
+        "n_points": int(points.n_points),
+        "n_points_used": int(res.n_points_used),
+        "stop_reason": res.stop_reason,
+        "time_s": float(res.time_s),
+        "ill_conditioned": bool(res.iterations[0].ill_conditioned),
+    }
+    return CalibrationOutcome(cal, res, summary)
+
+
+def _dask_automl(address: str):
+    """Kernel 2 on a Dask cluster through joblib (candidates × folds as tasks)."""
+    from functools import partial
+
+    from .automl import run_automl
+
+    def automl(*args, **kw):
+        try:
+            import joblib
+            from distributed import Client
+        except ImportError as exc:  # pragma: no cover - optional dependency
+            raise CalibrationError(f"dask_scheduler is set but dask.distributed is not installed ({exc})")
+        with Client(address, timeout="10s") as client:
+            n = max(1, sum(client.nthreads().values()))
+            with joblib.parallel_backend("dask"):
+                kw["n_jobs"] = n
+                return run_automl(*args, **kw)
+
+    return partial(automl)
+
+
+def save_outcome(outcome: CalibrationOutcome, out_dir: str | Path, overwrite: bool = False) -> Path:
+    """Write the calibration directory (atomic) with the leaderboard; returns its path."""
+    from . import calibfile
+
+    res = outcome.result
+    return calibfile.save_calibration(out_dir, outcome.calibration, model=outcome.calibration.model,
+                                      leaderboard=res.leaderboard or None, overwrite=overwrite)
+
+
+# ----------------------------------------------------------------------------- compensation
+def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
+                           normals: str | None = None, use_error_model: bool = True) -> np.ndarray:
+    """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
+
+    ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
+    ``use_error_model=False`` keeps the final hand-eye but switches the model off.
+    """
+    from .compensate import compensate_points
+
+    he = calibration.hand_eye_for(traditional)
+    model = None if (traditional or not use_error_model) else calibration.model
+    info = calibration.error_model
+    ranges = None
+    policy, max_angle = "clip", None
+    if model is not None and info is not None:
+        from .calibfile import FEATURE_NAMES
+
+        if info.trained_ranges:
+            ranges = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=float)
+        policy = info.policy or "clip"
+        max_angle = info.max_angle
+    kw = {}
+    if normals:
+        kw["normals"] = normals
+    res = compensate_points(points.x_s, points.z_s, points.tool_position, points.scan.profile_index(),
+                            points.scan.pixel, he, model, z_l=calibration.emitter_z,
+                            feature_ranges=ranges, policy=policy, max_angle=max_angle, **kw)
+    return res.P_W

@@ -1,0 +1,175 @@
+"""Algorithm 2: compensation of arbitrary surfaces with a calibrated hand-eye and error model.
+
+Pipeline per scan (vectorised):
+
+1. ``P_W`` from the ideal model with the hand-eye;
+2. normals in W from neighbouring points (:mod:`iabc_ros.normals`, organised grid or
+   Open3D KD-tree), oriented towards the sensor's virtual emission point L_W;
+3. normals rotated into S (``n_S = Rᵀ n_W``; the tool frame is parallel to W);
+4. features ``(x_s, d_SZ, α, β)`` (:func:`iabc_ros.features.features_from_normals`) from
+   the MEASURED ``x_s, z_s`` (as in training);
+5. ``Δ = model.predict(features)``;
+6. ``P_W`` from the compensated model ``(x_s + Δx_s, z_s + Δz_s)``.
+
+Out-of-range policy (stated, not an accident)
+---------------------------------------------
+A point whose features lie outside the model's trained range (per-feature min/max stored
+with the model, ``feature_ranges`` (4, 2)) or whose normal could not be estimated is
+"out of range". What happens to it is ``policy``:
+
+- ``'clip'`` (default): the features are clipped to the trained range before predicting —
+  tree models (the usual winner) extrapolate flat anyway, and this keeps polynomial models
+  from exploding. Points without a normal get Δ = 0 (no angle to clip).
+- ``'zero'``: no compensation for those points (Δ = 0): the hand-eye-only point is output.
+- ``'nan'``: the points are dropped (P_W = NaN, so they appear as invalid in the output cloud).
+
+``max_angle`` (rad; the paper suggests 0.7) additionally treats |α| or |β| beyond it the same
+way (``clip`` clips the angle to ±max_angle). Counts are returned.
+
+``error_model=None`` gives the hand-eye-only result (the ``--traditional`` path, used with
+the iteration-0 hand-eye): no normals are estimated.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import IabcError
+from .features import features_from_normals
+from .geometry import lds_to_workpiece
+from .normals import laser_emitter_positions, normals_open3d, normals_organised
+from .types import HandEye
+
+__all__ = ["CompensationResult", "compensate_points", "POLICIES"]
+
+POLICIES = ("clip", "zero", "nan")
+
+
+@dataclass
+class CompensationResult:
+    """Outcome of :func:`compensate_points`.
+
+    Attributes:
+        P_W: (N, 3) compensated points in W, mm (NaN where dropped by the 'nan' policy).
+        features: (N, 4) features used for the prediction (after clipping), or None.
+        delta: (N, 2) applied Δ (x_s, z_s), mm (0 where not compensated).
+        n_out_of_range: points outside the trained range / max_angle (incl. no normal).
+        n_no_normal: points whose normal could not be estimated.
+        n_dropped: points set to NaN (policy 'nan').
+        out_of_range: (N,) bool mask of the out-of-range points.
+        normals_W: (N, 3) normals used, or None.
+        P_W_ideal: (N, 3) points from the ideal model (before compensation).
+        timings: seconds per stage.
+    """
+
+    P_W: np.ndarray
+    features: np.ndarray | None
+    delta: np.ndarray
+    n_out_of_range: int = 0
+    n_no_normal: int = 0
+    n_dropped: int = 0
+    out_of_range: np.ndarray | None = None
+    normals_W: np.ndarray | None = None
+    P_W_ideal: np.ndarray | None = None
+    timings: dict = field(default_factory=dict)
+
+
+def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray,
+                      profile_index: np.ndarray | None, pixel: np.ndarray | None,
+                      hand_eye: HandEye, error_model=None, *, z_l: float = 80.0,
+                      normals: str = "organised", feature_ranges: np.ndarray | None = None,
+                      policy: str = "clip", max_angle: float | None = None,
+                      normal_options: dict | None = None) -> CompensationResult:
+    """Compensate measured points of any surface (Algorithm 2).
+
+    Args:
+        x_s, z_s: (N,) measured sensor coordinates, mm.
+        tool_position: (N, 3) p_T of each point, mm.
+        profile_index, pixel: (N,) organised-scan indices (``Scan.profile_index()``,
+            ``Scan.pixel``); needed for ``normals='organised'``.
+        hand_eye: ``tool_T_lds``.
+        error_model: object with ``predict(X (N, 4)) -> (N, 2)`` Δ in mm, or None (hand-eye only).
+        z_l: z of the virtual emission point in S, mm.
+        normals: ``'organised'`` or ``'open3d'``.
+        feature_ranges: (4, 2) trained [min, max] per feature; None → no range check
+            (``max_angle`` still applies).
+        policy: ``'clip'`` | ``'zero'`` | ``'nan'`` (module docstring).
+        max_angle: optional limit on |α| and |β| (rad).
+        normal_options: extra keyword arguments for the normal estimator.
+    Returns:
+        :class:`CompensationResult`.
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    if normals not in ("organised", "open3d"):
+        raise ValueError(f"normals must be 'organised' or 'open3d', got {normals!r}")
+    x_s = np.asarray(x_s, dtype=np.float64).ravel()
+    z_s = np.asarray(z_s, dtype=np.float64).ravel()
+    p = np.asarray(tool_position, dtype=np.float64).reshape(-1, 3)
+    n = x_s.shape[0]
+    if z_s.shape[0] != n or p.shape[0] != n:
+        raise IabcError("compensate: x_s, z_s and tool_position differ in length")
+    timings: dict = {}
+    t0 = time.perf_counter()
+    P_ideal = lds_to_workpiece(x_s, z_s, p, hand_eye)
+    timings["forward_s"] = time.perf_counter() - t0
+    if error_model is None or n == 0:
+        return CompensationResult(P_W=P_ideal.copy(), features=None, delta=np.zeros((n, 2)),
+                                  out_of_range=np.zeros(n, dtype=bool), P_W_ideal=P_ideal,
+                                  timings=timings)
+
+    R = hand_eye.rotation
+    L_W = laser_emitter_positions(p, hand_eye, z_l)
+    opts = dict(normal_options or {})
+    t0 = time.perf_counter()
+    if normals == "organised":
+        if profile_index is None or pixel is None:
+            raise IabcError("compensate: organised normals need profile_index and pixel")
+        opts.setdefault("laser_plane_normal", R[:, 1])
+        n_W = normals_organised(P_ideal, profile_index, pixel, L_W, **opts)
+    else:
+        n_W = normals_open3d(P_ideal, L_W, **opts)
+    timings["normals_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    n_S = n_W @ R
+    X = features_from_normals(x_s, z_s, n_S, z_l)
+    no_normal = ~np.all(np.isfinite(X), axis=1)
+    oor = no_normal.copy()
+    Xc = X.copy()
+    if feature_ranges is not None:
+        fr = np.asarray(feature_ranges, dtype=np.float64).reshape(4, 2)
+        lo, hi = fr[:, 0], fr[:, 1]
+        with np.errstate(invalid="ignore"):
+            outside = np.any((X < lo) | (X > hi), axis=1)
+        oor |= outside
+        if policy == "clip":
+            Xc = np.clip(Xc, lo, hi)
+    if max_angle is not None:
+        ma = float(max_angle)
+        with np.errstate(invalid="ignore"):
+            steep = (np.abs(X[:, 2]) > ma) | (np.abs(X[:, 3]) > ma)
+        oor |= steep
+        if policy == "clip":
+            Xc[:, 2:4] = np.clip(Xc[:, 2:4], -ma, ma)
+    predict = ~no_normal if policy == "clip" else ~oor
+    delta = np.zeros((n, 2))
+    if np.any(predict):
+        d = np.asarray(error_model.predict(Xc[predict]), dtype=np.float64).reshape(-1, 2)
+        delta[predict] = d
+    timings["predict_s"] = time.perf_counter() - t0
+    xc = x_s + delta[:, 0]
+    zc = z_s + delta[:, 1]
+    P = lds_to_workpiece(xc, zc, p, hand_eye)
+    n_dropped = 0
+    if policy == "nan":
+        P[oor] = np.nan
+        n_dropped = int(oor.sum())
+    Xc[no_normal] = np.nan
+    return CompensationResult(P_W=P, features=Xc, delta=delta, n_out_of_range=int(oor.sum()),
+                              n_no_normal=int(no_normal.sum()), n_dropped=n_dropped,
+                              out_of_range=oor, normals_W=n_W, P_W_ideal=P_ideal,
+                              timings=timings)

@@ -1,0 +1,355 @@
+"""The IABC iteration (DESIGN §1): Kernel 1 (analytical) ⇄ Kernel 2 (AutoML).
+
+Iteration 0 = Kernel 1 alone on the raw points (the traditional method): its hand-eye,
+standard errors and RMSE are recorded. Then, for k = 1, 2, …:
+
+1. features and targets (Algorithm 1) from the hand-eye of iteration k−1 on the RAW points;
+2. Kernel 2 (``run_automl``) on (X, Y) of the valid points, every candidate scored by the
+   compensated sphere-fit RMSE of its validation folds (the scorer built here);
+3. the best estimator compensates every point;
+4. Kernel 1 again on the compensated points, started from the hand-eye of k−1;
+5. RMSE_k = known-radius sphere-fit RMSE of the compensated points with the new hand-eye.
+
+The loop stops when RMSE_k no longer falls below the best so far (by ``min_improvement``,
+relative) or after ``max_iterations``; the best iteration is kept (iteration 0 if no model
+helps: then there is no error model).
+
+Kernel 2 contract (``iabc_ros.automl.run_automl``, or any callable passed as ``automl=``)::
+
+    run_automl(X (N, 4), Y (N, 2), scorer, *, preset, cv_folds, seed, n_jobs,
+               progress=callable(fraction, message) | None,
+               cancel=threading.Event | None) -> result
+    result.best_estimator  # fitted on all (X, Y); predict(X) -> (N, 2) mm
+    result.leaderboard     # list[dict]: name, family, params, mean_rmse, std_rmse,
+                           #             fit_time_s, rank, ...
+    result.best_name       # str
+    scorer(val_idx (n,) int, Y_pred (n, 2)) -> float   # compensated sphere RMSE, mm
+
+Points: everything runs on a seeded subsample of at most ``max_points`` (Kernel 1 too, as
+in the paper's 250 k experiments).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from .errors import CalibrationError, Cancelled
+from .features import feature_ranges, sphere_features_targets
+from .fitting import fit_sphere
+from .geometry import lds_to_workpiece
+from .kernel1 import Kernel1Result, solve_hand_eye
+from .types import HandEye
+
+__all__ = ["IabcConfig", "IterationRecord", "IabcResult", "run_iabc", "make_sphere_scorer"]
+
+ProgressFn = Callable[[str, float, str], None]
+
+
+@dataclass
+class IabcConfig:
+    """Options of :func:`run_iabc` (mm, rad).
+
+    Attributes:
+        radius: calibration sphere radius, mm (required).
+        center: sphere centre in W, mm (only t − c is observable; default the origin).
+        z_l: z of the virtual emission point in S, mm.
+        preset: Kernel-2 preset, 'fast' or 'paper'.
+        max_points: subsample budget (seeded), the paper's 250 k.
+        cv_folds: k of the k-fold CV in Kernel 2.
+        max_iterations: IABC iterations after iteration 0.
+        seed: subsample / CV seed.
+        workers: n_jobs of Kernel 2.
+        residual, loss, method: Kernel-1 options ('tls'|'lls', 'linear'|'huber', 'trf'|'lm').
+        min_improvement: relative RMSE decrease an iteration must achieve to continue.
+        min_valid_points: fewest valid training points for Kernel 2.
+    """
+
+    radius: float
+    center: tuple = (0.0, 0.0, 0.0)
+    z_l: float = 80.0
+    preset: str = "fast"
+    max_points: int = 250_000
+    cv_folds: int = 3
+    max_iterations: int = 5
+    seed: int = 0
+    workers: int = 1
+    residual: str = "tls"
+    loss: str = "linear"
+    method: str = "trf"
+    min_improvement: float = 1e-3
+    min_valid_points: int = 1000
+
+
+@dataclass
+class IterationRecord:
+    """One row of the per-iteration table."""
+
+    iteration: int
+    rmse: float                 # known-radius sphere-fit RMSE of the (compensated) points, mm
+    kernel1_rmse: float         # TLS RMSE of Kernel 1 (centre fixed), mm
+    hand_eye: HandEye
+    std_errors: np.ndarray
+    best_model: str | None = None
+    cv_rmse: float | None = None
+    n_train: int = 0
+    times: dict = field(default_factory=dict)
+    ill_conditioned: bool = False
+    reason: str = ""
+
+    def as_dict(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "rmse_mm": float(self.rmse),
+            "kernel1_rmse_mm": float(self.kernel1_rmse),
+            "translation_mm": [float(v) for v in self.hand_eye.translation],
+            "angles_rad": [float(v) for v in self.hand_eye.angles],
+            "std_errors": [float(v) for v in self.std_errors],
+            "best_model": self.best_model,
+            "cv_rmse_mm": None if self.cv_rmse is None else float(self.cv_rmse),
+            "n_train": int(self.n_train),
+            "times_s": {k: float(v) for k, v in self.times.items()},
+            "ill_conditioned": bool(self.ill_conditioned),
+            "reason": self.reason,
+        }
+
+
+@dataclass
+class IabcResult:
+    """Outcome of :func:`run_iabc`.
+
+    Attributes:
+        hand_eye: final (best iteration) hand-eye.
+        error_model: best iteration's estimator (None when iteration 0 is best).
+        best_iteration: index into ``iterations``.
+        iterations: per-iteration records (0 = traditional).
+        traditional: the iteration-0 Kernel-1 result.
+        final_kernel1: the Kernel-1 result of the best iteration.
+        rmse_traditional, rmse_final: sphere RMSE (mm) of iteration 0 and of the best.
+        feature_ranges: (4, 2) trained [min, max] of the best model's features (None without model).
+        leaderboard: Kernel-2 leaderboard of the best iteration ([] without model).
+        best_model_name: its name (None without model).
+        n_points_in, n_points_used: before / after subsampling.
+        stop_reason: why the loop ended.
+        time_s: total wall time.
+    """
+
+    hand_eye: HandEye
+    error_model: Any
+    best_iteration: int
+    iterations: list[IterationRecord]
+    traditional: Kernel1Result
+    final_kernel1: Kernel1Result
+    rmse_traditional: float
+    rmse_final: float
+    feature_ranges: np.ndarray | None
+    leaderboard: list[dict]
+    best_model_name: str | None
+    n_points_in: int
+    n_points_used: int
+    stop_reason: str
+    time_s: float
+    automl_results: list = field(default_factory=list, repr=False)
+
+    @property
+    def traditional_hand_eye(self) -> HandEye:
+        return self.traditional.hand_eye
+
+    def table(self) -> list[dict]:
+        return [r.as_dict() for r in self.iterations]
+
+
+def _sphere_rmse(x_s, z_s, p, he: HandEye, radius: float) -> float:
+    return fit_sphere(lds_to_workpiece(x_s, z_s, p, he), radius=radius).rmse
+
+
+def make_sphere_scorer(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray,
+                       hand_eye: HandEye, radius: float) -> Callable[[np.ndarray, np.ndarray], float]:
+    """Kernel-2 scorer: compensated known-radius sphere-fit RMSE (mm) of validation points.
+
+    ``scorer(val_idx, Y_pred)`` compensates the points ``val_idx`` (indices into the arrays
+    given here, i.e. into Kernel 2's X / Y) with ``Y_pred`` (Δx_s, Δz_s), maps them to W with
+    ``hand_eye`` and fits a sphere of the known radius (free centre) → RMSE.
+    """
+    x_s = np.asarray(x_s, dtype=np.float64)
+    z_s = np.asarray(z_s, dtype=np.float64)
+    p = np.asarray(tool_position, dtype=np.float64)
+    he = HandEye(hand_eye.translation.copy(), hand_eye.angles.copy())
+    R = he.rotation
+    base = p + he.translation
+
+    def scorer(val_idx: np.ndarray, Y_pred: np.ndarray) -> float:
+        idx = np.asarray(val_idx, dtype=np.int64)
+        d = np.asarray(Y_pred, dtype=np.float64).reshape(-1, 2)
+        if d.shape[0] != idx.shape[0] or not np.all(np.isfinite(d)):
+            return float("inf")
+        xc = x_s[idx] + d[:, 0]
+        zc = z_s[idx] + d[:, 1]
+        P = base[idx] + np.outer(xc, R[:, 0]) + np.outer(zc, R[:, 2])
+        return float(fit_sphere(P, radius=radius).rmse)
+
+    return scorer
+
+
+def _check_cancel(cancel):
+    if cancel is not None and cancel.is_set():
+        raise Cancelled("IABC cancelled")
+
+
+def _valid_model(result) -> bool:
+    return getattr(result, "best_estimator", None) is not None and hasattr(result.best_estimator, "predict")
+
+
+def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config: IabcConfig, *,
+             progress: ProgressFn | None = None, cancel: threading.Event | None = None,
+             automl: Callable | None = None) -> IabcResult:
+    """Run IABC on sphere-scan points.
+
+    Args:
+        x_s, z_s: (N,) measured sensor coordinates, mm.
+        tool_position: (N, 3) p_T per point, mm (the caller interpolates them from Scan + sync).
+        config: :class:`IabcConfig`.
+        progress: ``progress(stage, fraction, message)``; stage in {'subsample', 'kernel1',
+            'features', 'automl', 'compensate', 'done'}; fraction of the whole run in [0, 1]
+            (monotone; the run may end early).
+        cancel: a ``threading.Event``; checked between stages (and inside Kernel 2) →
+            :class:`~iabc_ros.errors.Cancelled`.
+        automl: Kernel 2 callable (default ``iabc_ros.automl.run_automl``), module docstring.
+    Returns:
+        :class:`IabcResult`.
+    Raises:
+        CalibrationError (bad input, no sphere, …), Cancelled.
+    """
+    t_start = time.perf_counter()
+    cfg = config
+    if automl is None:
+        from .automl import run_automl as automl  # Kernel 2 (imported lazily)
+    max_it = max(int(cfg.max_iterations), 0)
+    state = {"frac": 0.0}
+
+    def report(stage: str, frac: float, msg: str) -> None:
+        state["frac"] = max(state["frac"], min(1.0, float(frac)))
+        if progress is not None:
+            progress(stage, state["frac"], msg)
+
+    def it_frac(k: int, within: float) -> float:
+        # iteration 0 takes 5 %; iterations 1..max share the rest
+        if max_it == 0:
+            return within
+        return 0.05 + 0.95 * ((k - 1) + within) / max_it
+
+    x_s = np.asarray(x_s, dtype=np.float64).ravel()
+    z_s = np.asarray(z_s, dtype=np.float64).ravel()
+    p = np.asarray(tool_position, dtype=np.float64)
+    n_in = x_s.shape[0]
+    if p.ndim != 2 or p.shape != (n_in, 3) or z_s.shape[0] != n_in:
+        raise CalibrationError("IABC: x_s, z_s and tool_position (N, 3) disagree in shape")
+    _check_cancel(cancel)
+    report("subsample", 0.0, f"{n_in} points")
+    if n_in > cfg.max_points:
+        idx = np.sort(np.random.default_rng(cfg.seed).choice(n_in, size=int(cfg.max_points), replace=False))
+        x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
+    n = x_s.shape[0]
+    k1_opts = dict(radius=cfg.radius, center=cfg.center, residual=cfg.residual, loss=cfg.loss,
+                   method=cfg.method, seed=cfg.seed)
+
+    # ---------------------------------------------------------------- iteration 0
+    _check_cancel(cancel)
+    report("kernel1", 0.0, "iteration 0: Kernel 1 (traditional hand-eye)")
+    t0 = time.perf_counter()
+    k1_0 = solve_hand_eye(x_s, z_s, p, **k1_opts)
+    t_k1 = time.perf_counter() - t0
+    rmse0 = _sphere_rmse(x_s, z_s, p, k1_0.hand_eye, cfg.radius)
+    rec0 = IterationRecord(0, rmse0, k1_0.rmse, k1_0.hand_eye, k1_0.std_errors,
+                           times={"kernel1_s": t_k1, "total_s": time.perf_counter() - t0},
+                           ill_conditioned=k1_0.ill_conditioned, reason=k1_0.reason)
+    records = [rec0]
+    report("kernel1", it_frac(1, 0.0) if max_it else 1.0,
+           f"iteration 0: RMSE {rmse0 * 1e3:.2f} um")
+
+    best = {"k": 0, "rmse": rmse0, "he": k1_0.hand_eye, "k1": k1_0, "model": None,
+            "ranges": None, "leaderboard": [], "name": None}
+    automl_results = []
+    he_prev = k1_0.hand_eye
+    stop_reason = "max_iterations reached" if max_it else "max_iterations = 0"
+    for k in range(1, max_it + 1):
+        t_it = time.perf_counter()
+        times: dict = {}
+        # 1. targets from the current hand-eye on the RAW points
+        _check_cancel(cancel)
+        report("features", it_frac(k, 0.0), f"iteration {k}: features and targets")
+        t0 = time.perf_counter()
+        fs = sphere_features_targets(x_s, z_s, p, he_prev, radius=cfg.radius, z_l=cfg.z_l)
+        times["features_s"] = time.perf_counter() - t0
+        valid = np.flatnonzero(fs.valid)
+        if valid.size < cfg.min_valid_points:
+            raise CalibrationError(
+                f"IABC: only {valid.size} points meet the ideal sphere (need {cfg.min_valid_points})")
+        Xv, Yv = fs.X[valid], fs.Y[valid]
+        scorer = make_sphere_scorer(x_s[valid], z_s[valid], p[valid], he_prev, cfg.radius)
+
+        # 2. Kernel 2
+        _check_cancel(cancel)
+        report("automl", it_frac(k, 0.05), f"iteration {k}: Kernel 2 on {valid.size} points")
+
+        def automl_progress(fraction: float, message: str = "", _k=k) -> None:
+            report("automl", it_frac(_k, 0.05 + 0.85 * float(fraction)), f"iteration {_k}: {message}")
+
+        t0 = time.perf_counter()
+        res = automl(Xv, Yv, scorer, preset=cfg.preset, cv_folds=cfg.cv_folds, seed=cfg.seed,
+                     n_jobs=cfg.workers, progress=automl_progress, cancel=cancel)
+        times["automl_s"] = time.perf_counter() - t0
+        if not _valid_model(res):
+            raise CalibrationError(f"IABC: Kernel 2 returned no usable estimator in iteration {k}")
+        automl_results.append(res)
+        model = res.best_estimator
+        lb = list(getattr(res, "leaderboard", []) or [])
+        name = getattr(res, "best_name", None) or (lb[0].get("name") if lb else type(model).__name__)
+        cv_rmse = lb[0].get("mean_rmse") if lb else None
+
+        # 3. compensate every point (features are finite for all points)
+        _check_cancel(cancel)
+        report("compensate", it_frac(k, 0.92), f"iteration {k}: compensating with {name}")
+        t0 = time.perf_counter()
+        ok = np.all(np.isfinite(fs.X), axis=1)
+        delta = np.zeros((n, 2))
+        delta[ok] = np.asarray(model.predict(fs.X[ok]), dtype=np.float64).reshape(-1, 2)
+        if not np.all(np.isfinite(delta)):
+            raise CalibrationError(f"IABC: the error model of iteration {k} predicts NaN/Inf")
+        xc = x_s + delta[:, 0]
+        zc = z_s + delta[:, 1]
+        times["compensate_s"] = time.perf_counter() - t0
+
+        # 4. Kernel 1 from the current hand-eye on the compensated points
+        _check_cancel(cancel)
+        report("kernel1", it_frac(k, 0.95), f"iteration {k}: Kernel 1 on compensated points")
+        t0 = time.perf_counter()
+        k1 = solve_hand_eye(xc, zc, p, init=he_prev, check_radius=False, **k1_opts)
+        times["kernel1_s"] = time.perf_counter() - t0
+        # 5. RMSE of the compensated sphere
+        rmse = _sphere_rmse(xc, zc, p, k1.hand_eye, cfg.radius)
+        times["total_s"] = time.perf_counter() - t_it
+        records.append(IterationRecord(k, rmse, k1.rmse, k1.hand_eye, k1.std_errors, best_model=name,
+                                       cv_rmse=cv_rmse, n_train=int(valid.size), times=times,
+                                       ill_conditioned=k1.ill_conditioned, reason=k1.reason))
+        report("kernel1", it_frac(k, 1.0), f"iteration {k}: RMSE {rmse * 1e3:.2f} um ({name})")
+        if rmse < best["rmse"] * (1.0 - cfg.min_improvement):
+            best.update(k=k, rmse=rmse, he=k1.hand_eye, k1=k1, model=model,
+                        ranges=feature_ranges(Xv), leaderboard=lb, name=name)
+            he_prev = k1.hand_eye
+        else:
+            stop_reason = (f"RMSE stopped falling at iteration {k} "
+                           f"({rmse * 1e3:.3f} um vs best {best['rmse'] * 1e3:.3f} um)")
+            break
+    report("done", 1.0, f"best iteration {best['k']}: RMSE {best['rmse'] * 1e3:.2f} um "
+                        f"(traditional {rmse0 * 1e3:.2f} um)")
+    return IabcResult(
+        hand_eye=best["he"], error_model=best["model"], best_iteration=best["k"], iterations=records,
+        traditional=k1_0, final_kernel1=best["k1"], rmse_traditional=rmse0, rmse_final=best["rmse"],
+        feature_ranges=best["ranges"], leaderboard=best["leaderboard"], best_model_name=best["name"],
+        n_points_in=n_in, n_points_used=n, stop_reason=stop_reason,
+        time_s=time.perf_counter() - t_start, automl_results=automl_results)

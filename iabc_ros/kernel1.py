@@ -1,0 +1,501 @@
+"""Kernel 1 — the analytical kernel: hand-eye parameters from scans of a sphere.
+
+Model (DESIGN §1): ``P_W = p_T + t + R(a, b, c) q`` with ``q = (x_s, 0, z_s)`` and
+``R = Rx(a) Ry(b) Rz(c)``; with the sphere radius r known and the centre c fixed
+(default: workpiece origin — only ``t − c`` is observable), minimise ``Σ ρ(e_i)`` with
+
+- TLS residual ``e = ‖P_W − c‖ − r`` (orthogonal distance; the default), or
+- LLS residual ``e = ‖P_W − c‖² − r²``,
+
+using ``scipy.optimize.least_squares`` with an analytic Jacobian
+(``∂P/∂t = I``, ``∂P/∂θ = (∂R/∂θ) q``; TLS ``∂e = v̂·∂P``, LLS ``∂e = 2 v·∂P``).
+
+Initial guess (deterministic, no random restarts, no truth): closed form. With
+``u = t − c``, ``r1, r3`` the first and third columns of R, the sphere equation
+``‖p + u + x_s r1 + z_s r3‖² = r²`` expands to
+
+    2 p·u + 2 x_s (p·r1) + 2 z_s (p·r3) + 2 x_s k1 + 2 z_s k3 + k0 = r² − ‖p‖² − x_s² − z_s²
+
+which is linear in the 12 unknowns (u, r1, r3, k1 = u·r1, k3 = u·r3, k0 = ‖u‖²). It is
+solved by linear least squares (tool positions centred, columns scaled; a seeded subsample
+and one MAD-based outlier rejection pass when N is large); ``[r1, r3 × r1, r3]`` is projected
+onto the nearest rotation (SVD, det = +1). A rank-deficient system means the motion does not
+excite enough directions (e.g. the axes never moved in Z) → :class:`CalibrationError`.
+
+Bounds (TRF): the angles are bounded to ``init ± π`` — a full turn around the initial guess,
+so no rotation is excluded (a truth near ±π is not fenced off by a fixed (−π, π] box); the
+output angles are canonicalised (``b ∈ [−π/2, π/2]``, all in (−π, π]). The radius, when
+estimated, is bounded to [0.75 r, 1.25 r] like the paper. LM runs unbounded.
+
+Quality: standard errors from ``s² (JᵀJ)⁻¹`` (statistical only — systematic sensor errors
+are not in them), the condition number of the column-scaled Jacobian, and an
+``ill_conditioned`` flag with a reason. Sanity checks after the solve: TLS RMSE > 0.1 r → no
+sphere in view; a free-radius refit (on a subsample) that differs from the given radius by
+more than 2 % → wrong radius.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .errors import CalibrationError
+from .fitting import single_thread_blas
+from .geometry import euler_xyz_to_matrix, matrix_to_euler_xyz, wrap_angle
+from .types import HandEye
+
+__all__ = [
+    "Kernel1Result",
+    "solve_hand_eye",
+    "closed_form_hand_eye",
+    "rotation_derivatives",
+    "MIN_POINTS",
+]
+
+#: Fewest points Kernel 1 accepts.
+MIN_POINTS = 100
+#: Thresholds of the ill-conditioning flag.
+MAX_CONDITION = 1e8
+MAX_STD_ANGLE = 1e-3      # rad
+MAX_STD_TRANSLATION = 0.01  # mm
+#: Relative radius mismatch (free-radius refit vs given) that is refused.
+MAX_RADIUS_MISMATCH = 0.02
+
+
+@dataclass
+class Kernel1Result:
+    """Outcome of :func:`solve_hand_eye`.
+
+    Attributes:
+        hand_eye: ``tool_T_lds`` (translation mm, XYZ Euler angles rad, canonical).
+        radius: sphere radius used (given, or estimated when ``estimate_radius``).
+        rmse: RMS of the TLS residuals at the solution (always TLS, whatever was minimised), mm.
+        residuals: (N,) TLS residuals ``‖P_W − c‖ − r``, mm.
+        std_errors: (6,) [mm, mm, mm, rad, rad, rad] (+ radius, mm, when estimated).
+        covariance: (6, 6) (or (7, 7)) parameter covariance ``s² (JᵀJ)⁻¹``.
+        condition_number: of the column-scaled Jacobian (1 = perfect).
+        ill_conditioned: True when the scan does not determine the parameters well.
+        reason: why it is ill-conditioned ('' when it is not).
+        nfev: residual evaluations of the non-linear solve.
+        time_s: wall time of the whole call.
+        init: the initial guess used.
+        init_source: ``'closed_form'`` or ``'given'``.
+        residual, loss, method: the options used.
+        center: (3,) sphere centre used, mm.
+        free_radius: free-radius refit used by the wrong-radius check (nan if not run).
+        n: number of points.
+    """
+
+    hand_eye: HandEye
+    radius: float
+    rmse: float
+    residuals: np.ndarray
+    std_errors: np.ndarray
+    covariance: np.ndarray
+    condition_number: float
+    ill_conditioned: bool
+    reason: str
+    nfev: int
+    time_s: float
+    init: HandEye = field(default_factory=HandEye)
+    init_source: str = "closed_form"
+    residual: str = "tls"
+    loss: str = "linear"
+    method: str = "trf"
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    free_radius: float = float("nan")
+    n: int = 0
+
+    def summary(self) -> dict:
+        """Plain-dict summary (floats / lists) for logs, JSON and YAML."""
+        return {
+            "translation_mm": [float(v) for v in self.hand_eye.translation],
+            "angles_rad": [float(v) for v in self.hand_eye.angles],
+            "radius_mm": float(self.radius),
+            "rmse_mm": float(self.rmse),
+            "std_errors": [float(v) for v in self.std_errors],
+            "condition_number": float(self.condition_number),
+            "ill_conditioned": bool(self.ill_conditioned),
+            "reason": self.reason,
+            "method": f"{self.residual.upper()}-{self.loss.upper()}-{self.method.upper()}",
+            "nfev": int(self.nfev),
+            "time_s": float(self.time_s),
+            "n_points": int(self.n),
+        }
+
+
+# --------------------------------------------------------------------------- helpers
+
+def rotation_derivatives(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R = Rx(a)Ry(b)Rz(c) and its partial derivatives → (R (3,3), dR (3,3,3) with dR[k] = ∂R/∂θ_k)."""
+    a, b, c = np.asarray(angles, dtype=np.float64)
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    Rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
+    dRx = np.array([[0, 0, 0], [0, -sa, -ca], [0, ca, -sa]])
+    dRy = np.array([[-sb, 0, cb], [0, 0, 0], [-cb, 0, -sb]])
+    dRz = np.array([[-sc, -cc, 0], [cc, -sc, 0], [0, 0, 0]])
+    R = Rx @ Ry @ Rz
+    dR = np.stack([dRx @ Ry @ Rz, Rx @ dRy @ Rz, Rx @ Ry @ dRz])
+    return R, dR
+
+
+def _canonical_angles(angles: np.ndarray) -> np.ndarray:
+    """Same rotation, canonical Euler triple (b in [−π/2, π/2], all wrapped to (−π, π])."""
+    return matrix_to_euler_xyz(euler_xyz_to_matrix(wrap_angle(angles)))
+
+
+def _validate(x_s, z_s, tool_position, radius, center):
+    x_s = np.asarray(x_s, dtype=np.float64).ravel()
+    z_s = np.asarray(z_s, dtype=np.float64).ravel()
+    p = np.asarray(tool_position, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise CalibrationError(f"kernel 1: tool_position must be (N, 3), got {p.shape}")
+    n = x_s.shape[0]
+    if z_s.shape[0] != n or p.shape[0] != n:
+        raise CalibrationError(
+            f"kernel 1: x_s ({n}), z_s ({z_s.shape[0]}) and tool_position ({p.shape[0]}) differ in length")
+    if n < MIN_POINTS:
+        raise CalibrationError(f"kernel 1: too few points ({n} < {MIN_POINTS}) to calibrate")
+    if not (np.all(np.isfinite(x_s)) and np.all(np.isfinite(z_s)) and np.all(np.isfinite(p))):
+        raise CalibrationError("kernel 1: input contains NaN or Inf (drop invalid points first)")
+    try:
+        radius = float(radius)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"kernel 1: sphere radius must be a number, got {radius!r}") from None
+    if not np.isfinite(radius) or radius <= 0:
+        raise CalibrationError(f"kernel 1: sphere radius must be > 0, got {radius}")
+    c = np.asarray(center, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(c)):
+        raise CalibrationError("kernel 1: sphere centre contains NaN or Inf")
+    return x_s, z_s, p, radius, c
+
+
+# --------------------------------------------------------------------------- closed form
+
+@single_thread_blas
+def closed_form_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, *,
+                         radius: float, center=(0.0, 0.0, 0.0), max_points: int = 60000,
+                         seed: int = 0) -> HandEye:
+    """Deterministic closed-form hand-eye guess (module docstring).
+
+    Args:
+        x_s, z_s: (N,) sensor coordinates, mm.
+        tool_position: (N, 3) p_T, mm.
+        radius: sphere radius, mm. center: sphere centre (3,), mm.
+        max_points: the linear system uses at most this many points (seeded subsample).
+        seed: subsample seed (the result is deterministic for a given seed).
+    Returns:
+        HandEye (angles canonical).
+    Raises:
+        CalibrationError: the motion does not excite enough directions (rank-deficient).
+    """
+    x_s, z_s, p, radius, c = _validate(x_s, z_s, tool_position, radius, center)
+    n = x_s.shape[0]
+    if n > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
+        x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
+    pc = p - c
+    m = pc.mean(axis=0)
+    pp = pc - m                       # unknown becomes u' = t + m
+
+    # scale of the motion in each axis: a constant axis makes the system rank-deficient
+    span = np.ptp(pp, axis=0)
+    fan = max(np.ptp(x_s), np.ptp(z_s), 1e-12)
+    flat = [ax for ax, s in zip("XYZ", span) if s < 1e-3 * max(fan, radius)]
+    if flat:
+        raise CalibrationError(
+            "kernel 1: the motion does not excite enough directions (the axes never moved in "
+            f"{'/'.join(flat)}); scan the sphere moving all three axes, or pass an initial "
+            "hand-eye (with one axis fixed the data also fit the mirrored pose)")
+    if np.ptp(x_s) < 1e-6 or np.ptp(z_s) < 1e-6:
+        raise CalibrationError("kernel 1: the sensor readings do not vary (x_s or z_s constant)")
+
+    def build(xs, zs, q):
+        A = np.empty((xs.shape[0], 12))
+        A[:, 0:3] = 2.0 * q
+        A[:, 3:6] = 2.0 * xs[:, None] * q
+        A[:, 6:9] = 2.0 * zs[:, None] * q
+        A[:, 9] = 2.0 * xs
+        A[:, 10] = 2.0 * zs
+        A[:, 11] = 1.0
+        b = radius ** 2 - np.einsum("ij,ij->i", q, q) - xs * xs - zs * zs
+        return A, b
+
+    def solve(A, b):
+        # normal equations of the column-scaled system (12×12; the SVD of the tall matrix is
+        # ~10× slower and the scaled system is well conditioned when the motion is adequate)
+        scale = np.sqrt(np.einsum("ij,ij->j", A, A) / A.shape[0])
+        if np.any(scale < 1e-300):
+            raise CalibrationError("kernel 1: the motion does not excite enough directions "
+                                   "(closed-form system has an empty column)")
+        As = A / scale
+        G = As.T @ As
+        w, V = np.linalg.eigh(G)
+        if not w[0] > 1e-18 * w[-1]:
+            ratio = np.sqrt(max(w[0], 0.0) / w[-1])
+            raise CalibrationError(
+                "kernel 1: the motion does not excite enough directions (closed-form system is "
+                f"rank-deficient, singular value ratio {ratio:.1e}); move all three axes "
+                "over the sphere at several depths, or pass an initial hand-eye")
+        sol = V @ ((V.T @ (As.T @ b)) / w)
+        return sol / scale
+
+    A, b = build(x_s, z_s, pp)
+    sol = solve(A, b)
+    # one robust pass: drop gross algebraic outliers (spikes, stray points) and re-solve
+    res = A @ sol - b
+    mad = 1.4826 * np.median(np.abs(res - np.median(res)))
+    if mad > 0:
+        keep = np.abs(res) <= 5.0 * mad
+        if MIN_POINTS <= keep.sum() < keep.size:
+            sol = solve(A[keep], b[keep])
+    u = sol[0:3]
+    r1 = sol[3:6]
+    r3 = sol[6:9]
+    M = np.column_stack([r1, np.cross(r3, r1), r3])
+    if not np.all(np.isfinite(M)) or np.linalg.norm(r1) < 1e-6 or np.linalg.norm(r3) < 1e-6:
+        raise CalibrationError("kernel 1: closed-form initial guess failed (degenerate data)")
+    Uu, _, Vv = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Uu @ Vv))])
+    R = Uu @ D @ Vv
+    angles = matrix_to_euler_xyz(R)
+    t = u - m
+    return HandEye(t, angles)
+
+
+# --------------------------------------------------------------------------- solver
+
+class _Model:
+    """Residuals and analytic Jacobian of the sphere constraint (cached per parameter vector).
+
+    Structure-of-arrays layout (separate x, y, z vectors): small (N,3)@(3,3) products are
+    slow in numpy, element-wise vector arithmetic is not.
+    """
+
+    def __init__(self, x_s, z_s, p, center, radius, residual, estimate_radius):
+        self.x_s = np.ascontiguousarray(x_s)
+        self.z_s = np.ascontiguousarray(z_s)
+        pc = p - center            # p_T − c
+        self.px = np.ascontiguousarray(pc[:, 0])
+        self.py = np.ascontiguousarray(pc[:, 1])
+        self.pz = np.ascontiguousarray(pc[:, 2])
+        self.radius = radius
+        self.residual = residual
+        self.est_r = estimate_radius
+        self._key = None
+
+    def _eval(self, x):
+        key = x.tobytes()
+        if key != self._key:
+            R, dR = rotation_derivatives(x[3:6])
+            xs, zs = self.x_s, self.z_s
+            v = [self.px + x[0] + xs * R[0, 0] + zs * R[0, 2],
+                 self.py + x[1] + xs * R[1, 0] + zs * R[1, 2],
+                 self.pz + x[2] + xs * R[2, 0] + zs * R[2, 2]]
+            d = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+            self._key, self._v, self._d, self._dR = key, v, d, dR
+        return self._v, self._d, self._dR
+
+    def r(self, x):
+        return x[6] if self.est_r else self.radius
+
+    def fun(self, x):
+        v, d, _ = self._eval(x)
+        r = self.r(x)
+        if self.residual == "tls":
+            return d - r
+        return d * d - r * r
+
+    def jac(self, x):
+        v, d, dR = self._eval(x)
+        n = d.shape[0]
+        if self.residual == "tls":
+            inv = 1.0 / np.where(d > 0, d, 1.0)
+            g = [v[0] * inv, v[1] * inv, v[2] * inv]
+        else:
+            g = [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]]
+        J = np.empty((n, 7 if self.est_r else 6), order="F")
+        J[:, 0], J[:, 1], J[:, 2] = g
+        xs, zs = self.x_s, self.z_s
+        for k in range(3):
+            a = dR[k][:, 0]   # ∂R/∂θ_k e1
+            b = dR[k][:, 2]   # ∂R/∂θ_k e3
+            J[:, 3 + k] = (xs * (g[0] * a[0] + g[1] * a[1] + g[2] * a[2])
+                           + zs * (g[0] * b[0] + g[1] * b[1] + g[2] * b[2]))
+        if self.est_r:
+            J[:, 6] = -1.0 if self.residual == "tls" else -2.0 * x[6]
+        return J
+
+    def tls(self, x):
+        _, d, _ = self._eval(x)
+        return d - self.r(x)
+
+
+def _covariance(J: np.ndarray, res: np.ndarray) -> tuple[np.ndarray, float]:
+    """``s² (JᵀJ)⁻¹`` from the column-scaled Jacobian; returns (cov, condition number).
+
+    Scaled to unit columns, then QR (the k×k factor R has the singular values of J_s) and
+    the SVD of R: stable up to condition numbers ~1e15, unlike the eigenvalues of JᵀJ."""
+    n, k = J.shape
+    scale = np.sqrt(np.einsum("ij,ij->j", J, J))
+    scale = np.where(scale > 0, scale, 1.0)
+    Js = J / scale
+    Rf = np.linalg.qr(Js, mode="r")
+    _, sv, Vt = np.linalg.svd(Rf)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    s2 = float(res @ res) / max(n - k, 1)
+    with np.errstate(divide="ignore", over="ignore"):
+        inv = np.where(sv > 0, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, np.inf)
+        cov_s = (Vt.T * inv) @ Vt
+    cov = s2 * cov_s / np.outer(scale, scale)
+    return cov, cond
+
+
+@single_thread_blas
+def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, *,
+                   radius: float, center=(0.0, 0.0, 0.0), init: HandEye | None = None,
+                   residual: str = "tls", loss: str = "linear", method: str = "trf",
+                   estimate_radius: bool = False, f_scale: float = 0.01,
+                   max_nfev: int | None = 200, check_radius: bool = True,
+                   seed: int = 0) -> Kernel1Result:
+    """Solve the hand-eye parameters from sphere scans (Kernel 1).
+
+    Args:
+        x_s, z_s: (N,) measured sensor coordinates, mm (compensated ones in later IABC iterations).
+        tool_position: (N, 3) axis readings p_T at each point, mm.
+        radius: sphere radius, mm (known; the initial value when ``estimate_radius``).
+        center: sphere centre in W, mm (default the origin).
+        init: initial hand-eye; None → the deterministic closed form.
+        residual: ``'tls'`` (‖v‖ − r, default) or ``'lls'`` (‖v‖² − r²).
+        loss: ``'linear'`` or ``'huber'`` (not with LM).
+        method: ``'trf'`` (bounded, default) or ``'lm'``.
+        estimate_radius: also solve for r (bounded to [0.75 r, 1.25 r] with TRF).
+        f_scale: Huber threshold as a TLS distance in mm (for LLS it is scaled by 2r).
+        max_nfev: cap on residual evaluations (from the closed form a sphere scan converges
+            in < 10; a scan that does not converge in 200 is not a sphere scan).
+        check_radius: run the free-radius refit that detects a wrong given radius.
+        seed: subsample seed for the closed form and the radius check.
+    Returns:
+        :class:`Kernel1Result`.
+    Raises:
+        CalibrationError: bad input (too few points, NaN, radius <= 0), motion that does not
+            excite enough directions, no sphere in view, or a wrong radius.
+        ValueError: unknown option values.
+    """
+    t0 = time.perf_counter()
+    if residual not in ("tls", "lls"):
+        raise ValueError(f"residual must be 'tls' or 'lls', got {residual!r}")
+    if loss not in ("linear", "huber"):
+        raise ValueError(f"loss must be 'linear' or 'huber', got {loss!r}")
+    if method not in ("trf", "lm"):
+        raise ValueError(f"method must be 'trf' or 'lm', got {method!r}")
+    if method == "lm" and loss != "linear":
+        raise ValueError("the LM method supports only the linear loss (use method='trf' for huber)")
+    x_s, z_s, p, radius, c = _validate(x_s, z_s, tool_position, radius, center)
+    n = x_s.shape[0]
+
+    if init is None:
+        init_he = closed_form_hand_eye(x_s, z_s, p, radius=radius, center=c, seed=seed)
+        init_source = "closed_form"
+    else:
+        init_he = HandEye(np.asarray(init.translation, float).copy(), np.asarray(init.angles, float).copy())
+        if not (np.all(np.isfinite(init_he.translation)) and np.all(np.isfinite(init_he.angles))):
+            raise CalibrationError("kernel 1: the initial hand-eye contains NaN or Inf")
+        init_source = "given"
+
+    model = _Model(x_s, z_s, p, c, radius, residual, estimate_radius)
+    x0 = init_he.params
+    if estimate_radius:
+        x0 = np.concatenate([x0, [radius]])
+    kw: dict = dict(jac=model.jac, method=method, x_scale="jac", max_nfev=max_nfev,
+                    xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    if method == "trf":
+        lb = np.full(x0.size, -np.inf)
+        ub = np.full(x0.size, np.inf)
+        lb[3:6] = x0[3:6] - np.pi
+        ub[3:6] = x0[3:6] + np.pi
+        if estimate_radius:
+            lb[6], ub[6] = 0.75 * radius, 1.25 * radius
+        kw.update(bounds=(lb, ub), loss=loss,
+                  f_scale=f_scale if residual == "tls" else f_scale * 2.0 * radius)
+    sol = least_squares(model.fun, x0, **kw)
+    x = sol.x.copy()
+
+    # quality: covariance from the Jacobian of the minimised residual at the solution
+    J = model.jac(x)
+    res_min = model.fun(x)
+    cov, cond = _covariance(J, res_min)
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    tls = model.tls(x)
+    rmse = float(np.sqrt(np.mean(tls * tls)))
+    r_used = float(x[6]) if estimate_radius else radius
+
+    # canonicalise the angles; the covariance refers to the solved triple, which is the
+    # same rotation — only re-ordering of the Euler branch can change it, so recompute J then
+    ang = _canonical_angles(x[3:6])
+    if not np.allclose(wrap_angle(ang - x[3:6]), 0.0, atol=1e-12):
+        x[3:6] = ang
+        J = model.jac(x)
+        cov, cond = _covariance(J, model.fun(x))
+        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    else:
+        x[3:6] = wrap_angle(x[3:6])
+    he = HandEye(x[:3].copy(), x[3:6].copy())
+
+    # sanity: a sphere must be in view and the radius must be right
+    if not np.isfinite(rmse) or rmse > 0.1 * r_used:
+        raise CalibrationError(
+            f"kernel 1: no sphere in view / wrong radius? (TLS RMSE {rmse:.4g} mm > 0.1 r = "
+            f"{0.1 * r_used:.4g} mm)")
+    free_r = float("nan")
+    reasons = []
+    if check_radius and not estimate_radius:
+        free_r, free_std = _free_radius(x_s, z_s, p, c, radius, he, seed)
+        if np.isfinite(free_r) and free_std < 0.2 * MAX_RADIUS_MISMATCH * radius:
+            if abs(free_r - radius) > MAX_RADIUS_MISMATCH * radius:
+                raise CalibrationError(
+                    f"kernel 1: wrong radius? the scan fits a sphere of r = {free_r:.4f} mm, the "
+                    f"given radius is {radius:.4f} mm ({100 * (free_r / radius - 1):+.1f} %)")
+        elif np.isfinite(free_std):
+            reasons.append(f"radius not verifiable (free-radius std {free_std:.3g} mm)")
+
+    if not np.isfinite(cond) or cond > MAX_CONDITION:
+        reasons.append(f"condition number {cond:.3g} > {MAX_CONDITION:.0e}")
+    if np.any(~np.isfinite(std[3:6])) or np.max(std[3:6]) > MAX_STD_ANGLE:
+        k = int(np.nanargmax(np.where(np.isfinite(std[3:6]), std[3:6], np.inf)))
+        reasons.append(f"std error of angle {'abc'[k]} = {std[3 + k]:.3g} rad > {MAX_STD_ANGLE:g} rad")
+    if np.any(~np.isfinite(std[0:3])) or np.max(std[0:3]) > MAX_STD_TRANSLATION:
+        k = int(np.nanargmax(np.where(np.isfinite(std[0:3]), std[0:3], np.inf)))
+        reasons.append(f"std error of t{'xyz'[k]} = {std[k]:.3g} mm > {MAX_STD_TRANSLATION:g} mm")
+    ill = any(not r.startswith("radius not verifiable") for r in reasons)
+    return Kernel1Result(
+        hand_eye=he, radius=r_used, rmse=rmse, residuals=tls, std_errors=std, covariance=cov,
+        condition_number=cond, ill_conditioned=ill, reason="; ".join(reasons), nfev=int(sol.nfev),
+        time_s=time.perf_counter() - t0, init=init_he, init_source=init_source, residual=residual,
+        loss=loss, method=method, center=c, free_radius=free_r, n=n)
+
+
+def _free_radius(x_s, z_s, p, c, radius, he, seed, max_points=20000):
+    """Refit (t, a, b, c, r) from the solution on a subsample → (r, std of r)."""
+    n = x_s.shape[0]
+    if n > max_points:
+        idx = np.random.default_rng(seed + 1).choice(n, size=max_points, replace=False)
+        x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
+    model = _Model(x_s, z_s, p, c, radius, "tls", True)
+    x0 = np.concatenate([he.params, [radius]])
+    lb = np.full(7, -np.inf)
+    ub = np.full(7, np.inf)
+    lb[3:6], ub[3:6] = x0[3:6] - np.pi, x0[3:6] + np.pi
+    lb[6], ub[6] = 0.5 * radius, 2.0 * radius
+    try:
+        sol = least_squares(model.fun, x0, jac=model.jac, method="trf", bounds=(lb, ub),
+                            x_scale="jac", max_nfev=50)
+    except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive
+        return float("nan"), float("nan")
+    cov, _ = _covariance(model.jac(sol.x), model.fun(sol.x))
+    return float(sol.x[6]), float(np.sqrt(max(cov[6, 6], 0.0)))

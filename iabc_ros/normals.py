@@ -1,0 +1,416 @@
+"""Surface normals in W for the compensation of arbitrary surfaces (Algorithm 2).
+
+Two estimators, both returning unit normals oriented towards the sensor
+(``n · (L_W − P_W) > 0`` with L_W the virtual emission point of the point's profile):
+
+``normals_organised`` (default) — profile scans are organised: a point's neighbours are the
+    neighbouring pixels of its own profile and the same pixel region of the neighbouring
+    profiles. Tangents along / across the profiles from mirrored-pair central differences over
+    a ±k pixel × ±m profile window, then (where the incidence is steep, and at one-sided
+    windows) a quadratic height-field refit in geometric coordinates; vectorised over the
+    whole scan, no KD-tree. Handles gaps (missing pixels), the scan's and the sweeps' ends
+    (one-sided windows), sweep jumps and spikes (distance gate), single profiles
+    (in-plane fallback).
+
+``normals_open3d`` — the paper's path: Open3D KD-tree normal estimation (k nearest
+    neighbours, or a hybrid radius search), re-oriented per point towards the sensor.
+
+Measured against simulator truth (noise 1.5 µm in z_s, 0.5 µm in x_s), organised
+(k = 6, m = 2, refine='all') vs Open3D knn = 30:
+
+- 800 px over ±7.5 mm, profiles 0.2 mm apart (test/synth_lds scanner), median / 95 % angle
+  error of the normal: sphere r 12.7 mm 0.08° / 0.27° vs 0.37° / 1.5° (knn = 30 picks
+  collinear in-profile neighbours where profiles are far apart: max error 167°), cylinder
+  r 4.5 mm 0.11° / 0.35° vs 0.23° / 0.62°, plane 0.11° / 0.30° vs 0.47° / 1.85°;
+  RMS α error 2.4 / 2.6 / 2.8 mrad vs 3.8 / 5.7 / 3.6 mrad.
+- the bundled-bag resolution (iabc_ros.simulate verification scans, 128 px), median |α|
+  error 0.26–0.33 mrad vs 1.2–2.3 mrad; RMS β error is lower for Open3D on the pin gauge
+  (3.8 vs 5.8 mrad) and the step gauge (1.6 vs 2.0 mrad) — edge points dominate the RMS.
+
+Speed (CPU time per point, 100–360 k points): organised 6–9 µs with refine='all'
+(single-threaded numpy; the height-field refit is about half of it), 3.4–5.6 µs with
+refine='steep', Open3D knn = 30 3.7–4.1 µs (summed over its threads): the organised path buys
+its accuracy with up to 2× the time of Open3D.
+Tests: ``test/test_normals.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .fitting import single_thread_blas
+
+__all__ = ["normals_organised", "normals_open3d", "orient_towards", "laser_emitter_positions"]
+
+#: grid cells above which the organised path switches from a dense lookup grid to sorted keys
+_DENSE_GRID_LIMIT = 20_000_000   # int32 cells: 80 MB at most
+
+
+def laser_emitter_positions(tool_position: np.ndarray, hand_eye, z_l: float = 80.0) -> np.ndarray:
+    """(N, 3) virtual emission point L_W = p_T + t + R (0, 0, z_L) of each point's profile."""
+    R = hand_eye.rotation
+    return np.asarray(tool_position, dtype=np.float64) + hand_eye.translation + z_l * R[:, 2]
+
+
+def orient_towards(normals: np.ndarray, points: np.ndarray, viewpoints: np.ndarray) -> np.ndarray:
+    """Flip normals so that ``n · (viewpoint − point) >= 0`` (viewpoints (N, 3) or (3,))."""
+    n = np.asarray(normals, dtype=np.float64)
+    v = np.asarray(viewpoints, dtype=np.float64) - np.asarray(points, dtype=np.float64)
+    s = np.einsum("ij,ij->i", n, np.broadcast_to(v, n.shape))
+    return np.where((s < 0)[:, None], -n, n)
+
+
+def _grid_lookup(prof: np.ndarray, pix: np.ndarray, m: int, k: int):
+    """Return ``lookup(dp, dc) -> (N,) neighbour index or -1`` for the organised scan."""
+    n = prof.shape[0]
+    p0 = int(prof.min())
+    pr = prof - p0
+    n_prof = int(pr.max()) + 1
+    width = int(pix.max()) + 1
+    rows, cols = n_prof + 2 * m, width + 2 * k
+    if rows * cols <= _DENSE_GRID_LIMIT:
+        # padded dense grid: no bounds checks, one gather per offset
+        grid = np.full(rows * cols + 1, -1, dtype=np.int32 if n < 2**31 - 1 else np.int64)
+        base = (pr + m) * cols + (pix + k)
+        grid[base] = np.arange(n)
+
+        def lookup(dp, dc, sub=None):
+            b = base if sub is None else base[sub]
+            return grid[b + (dp * cols + dc)]
+    else:  # sparse: sorted keys + searchsorted (memory O(N))
+        key = pr * width + pix
+        order = np.argsort(key, kind="stable")
+        skey = key[order]
+
+        def lookup(dp, dc, sub=None):
+            c = pix + dc if sub is None else pix[sub] + dc
+            kk = (key if sub is None else key[sub]) + dp * width + dc
+            pos = np.minimum(np.searchsorted(skey, kk), n - 1)
+            ok = (skey[pos] == kk) & (c >= 0) & (c < width)
+            return np.where(ok, order[pos], -1)
+    return lookup
+
+
+def _quadratic_slopes(idx, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, chunk=20000):
+    """Slopes ∂P/∂u, ∂P/∂v at the point of a quadratic patch
+    ``P(u, v) = c0 + a u + b v + c_uu u² + c_vv v² + c_uv u v`` fitted over the window of the
+    points ``idx`` (vectorised over the points: the design is shared, only the masks differ).
+    A tiny ridge keeps under-determined patches solvable (they reduce to the linear fit).
+
+    Returns (a (n, 3), b (n, 3), ok (n,) — the window spans both grid directions)."""
+    offs = [(dp, dc) for dp in range(-m, m + 1) for dc in range(-k, k + 1)]
+    u = np.array([dc for _, dc in offs], dtype=np.float64)
+    v = np.array([dp for dp, _ in offs], dtype=np.float64)
+    Phi = np.stack([np.ones_like(u), u, v, u * u, v * v, u * v], axis=1)        # (K, 6)
+    Phi2 = (Phi[:, :, None] * Phi[:, None, :]).reshape(len(offs), 36)          # (K, 36)
+    ridge = np.diag([0.0, 1e-9, 1e-9, 1e-6, 1e-6, 1e-6])
+    a_out = np.empty((idx.size, 3))
+    b_out = np.empty((idx.size, 3))
+    ok_out = np.empty(idx.size, dtype=bool)
+    for s0 in range(0, idx.size, chunk):
+        sub = idx[s0:s0 + chunk]
+        ns = sub.size
+        W = np.empty((ns, len(offs)))
+        D = np.empty((3, ns, len(offs)))
+        for o, (dp, dc) in enumerate(offs):
+            j = lookup(dp, dc, sub)
+            d0 = X[j] - Xc[sub]
+            d1 = Y[j] - Yc[sub]
+            d2 = Z[j] - Zc[sub]
+            ok = (j >= 0) & (d0 * d0 + d1 * d1 + d2 * d2 <= md2)
+            W[:, o] = ok
+            D[0, :, o], D[1, :, o], D[2, :, o] = d0 * ok, d1 * ok, d2 * ok
+        G = (W @ Phi2).reshape(ns, 6, 6) + ridge
+        B = np.stack([D[i] @ Phi for i in range(3)], axis=2)                 # (ns, 6, 3)
+        try:
+            C = np.linalg.solve(G, B)
+        except np.linalg.LinAlgError:
+            C = np.stack([np.linalg.lstsq(G[i], B[i], rcond=None)[0] for i in range(ns)])
+        a_out[s0:s0 + ns] = C[:, 1, :]
+        b_out[s0:s0 + ns] = C[:, 2, :]
+        # the linear part is determined when the used grid positions are not collinear
+        cnt = W.sum(axis=1)
+        mu = (W @ u) / cnt
+        mv = (W @ v) / cnt
+        cuu = W @ (u * u) - cnt * mu * mu
+        cvv = W @ (v * v) - cnt * mv * mv
+        cuv = W @ (u * v) - cnt * mu * mv
+        ok_out[s0:s0 + ns] = (cnt >= 3) & (cuu > 0) & (cvv > 0) & \
+            (cuu * cvv - cuv * cuv > 1e-9 * cuu * cvv)
+    return a_out, b_out, ok_out
+
+
+def _heightfield_refine(idx, n0, t0, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, stride=1):
+    """Refine normals ``n0`` of the points ``idx`` by a quadratic height field fitted in the
+    local frame (t1, t2, n0) over the grid window: ``h = c0 + c1 s1 + c2 s2 + c3 s1² + c4 s1 s2
+    + c5 s2²`` → ``n ∝ n0 − c1 t1 − c2 t2``. Geometric coordinates make the fit independent of
+    how unevenly the pixels / profiles sample the surface (grazing incidence). Returns (n, 3)."""
+    ns = idx.size
+    nn = n0
+    t1 = t0 - np.einsum("ij,ij->i", t0, nn)[:, None] * nn
+    t1 /= np.linalg.norm(t1, axis=1)[:, None]
+    t2 = np.cross(nn, t1)
+    L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    # float32 arithmetic (2x less memory traffic): coordinates relative to the scan's centre
+    # (±tens of mm → nm resolution), frames scaled by 1/L so that s1, s2, h are O(1)
+    f32 = np.float32
+    o = (float(np.mean(Xc)), float(np.mean(Yc)), float(np.mean(Zc)))
+    Xs, Ys, Zs = (X - o[0]).astype(f32), (Y - o[1]).astype(f32), (Z - o[2]).astype(f32)
+    xc, yc, zc = Xs[idx], Ys[idx], Zs[idx]
+    a0, a1, a2 = (t1[:, i].astype(f32) / f32(L) for i in range(3))
+    b0, b1, b2 = (t2[:, i].astype(f32) / f32(L) for i in range(3))
+    c0_, c1_, c2_ = (nn[:, i].astype(f32) / f32(L) for i in range(3))
+    md2f = f32(md2) if np.isfinite(md2) else f32(np.inf)
+    # sums of the 6×6 normal equations (φ = 1, s1, s2, s1², s1 s2, s2²) and of φ·h
+    names = ("1", "u", "v", "uu", "uv", "vv", "uuu", "uuv", "uvv", "vvv",
+             "uuuu", "uuuv", "uuvv", "uvvv", "vvvv", "h", "uh", "vh", "uuh", "uvh", "vvh")
+    S = {nm: np.zeros(ns, dtype=f32) for nm in names}
+    S["1"] += 1.0   # the point itself: s = 0, h = 0
+    for dp in range(-m, m + 1):
+        for dc in range(-k, k + 1, stride):
+            if dp == 0 and dc == 0:
+                continue
+            j = lookup(dp, dc, idx)
+            d0 = Xs[j] - xc
+            d1 = Ys[j] - yc
+            d2 = Zs[j] - zc
+            w = ((j >= 0) & (d0 * d0 + d1 * d1 + d2 * d2 <= md2f)).astype(f32)
+            u = (d0 * a0 + d1 * a1 + d2 * a2) * w
+            v = (d0 * b0 + d1 * b1 + d2 * b2) * w
+            h = (d0 * c0_ + d1 * c1_ + d2 * c2_) * w
+            uu, uv, vv = u * u, u * v, v * v
+            S["1"] += w
+            S["u"] += u; S["v"] += v
+            S["uu"] += uu; S["uv"] += uv; S["vv"] += vv
+            S["uuu"] += uu * u; S["uuv"] += uu * v; S["uvv"] += uv * v; S["vvv"] += vv * v
+            S["uuuu"] += uu * uu; S["uuuv"] += uu * uv; S["uuvv"] += uu * vv
+            S["uvvv"] += uv * vv; S["vvvv"] += vv * vv
+            S["h"] += h; S["uh"] += u * h; S["vh"] += v * h
+            S["uuh"] += uu * h; S["uvh"] += uv * h; S["vvh"] += vv * h
+    G = np.empty((ns, 6, 6))
+    rows = [["1", "u", "v", "uu", "uv", "vv"],
+            ["u", "uu", "uv", "uuu", "uuv", "uvv"],
+            ["v", "uv", "vv", "uuv", "uvv", "vvv"],
+            ["uu", "uuu", "uuv", "uuuu", "uuuv", "uuvv"],
+            ["uv", "uuv", "uvv", "uuuv", "uuvv", "uvvv"],
+            ["vv", "uvv", "vvv", "uuvv", "uvvv", "vvvv"]]
+    for i in range(6):
+        for jj in range(6):
+            G[:, i, jj] = S[rows[i][jj]]
+    G += np.diag([0.0, 1e-9, 1e-9, 1e-6, 1e-6, 1e-6])
+    g = np.stack([S["h"], S["uh"], S["vh"], S["uuh"], S["uvh"], S["vvh"]], axis=1)[:, :, None]
+    try:
+        c = np.linalg.solve(G, g)[:, :, 0]
+    except np.linalg.LinAlgError:
+        c = np.stack([np.linalg.lstsq(G[i], g[i, :, 0], rcond=None)[0] for i in range(ns)])
+    nr = nn - c[:, 1:2] * t1 - c[:, 2:3] * t2
+    nr /= np.linalg.norm(nr, axis=1)[:, None]
+    few = ~(S["1"] >= 8) | ~np.all(np.isfinite(nr), axis=1)   # too few points to trust the refit
+    nr[few] = nn[few]
+    return nr
+
+
+@single_thread_blas
+def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np.ndarray,
+                      viewpoints: np.ndarray | None = None, *, half_window_pixels: int = 6,
+                      half_window_profiles: int = 2, max_distance: float | None = None,
+                      laser_plane_normal: np.ndarray | None = None, refine: str = "all",
+                      refine_angle: float = 0.6, refine_stride: int = 1,
+                      return_info: bool = False):
+    """Normals from the organised profile grid: ``n = ∂P/∂u × ∂P/∂v``, refined where needed.
+
+    The two tangents are the least-squares slopes of the points over the window of ±k pixels
+    (u, along the profile) × ±m profiles (v, across), estimated from **mirrored pairs**
+    ``P(+dv, +du) − P(−dv, −du)`` (central differences): terms quadratic in the grid
+    coordinates cancel, so the curvature does not tilt the normal even where the window is
+    very anisotropic (profile spacing ≫ pixel spacing) — which defeats a plain plane fit (PCA)
+    over the window. Where mirrored pairs are missing in a direction (profile ends, sweep
+    ends, gaps, the edge of the visible region) the slopes come from a quadratic patch fitted
+    to every neighbour of the one-sided window; where no tangent across profiles exists at
+    all (a single profile) the normal is taken in the laser plane, perpendicular to the
+    profile (β = 0 assumed) if ``laser_plane_normal`` is given, else NaN.
+
+    Refinement (default ``refine='all'``): grid slopes are biased where the grid samples the
+    surface unevenly — at grazing incidence a small move of the sensor slides the hit point
+    far along the surface (≈ 17 mrad in α at 60–75° incidence on a 4.5 mm cylinder), and on
+    small radii at coarse pixel spacing. A quadratic height field fitted in geometric
+    coordinates of the local frame (t1, t2, n) over the same window removes that bias.
+    ``'steep'`` refits only where the first normal's incidence exceeds ``refine_angle`` and at
+    one-sided windows (≈ 40 % faster, a little less accurate on small radii); ``'none'``
+    keeps the grid normals.
+
+    Args:
+        points_W: (N, 3) points in W (ideal or compensated model), mm.
+        profile_index: (N,) profile of each point (``Scan.profile_index()``); consecutive
+            profile numbers must be consecutive exposures.
+        pixel: (N,) pixel index of the point inside its profile (``Scan.pixel``).
+        viewpoints: (N, 3) (or (3,)) sensor positions for the orientation, e.g.
+            :func:`laser_emitter_positions`; None → normals are not re-oriented.
+        half_window_pixels, half_window_profiles: k and m of the window.
+        max_distance: neighbours farther than this from the centre point are ignored (mm):
+            the next sweep, the far side of an edge, spikes. None → 4 × the window's
+            half-diagonal from the median pixel / profile spacings.
+        laser_plane_normal: (3,) normal of the laser plane in W (``R[:, 1]``) for the
+            single-profile fallback.
+        refine: ``'all'`` (default), ``'steep'`` or ``'none'`` (see above).
+        refine_angle: incidence (rad) above which ``'steep'`` refines (needs ``viewpoints``;
+            without them every point counts as steep).
+        refine_stride: use every n-th pixel offset of the window in the refit (speed).
+        return_info: also return a dict (n_one_sided, n_refined, n_fallback, n_nan,
+            max_distance, pixel_spacing, profile_spacing).
+    Returns:
+        (N, 3) unit normals (and the info dict when ``return_info``).
+    """
+    P = np.asarray(points_W, dtype=np.float64).reshape(-1, 3)
+    n = P.shape[0]
+    prof = np.asarray(profile_index, dtype=np.int64).ravel()
+    pix = np.asarray(pixel, dtype=np.int64).ravel()
+    if prof.shape[0] != n or pix.shape[0] != n:
+        raise ValueError("normals_organised: points, profile_index and pixel differ in length")
+    if refine not in ("steep", "all", "none"):
+        raise ValueError(f"refine must be 'steep', 'all' or 'none', got {refine!r}")
+    info = {"n_one_sided": 0, "n_refined": 0, "n_fallback": 0, "n_nan": 0, "max_distance": float("nan"),
+            "pixel_spacing": float("nan"), "profile_spacing": float("nan")}
+    if n == 0:
+        out = np.zeros((0, 3))
+        return (out, info) if return_info else out
+    k = max(int(half_window_pixels), 1)
+    m = max(int(half_window_profiles), 0)
+    lookup = _grid_lookup(prof, pix, m, k)
+    # coordinates with a trailing dummy entry so that index -1 gathers harmlessly
+    X = np.append(P[:, 0], 0.0)
+    Y = np.append(P[:, 1], 0.0)
+    Z = np.append(P[:, 2], 0.0)
+    Xc, Yc, Zc = X[:n], Y[:n], Z[:n]
+
+    def spacing(dp, dc):
+        j = lookup(dp, dc)
+        ok = j >= 0
+        if not np.any(ok):
+            return float("nan")
+        jj = j[ok]
+        d = np.sqrt((X[jj] - Xc[ok]) ** 2 + (Y[jj] - Yc[ok]) ** 2 + (Z[jj] - Zc[ok]) ** 2)
+        return float(np.median(d))
+
+    h_pix = spacing(0, 1)
+    h_prof = spacing(1, 0) if m > 0 else 0.0
+    info["pixel_spacing"], info["profile_spacing"] = h_pix, h_prof
+    if max_distance is None:
+        hp = h_pix if np.isfinite(h_pix) else 0.0
+        hq = h_prof if np.isfinite(h_prof) else 0.0
+        max_distance = 4.0 * float(np.hypot(k * hp, m * hq))
+        if not max_distance > 0:
+            max_distance = np.inf
+    info["max_distance"] = float(max_distance)
+    md2 = float(max_distance) ** 2
+
+    # mirrored-pair sums: S_uu, S_vv, S_uv and Σ u ΔP, Σ v ΔP with ΔP = P(+) − P(−)
+    puu = np.zeros(n)
+    pvv = np.zeros(n)
+    puv = np.zeros(n)
+    pU = np.zeros((3, n))
+    pV = np.zeros((3, n))
+    for dp in range(0, m + 1):
+        for dc in range(-k, k + 1):
+            if dp == 0 and dc <= 0:
+                continue
+            jp = lookup(dp, dc)
+            jm = lookup(-dp, -dc)
+            ex = X[jp] - X[jm]
+            ey = Y[jp] - Y[jm]
+            ez = Z[jp] - Z[jm]
+            # both neighbours exist and lie within max_distance of the centre point
+            fx, fy, fz = X[jp] - Xc, Y[jp] - Yc, Z[jp] - Zc
+            both = (jp >= 0) & (jm >= 0) & (fx * fx + fy * fy + fz * fz <= md2)
+            fx, fy, fz = ex - fx, ey - fy, ez - fz          # centre − P(−)
+            both &= fx * fx + fy * fy + fz * fz <= md2
+            w = both.astype(np.float64)
+            if dc:
+                puu += w * (dc * dc)
+                wu = w * dc
+                pU[0] += wu * ex; pU[1] += wu * ey; pU[2] += wu * ez
+            if dp:
+                pvv += w * (dp * dp)
+                wv = w * dp
+                pV[0] += wv * ex; pV[1] += wv * ey; pV[2] += wv * ez
+                if dc:
+                    puv += w * (dc * dp)
+
+    # slopes from mirrored pairs: ΔP = 2 (u a + v b)  →  2x2 normal equations
+    det_p = puu * pvv - puv * puv
+    use_pairs = (puu > 0) & (pvv > 0) & (det_p > 0)
+    inv_p = 1.0 / np.where(use_pairs, det_p, 1.0)
+    a = ((pvv * pU - puv * pV) * inv_p).T
+    b = ((puu * pV - puv * pU) * inv_p).T
+    rest = np.flatnonzero(~use_pairs)
+    info["n_one_sided"] = int(rest.size)
+    ok_rest = np.zeros(0, dtype=bool)
+    if rest.size:
+        # one-sided windows: a quadratic patch removes the curvature bias of the slopes
+        a_r, b_r, ok_rest = _quadratic_slopes(rest, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2)
+        a[rest] = a_r
+        b[rest] = b_r
+    normals = np.cross(a, b)
+    ln = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    good = use_pairs.copy()
+    good[rest] = ok_rest
+    good &= ln > 0
+    normals = normals / np.where(good, ln, np.nan)[:, None]
+    if refine != "none" and np.any(good):
+        if refine == "all" or viewpoints is None:
+            sel = good.copy()
+        else:
+            view = np.asarray(viewpoints, dtype=np.float64) - P
+            view = view / np.linalg.norm(view, axis=-1, keepdims=True)
+            cosi = np.abs(np.einsum("ij,ij->i", normals, np.broadcast_to(view, normals.shape)))
+            with np.errstate(invalid="ignore"):
+                sel = good & ((cosi < np.cos(refine_angle)) | ~use_pairs)
+        ridx = np.flatnonzero(sel)
+        if ridx.size:
+            normals[ridx] = _heightfield_refine(ridx, normals[ridx], a[ridx], lookup, X, Y, Z,
+                                                Xc, Yc, Zc, m, k, md2, max(int(refine_stride), 1))
+        info["n_refined"] = int(ridx.size)
+    bad = ~good
+    if np.any(bad) and laser_plane_normal is not None:
+        # no tangent across profiles: in the laser plane, perpendicular to the profile
+        e = np.asarray(laser_plane_normal, dtype=np.float64).reshape(3)
+        e = e / np.linalg.norm(e)
+        nf = np.cross(e, a[bad])
+        lf = np.linalg.norm(nf, axis=1)
+        nf = nf / np.where(lf > 0, lf, np.nan)[:, None]
+        normals[bad] = nf
+        info["n_fallback"] = int(np.sum(np.all(np.isfinite(nf), axis=1)))
+    if viewpoints is not None:
+        normals = orient_towards(normals, P, viewpoints)
+    info["n_nan"] = int(np.sum(~np.all(np.isfinite(normals), axis=1)))
+    return (normals, info) if return_info else normals
+
+
+def normals_open3d(points_W: np.ndarray, viewpoints: np.ndarray | None = None, *, knn: int = 30,
+                   radius: float | None = None) -> np.ndarray:
+    """Open3D KD-tree normals (the paper's path), oriented towards ``viewpoints``.
+
+    Args:
+        points_W: (N, 3) points, mm.
+        viewpoints: (N, 3) or (3,) sensor positions for the orientation; None → Open3D's
+            arbitrary orientation.
+        knn: neighbours of the KNN search (or ``max_nn`` of the hybrid search).
+        radius: if given, hybrid search (radius mm, at most ``knn`` neighbours).
+    Returns:
+        (N, 3) unit normals.
+    """
+    import open3d as o3d  # heavy import, only on this path
+
+    P = np.ascontiguousarray(np.asarray(points_W, dtype=np.float64).reshape(-1, 3))
+    if P.shape[0] == 0:
+        return np.zeros((0, 3))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    if radius is not None:
+        param = o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(knn))
+    else:
+        param = o3d.geometry.KDTreeSearchParamKNN(knn=int(knn))
+    pcd.estimate_normals(search_param=param)
+    nrm = np.asarray(pcd.normals).copy()
+    if viewpoints is not None:
+        nrm = orient_towards(nrm, P, viewpoints)
+    return nrm
