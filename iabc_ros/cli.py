@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--residual", choices=["tls", "lls"], default="tls", help="Kernel 1 residual (default: tls)")
     p.add_argument("--loss", choices=["linear", "huber"], default="linear", help="Kernel 1 loss (default: linear)")
     p.add_argument("--method", choices=["trf", "lm"], default="trf", help="Kernel 1 solver (default: trf)")
+    p.add_argument("--estimate-time-offset", action="store_true",
+                   help="also solve the constant profile-stamp offset (s, tool position at stamp + offset; "
+                        "--time-offset is the starting value); needs a path that reverses direction")
     p.add_argument("--out", type=Path, required=True, help="calibration directory to write")
     p.add_argument("--overwrite", action="store_true", help="replace an existing calibration directory")
     _add_input_args(p)

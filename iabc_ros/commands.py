@@ -92,6 +92,7 @@ def _settings_from_args(args):
         cv_folds=args.cv_folds, max_iterations=args.max_iterations, seed=args.seed, workers=args.workers,
         residual=args.residual, loss=args.loss, method=args.method,
         dask_scheduler=getattr(args, "dask_scheduler", None),
+        estimate_time_offset=bool(getattr(args, "estimate_time_offset", False)),
     )
 
 
@@ -110,6 +111,12 @@ def _print_calibration_summary(outcome, path: Path) -> None:
     if "std_translation_m" in f:
         print("  std errors (IABC): t = [" + ", ".join(f"{v * 1e6:.3f}" for v in f["std_translation_m"])
               + "] um, angles = [" + ", ".join(f"{v * 1e6:.2f}" for v in f["std_euler_xyz_rad"]) + "] urad")
+    if s.get("time_offset_estimated"):
+        print(f"  time offset: {s['time_offset_s'] * 1e3:+.4f} ms +- {s['time_offset_std_s'] * 1e6:.2f} us "
+              "(estimated; tool position at profile stamp + offset, stored in calibration.yaml)")
+    elif s.get("time_offset_warning"):
+        print(f"  WARNING: {s['time_offset_warning']}; calibrated with the fixed time offset "
+              f"{s['time_offset_s'] * 1e3:+.4f} ms", file=sys.stderr)
     if s.get("ill_conditioned"):
         print("  WARNING: the scan is ill-conditioned for Kernel 1; see calibration.yaml", file=sys.stderr)
 

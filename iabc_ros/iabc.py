@@ -27,6 +27,18 @@ Kernel 2 contract (``iabc_ros.automl.run_automl``, or any callable passed as ``a
 
 Points: everything runs on a seeded subsample of at most ``max_points`` (Kernel 1 too, as
 in the paper's 250 k experiments).
+
+Time offset (``IabcConfig.estimate_time_offset``, issue #8): every Kernel-1 solve (iteration
+0 and each later one) also solves the constant profile-stamp offset δ — tool position at
+profile stamp + δ (stamps LATE by L → δ = −L) — through
+:func:`iabc_ros.timeoffset.solve_hand_eye_time_offset`: linearised with the tool velocity,
+then p_T re-interpolated exactly at the new δ by the caller's ``positions_at`` (e.g.
+``timeoffset.PointMotion.from_scan(scan, encoders)``) and re-solved, ≤
+``time_offset_rounds`` rounds. The next iteration's features, targets, scorer and RMSE use
+the positions at the current δ. Without ``positions_at`` the linear model
+``p + v (δ − δ₀)`` stands in for the re-interpolation. When δ is not observable (the motion
+does not reverse, or δ correlates with the hand-eye) the run proceeds with δ fixed at
+``time_offset_s`` and says so in ``IabcResult.time_offset_warning``.
 """
 
 from __future__ import annotations
@@ -67,6 +79,14 @@ class IabcConfig:
         residual, loss, method: Kernel-1 options ('tls'|'lls', 'linear'|'huber', 'trf'|'lm').
         min_improvement: relative RMSE decrease an iteration must achieve to continue.
         min_valid_points: fewest valid training points for Kernel 2.
+        estimate_time_offset: also solve the profile time offset δ in Kernel 1 (module
+            docstring); needs ``tool_velocity`` or ``positions_at`` in :func:`run_iabc`.
+        time_offset_s: the offset (s) at which ``tool_position`` was interpolated (the user's
+            fixed ``--time-offset``): the initial δ, and the δ used when it is not estimated
+            or not observable.
+        time_offset_rounds: fixed-point rounds (re-interpolation + re-solve) per Kernel-1 solve.
+        velocity_half_window_s: half window of the central difference when the velocity is
+            derived from ``positions_at`` (callables without a ``velocity_at`` method).
     """
 
     radius: float
@@ -83,6 +103,10 @@ class IabcConfig:
     method: str = "trf"
     min_improvement: float = 1e-3
     min_valid_points: int = 1000
+    estimate_time_offset: bool = False
+    time_offset_s: float = 0.0
+    time_offset_rounds: int = 3
+    velocity_half_window_s: float = 0.002
 
 
 @dataclass
@@ -100,6 +124,8 @@ class IterationRecord:
     times: dict = field(default_factory=dict)
     ill_conditioned: bool = False
     reason: str = ""
+    time_offset_s: float = 0.0          # δ used by this iteration's Kernel 1, s
+    time_offset_std_s: float | None = None  # its std error (None = not estimated)
 
     def as_dict(self) -> dict:
         return {
@@ -115,6 +141,8 @@ class IterationRecord:
             "times_s": {k: float(v) for k, v in self.times.items()},
             "ill_conditioned": bool(self.ill_conditioned),
             "reason": self.reason,
+            "time_offset_s": float(self.time_offset_s),
+            "time_offset_std_s": None if self.time_offset_std_s is None else float(self.time_offset_std_s),
         }
 
 
@@ -136,6 +164,11 @@ class IabcResult:
         n_points_in, n_points_used: before / after subsampling.
         stop_reason: why the loop ended.
         time_s: total wall time.
+        time_offset_s: final δ, s (the best iteration's; ``config.time_offset_s`` when not
+            estimated) — tool position at profile stamp + δ.
+        time_offset_std_s: its standard error, s (None when not estimated).
+        time_offset_estimated: δ was solved (requested and observable).
+        time_offset_warning: why δ was requested but not estimated ('' otherwise).
     """
 
     hand_eye: HandEye
@@ -154,6 +187,10 @@ class IabcResult:
     stop_reason: str
     time_s: float
     automl_results: list = field(default_factory=list, repr=False)
+    time_offset_s: float = 0.0
+    time_offset_std_s: float | None = None
+    time_offset_estimated: bool = False
+    time_offset_warning: str = ""
 
     @property
     def traditional_hand_eye(self) -> HandEye:
@@ -206,7 +243,8 @@ def _valid_model(result) -> bool:
 
 def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config: IabcConfig, *,
              progress: ProgressFn | None = None, cancel: threading.Event | None = None,
-             automl: Callable | None = None) -> IabcResult:
+             automl: Callable | None = None, tool_velocity: np.ndarray | None = None,
+             positions_at: Callable[[float], np.ndarray] | None = None) -> IabcResult:
     """Run IABC on sphere-scan points.
 
     Args:
@@ -219,6 +257,12 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         cancel: a ``threading.Event``; checked between stages (and inside Kernel 2) →
             :class:`~iabc_ros.errors.Cancelled`.
         automl: Kernel 2 callable (default ``iabc_ros.automl.run_automl``), module docstring.
+        tool_velocity: (N, 3) tool velocity per point at ``config.time_offset_s``, mm/s
+            (only with ``estimate_time_offset``; derived from ``positions_at`` when omitted).
+        positions_at: callable δ (s) → (N, 3) tool positions of all N input points at
+            profile stamp + δ, mm (``timeoffset.PointMotion``; its ``velocity_at`` method, if
+            any, gives the velocities); ``positions_at(config.time_offset_s)`` must equal
+            ``tool_position``. Only with ``estimate_time_offset``.
     Returns:
         :class:`IabcResult`.
     Raises:
@@ -250,6 +294,7 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         raise CalibrationError("IABC: x_s, z_s and tool_position (N, 3) disagree in shape")
     _check_cancel(cancel)
     report("subsample", 0.0, f"{n_in} points")
+    idx = None
     if n_in > cfg.max_points:
         idx = np.sort(np.random.default_rng(cfg.seed).choice(n_in, size=int(cfg.max_points), replace=False))
         x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
@@ -257,22 +302,46 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
     k1_opts = dict(radius=cfg.radius, center=cfg.center, residual=cfg.residual, loss=cfg.loss,
                    method=cfg.method, seed=cfg.seed)
 
+    # ---------------------------------------------------------------- time offset
+    dt_fixed = float(cfg.time_offset_s)
+    if not np.isfinite(dt_fixed):
+        raise CalibrationError(f"IABC: time_offset_s must be finite, got {cfg.time_offset_s!r}")
+    dt_solver = None  # (x_s, z_s, init, dt) -> (Kernel1Result, positions at its δ)
+    dt_warning = ""
+    if cfg.estimate_time_offset:
+        dt_solver, dt_warning = _time_offset_solver(cfg, n_in, idx, p, tool_velocity, positions_at, k1_opts)
+
+    def kernel1(xs, zs, p_cur, init, dt_cur, **extra):
+        """Kernel 1 (with δ when estimated) → (result, positions at the result's δ)."""
+        if dt_solver is None:
+            return solve_hand_eye(xs, zs, p_cur, init=init, **extra, **k1_opts), p_cur
+        return dt_solver(xs, zs, init, dt_cur, extra)
+
     # ---------------------------------------------------------------- iteration 0
     _check_cancel(cancel)
     report("kernel1", 0.0, "iteration 0: Kernel 1 (traditional hand-eye)")
     t0 = time.perf_counter()
-    k1_0 = solve_hand_eye(x_s, z_s, p, **k1_opts)
+    k1_0, p = kernel1(x_s, z_s, p, None, dt_fixed)
+    if dt_solver is not None and not k1_0.time_offset_estimated:
+        # not observable: proceed with δ fixed (the six-parameter solve is already done)
+        dt_warning = k1_0.time_offset_reason or "time offset not observable"
+        dt_solver = None
+    dt_prev = float(k1_0.time_offset_s) if dt_solver is not None else dt_fixed
     t_k1 = time.perf_counter() - t0
     rmse0 = _sphere_rmse(x_s, z_s, p, k1_0.hand_eye, cfg.radius)
     rec0 = IterationRecord(0, rmse0, k1_0.rmse, k1_0.hand_eye, k1_0.std_errors,
                            times={"kernel1_s": t_k1, "total_s": time.perf_counter() - t0},
-                           ill_conditioned=k1_0.ill_conditioned, reason=k1_0.reason)
+                           ill_conditioned=k1_0.ill_conditioned, reason=k1_0.reason,
+                           time_offset_s=dt_prev, time_offset_std_s=_dt_std(k1_0))
     records = [rec0]
+    dt_msg = (f", time offset {dt_prev * 1e3:+.4f} ms" if dt_solver is not None else "")
     report("kernel1", it_frac(1, 0.0) if max_it else 1.0,
-           f"iteration 0: RMSE {rmse0 * 1e3:.2f} um")
+           f"iteration 0: RMSE {rmse0 * 1e3:.2f} um{dt_msg}")
+    if dt_warning:
+        report("kernel1", it_frac(1, 0.0) if max_it else 1.0, f"warning: {dt_warning}")
 
     best = {"k": 0, "rmse": rmse0, "he": k1_0.hand_eye, "k1": k1_0, "model": None,
-            "ranges": None, "leaderboard": [], "name": None}
+            "ranges": None, "leaderboard": [], "name": None, "dt": dt_prev}
     automl_results = []
     he_prev = k1_0.hand_eye
     stop_reason = "max_iterations reached" if max_it else "max_iterations = 0"
@@ -328,19 +397,23 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         _check_cancel(cancel)
         report("kernel1", it_frac(k, 0.95), f"iteration {k}: Kernel 1 on compensated points")
         t0 = time.perf_counter()
-        k1 = solve_hand_eye(xc, zc, p, init=he_prev, check_radius=False, **k1_opts)
+        k1, p_k = kernel1(xc, zc, p, he_prev, dt_prev, check_radius=False)
+        dt_k = float(k1.time_offset_s) if dt_solver is not None else dt_fixed
         times["kernel1_s"] = time.perf_counter() - t0
         # 5. RMSE of the compensated sphere
-        rmse = _sphere_rmse(xc, zc, p, k1.hand_eye, cfg.radius)
+        rmse = _sphere_rmse(xc, zc, p_k, k1.hand_eye, cfg.radius)
         times["total_s"] = time.perf_counter() - t_it
         records.append(IterationRecord(k, rmse, k1.rmse, k1.hand_eye, k1.std_errors, best_model=name,
                                        cv_rmse=cv_rmse, n_train=int(valid.size), times=times,
-                                       ill_conditioned=k1.ill_conditioned, reason=k1.reason))
-        report("kernel1", it_frac(k, 1.0), f"iteration {k}: RMSE {rmse * 1e3:.2f} um ({name})")
+                                       ill_conditioned=k1.ill_conditioned, reason=k1.reason,
+                                       time_offset_s=dt_k, time_offset_std_s=_dt_std(k1)))
+        dt_msg = (f", time offset {dt_k * 1e3:+.4f} ms" if dt_solver is not None else "")
+        report("kernel1", it_frac(k, 1.0), f"iteration {k}: RMSE {rmse * 1e3:.2f} um ({name}){dt_msg}")
         if rmse < best["rmse"] * (1.0 - cfg.min_improvement):
             best.update(k=k, rmse=rmse, he=k1.hand_eye, k1=k1, model=model,
-                        ranges=feature_ranges(Xv), leaderboard=lb, name=name)
+                        ranges=feature_ranges(Xv), leaderboard=lb, name=name, dt=dt_k)
             he_prev = k1.hand_eye
+            dt_prev, p = dt_k, p_k
         else:
             stop_reason = (f"RMSE stopped falling at iteration {k} "
                            f"({rmse * 1e3:.3f} um vs best {best['rmse'] * 1e3:.3f} um)")
@@ -352,4 +425,72 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         traditional=k1_0, final_kernel1=best["k1"], rmse_traditional=rmse0, rmse_final=best["rmse"],
         feature_ranges=best["ranges"], leaderboard=best["leaderboard"], best_model_name=best["name"],
         n_points_in=n_in, n_points_used=n, stop_reason=stop_reason,
-        time_s=time.perf_counter() - t_start, automl_results=automl_results)
+        time_s=time.perf_counter() - t_start, automl_results=automl_results,
+        time_offset_s=float(best["dt"]), time_offset_std_s=_dt_std(best["k1"]),
+        time_offset_estimated=dt_solver is not None, time_offset_warning=dt_warning)
+
+
+def _dt_std(k1: Kernel1Result) -> float | None:
+    return float(k1.time_offset_std_s) if k1.time_offset_estimated else None
+
+
+def _time_offset_solver(cfg: IabcConfig, n_in: int, idx, p: np.ndarray, tool_velocity, positions_at,
+                        k1_opts: dict):
+    """The Kernel-1-with-δ callable of :func:`run_iabc` (on the subsample) and a warning.
+
+    Returns (solver or None, warning): None with the reason when the velocities show that δ
+    is not observable (checked once, up front)."""
+    from .timeoffset import check_observability, solve_hand_eye_time_offset, velocity_from_positions
+
+    dt0 = float(cfg.time_offset_s)
+    sub = (lambda a: a) if idx is None else (lambda a: a[idx])
+
+    def checked(a, what: str) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape != (n_in, 3):
+            raise CalibrationError(f"IABC: {what} must be ({n_in}, 3), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise CalibrationError(f"IABC: {what} contains NaN or Inf")
+        return sub(a)
+
+    if positions_at is not None:
+        def pos_at(d):
+            return checked(positions_at(float(d)), "positions_at(offset)")
+
+        if hasattr(positions_at, "velocity_at"):
+            def vel_at(d):
+                return checked(positions_at.velocity_at(float(d)), "positions_at.velocity_at(offset)")
+        else:
+            def vel_at(d):
+                return checked(velocity_from_positions(positions_at, d, cfg.velocity_half_window_s),
+                               "velocity from positions_at")
+        p0 = pos_at(dt0)
+        if np.max(np.abs(p0 - p), initial=0.0) > 1e-6:
+            raise CalibrationError(
+                "IABC: positions_at(time_offset_s) disagrees with tool_position (by "
+                f"{np.max(np.abs(p0 - p)):.3g} mm): build both at the same offset")
+        v0 = checked(tool_velocity, "tool_velocity") if tool_velocity is not None else vel_at(dt0)
+    elif tool_velocity is not None:
+        v_lin = checked(tool_velocity, "tool_velocity")
+        p_lin = p.copy()
+
+        def pos_at(d):  # no re-interpolation available: the linear model stands in
+            return p_lin + v_lin * (float(d) - dt0)
+
+        def vel_at(d):
+            return v_lin
+        v0 = v_lin
+    else:
+        raise CalibrationError("IABC: estimate_time_offset needs tool_velocity or positions_at "
+                               "(e.g. timeoffset.PointMotion.from_scan(scan, encoders))")
+    ok, why = check_observability(v0)
+    if not ok:
+        return None, why
+    opts = {k: v for k, v in k1_opts.items() if k != "radius"}
+
+    def solver(xs, zs, init, dt, extra):
+        return solve_hand_eye_time_offset(xs, zs, pos_at, radius=cfg.radius, time_offset_init=dt,
+                                          velocity_at=vel_at, init=init,
+                                          rounds=cfg.time_offset_rounds, **extra, **opts)
+
+    return solver, ""

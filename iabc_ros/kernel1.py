@@ -32,6 +32,25 @@ are not in them), the condition number of the column-scaled Jacobian, and an
 ``ill_conditioned`` flag with a reason. Sanity checks after the solve: TLS RMSE > 0.1 r → no
 sphere in view; a free-radius refit (on a subsample) that differs from the given radius by
 more than 2 % → wrong radius.
+
+Time offset (optional seventh unknown, ``estimate_time_offset=True``): profile stamps and
+encoder stamps may disagree by a constant δ (drivers that stamp a profile on receipt rather
+than at exposure). Convention (the same as ``sync.tool_positions(offset_s=…)`` and
+``calibration.yaml``'s ``time_offset_s``): the tool position of a profile is taken at
+**stamp + δ**, so stamps that are LATE by L (stamp = exposure + L) need δ = −L. The given
+``tool_position`` is p_T at stamp + ``time_offset_init``; the solver linearises
+``p_T(stamp + δ) ≈ p_T + v_T (δ − time_offset_init)`` with the per-point ``tool_velocity``
+v_T (mm/s, :func:`iabc_ros.timeoffset.tool_velocity`), Jacobian column ``v̂·v_T`` (TLS) or
+``2 v·v_T`` (LLS). The linearisation error ``|a| (δ − δ₀)²/2`` is below 1 µm for
+|δ − δ₀| ≤ 5 ms on the calibration arcs (a ≈ 32 mm/s²); the outer fixed point
+:func:`iabc_ros.timeoffset.solve_hand_eye_time_offset` re-interpolates p_T exactly at the
+new δ and re-solves, so its final δ carries no linearisation error. δ is observable only
+when the motion reverses during the scan (with every sweep in one direction a shift along
+the motion is a translation, i.e. t_TS): :func:`iabc_ros.timeoffset.check_observability`
+tests the velocities first, and after the solve the multiple correlation of δ with the six
+hand-eye parameters must stay below ``MAX_TIME_OFFSET_CORRELATION``. When δ is not
+observable the six-parameter solve at δ = ``time_offset_init`` is returned with
+``time_offset_observable = False`` and the reason in ``time_offset_reason``.
 """
 
 from __future__ import annotations
@@ -63,6 +82,10 @@ MAX_STD_ANGLE = 1e-3      # rad
 MAX_STD_TRANSLATION = 0.01  # mm
 #: Relative radius mismatch (free-radius refit vs given) that is refused.
 MAX_RADIUS_MISMATCH = 0.02
+#: Multiple correlation of δ with the hand-eye parameters above which δ is not observable.
+MAX_TIME_OFFSET_CORRELATION = 0.999
+#: TRF bound of the time offset around its initial value, s (|δ − δ₀| ≤ this).
+MAX_TIME_OFFSET_STEP = 0.1
 
 
 @dataclass
@@ -87,6 +110,16 @@ class Kernel1Result:
         center: (3,) sphere centre used, mm.
         free_radius: free-radius refit used by the wrong-radius check (nan if not run).
         n: number of points.
+        time_offset_s: δ, s — solved when ``time_offset_estimated``, else the given
+            ``time_offset_init`` (tool position at profile stamp + δ).
+        time_offset_std_s: standard error of δ, s (nan when not estimated).
+        time_offset_estimated: δ was solved (requested and observable).
+        time_offset_observable: None when not requested; else whether δ was observable.
+        time_offset_reason: why δ was not estimated ('' when it was or was not requested).
+        time_offset_correlation: multiple correlation of δ with the six hand-eye parameters
+            (nan when not computed); ≥ ``MAX_TIME_OFFSET_CORRELATION`` → not observable.
+        covariance / std_errors: with δ estimated the covariance is (7, 7) (or (8, 8) with
+            the radius), δ last; ``std_errors`` stays the hand-eye (+ radius) part.
     """
 
     hand_eye: HandEye
@@ -108,6 +141,12 @@ class Kernel1Result:
     center: np.ndarray = field(default_factory=lambda: np.zeros(3))
     free_radius: float = float("nan")
     n: int = 0
+    time_offset_s: float = 0.0
+    time_offset_std_s: float = float("nan")
+    time_offset_estimated: bool = False
+    time_offset_observable: bool | None = None
+    time_offset_reason: str = ""
+    time_offset_correlation: float = float("nan")
 
     def summary(self) -> dict:
         """Plain-dict summary (floats / lists) for logs, JSON and YAML."""
@@ -124,6 +163,12 @@ class Kernel1Result:
             "nfev": int(self.nfev),
             "time_s": float(self.time_s),
             "n_points": int(self.n),
+            "time_offset_s": float(self.time_offset_s),
+            "time_offset_std_s": (float(self.time_offset_std_s) if self.time_offset_estimated
+                                  else None),
+            "time_offset_estimated": bool(self.time_offset_estimated),
+            "time_offset_observable": self.time_offset_observable,
+            "time_offset_reason": self.time_offset_reason,
         }
 
 
@@ -277,7 +322,8 @@ class _Model:
     slow in numpy, element-wise vector arithmetic is not.
     """
 
-    def __init__(self, x_s, z_s, p, center, radius, residual, estimate_radius):
+    def __init__(self, x_s, z_s, p, center, radius, residual, estimate_radius,
+                 velocity=None, dt0=0.0):
         self.x_s = np.ascontiguousarray(x_s)
         self.z_s = np.ascontiguousarray(z_s)
         pc = p - center            # p_T − c
@@ -287,6 +333,14 @@ class _Model:
         self.radius = radius
         self.residual = residual
         self.est_r = estimate_radius
+        # optional time offset: p(δ) = p + velocity (δ − dt0), δ = x[self.k_dt]
+        self.est_dt = velocity is not None
+        self.k_dt = 7 if estimate_radius else 6
+        self.dt0 = float(dt0)
+        if self.est_dt:
+            self.vx = np.ascontiguousarray(velocity[:, 0])
+            self.vy = np.ascontiguousarray(velocity[:, 1])
+            self.vz = np.ascontiguousarray(velocity[:, 2])
         self._key = None
 
     def _eval(self, x):
@@ -297,6 +351,9 @@ class _Model:
             v = [self.px + x[0] + xs * R[0, 0] + zs * R[0, 2],
                  self.py + x[1] + xs * R[1, 0] + zs * R[1, 2],
                  self.pz + x[2] + xs * R[2, 0] + zs * R[2, 2]]
+            if self.est_dt:
+                s = x[self.k_dt] - self.dt0
+                v = [v[0] + s * self.vx, v[1] + s * self.vy, v[2] + s * self.vz]
             d = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
             self._key, self._v, self._d, self._dR = key, v, d, dR
         return self._v, self._d, self._dR
@@ -319,7 +376,7 @@ class _Model:
             g = [v[0] * inv, v[1] * inv, v[2] * inv]
         else:
             g = [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]]
-        J = np.empty((n, 7 if self.est_r else 6), order="F")
+        J = np.empty((n, 6 + int(self.est_r) + int(self.est_dt)), order="F")
         J[:, 0], J[:, 1], J[:, 2] = g
         xs, zs = self.x_s, self.z_s
         for k in range(3):
@@ -329,6 +386,8 @@ class _Model:
                            + zs * (g[0] * b[0] + g[1] * b[1] + g[2] * b[2]))
         if self.est_r:
             J[:, 6] = -1.0 if self.residual == "tls" else -2.0 * x[6]
+        if self.est_dt:
+            J[:, self.k_dt] = g[0] * self.vx + g[1] * self.vy + g[2] * self.vz
         return J
 
     def tls(self, x):
@@ -362,12 +421,15 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
                    residual: str = "tls", loss: str = "linear", method: str = "trf",
                    estimate_radius: bool = False, f_scale: float = 0.01,
                    max_nfev: int | None = 200, check_radius: bool = True,
-                   seed: int = 0) -> Kernel1Result:
+                   seed: int = 0, tool_velocity: np.ndarray | None = None,
+                   estimate_time_offset: bool = False,
+                   time_offset_init: float = 0.0) -> Kernel1Result:
     """Solve the hand-eye parameters from sphere scans (Kernel 1).
 
     Args:
         x_s, z_s: (N,) measured sensor coordinates, mm (compensated ones in later IABC iterations).
-        tool_position: (N, 3) axis readings p_T at each point, mm.
+        tool_position: (N, 3) axis readings p_T at each point, mm (interpolated at profile
+            stamp + ``time_offset_init``).
         radius: sphere radius, mm (known; the initial value when ``estimate_radius``).
         center: sphere centre in W, mm (default the origin).
         init: initial hand-eye; None → the deterministic closed form.
@@ -380,11 +442,19 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
             in < 10; a scan that does not converge in 200 is not a sphere scan).
         check_radius: run the free-radius refit that detects a wrong given radius.
         seed: subsample seed for the closed form and the radius check.
+        tool_velocity: (N, 3) tool velocity at each point, mm/s (needed by
+            ``estimate_time_offset``; ignored otherwise).
+        estimate_time_offset: also solve the time offset δ (module docstring), bounded to
+            ``time_offset_init ± MAX_TIME_OFFSET_STEP`` with TRF; when δ is not observable
+            the six-parameter solution at δ = ``time_offset_init`` is returned with
+            ``time_offset_observable = False`` and the reason.
+        time_offset_init: the offset (s) at which ``tool_position`` was interpolated.
     Returns:
         :class:`Kernel1Result`.
     Raises:
-        CalibrationError: bad input (too few points, NaN, radius <= 0), motion that does not
-            excite enough directions, no sphere in view, or a wrong radius.
+        CalibrationError: bad input (too few points, NaN, radius <= 0, a missing or
+            malformed ``tool_velocity``), motion that does not excite enough directions, no
+            sphere in view, or a wrong radius.
         ValueError: unknown option values.
     """
     t0 = time.perf_counter()
@@ -398,6 +468,25 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
         raise ValueError("the LM method supports only the linear loss (use method='trf' for huber)")
     x_s, z_s, p, radius, c = _validate(x_s, z_s, tool_position, radius, center)
     n = x_s.shape[0]
+    dt0 = float(time_offset_init)
+    if not np.isfinite(dt0):
+        raise CalibrationError(f"kernel 1: time_offset_init must be finite, got {time_offset_init!r}")
+    vel = None
+    dt_observable: bool | None = None
+    dt_reason = ""
+    if estimate_time_offset:
+        if tool_velocity is None:
+            raise CalibrationError("kernel 1: estimate_time_offset needs the per-point tool_velocity")
+        vel = np.asarray(tool_velocity, dtype=np.float64)
+        if vel.shape != (n, 3):
+            raise CalibrationError(f"kernel 1: tool_velocity must be ({n}, 3), got {vel.shape}")
+        if not np.all(np.isfinite(vel)):
+            raise CalibrationError("kernel 1: tool_velocity contains NaN or Inf")
+        from .timeoffset import check_observability  # lazy: timeoffset imports this module
+
+        dt_observable, dt_reason = check_observability(vel)
+        if not dt_observable:
+            vel = None
 
     if init is None:
         init_he = closed_form_hand_eye(x_s, z_s, p, radius=radius, center=c, seed=seed)
@@ -408,44 +497,64 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
             raise CalibrationError("kernel 1: the initial hand-eye contains NaN or Inf")
         init_source = "given"
 
-    model = _Model(x_s, z_s, p, c, radius, residual, estimate_radius)
-    x0 = init_he.params
-    if estimate_radius:
-        x0 = np.concatenate([x0, [radius]])
-    kw: dict = dict(jac=model.jac, method=method, x_scale="jac", max_nfev=max_nfev,
-                    xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    if method == "trf":
-        lb = np.full(x0.size, -np.inf)
-        ub = np.full(x0.size, np.inf)
-        lb[3:6] = x0[3:6] - np.pi
-        ub[3:6] = x0[3:6] + np.pi
+    def nonlinear(x_he: np.ndarray, velocity):
+        model = _Model(x_s, z_s, p, c, radius, residual, estimate_radius, velocity, dt0)
+        x0 = np.asarray(x_he, dtype=np.float64)
         if estimate_radius:
-            lb[6], ub[6] = 0.75 * radius, 1.25 * radius
-        kw.update(bounds=(lb, ub), loss=loss,
-                  f_scale=f_scale if residual == "tls" else f_scale * 2.0 * radius)
-    sol = least_squares(model.fun, x0, **kw)
-    x = sol.x.copy()
+            x0 = np.concatenate([x0, [radius]])
+        if velocity is not None:
+            x0 = np.concatenate([x0, [dt0]])
+        kw: dict = dict(jac=model.jac, method=method, x_scale="jac", max_nfev=max_nfev,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        if method == "trf":
+            lb = np.full(x0.size, -np.inf)
+            ub = np.full(x0.size, np.inf)
+            lb[3:6] = x0[3:6] - np.pi
+            ub[3:6] = x0[3:6] + np.pi
+            if estimate_radius:
+                lb[6], ub[6] = 0.75 * radius, 1.25 * radius
+            if velocity is not None:
+                lb[model.k_dt], ub[model.k_dt] = dt0 - MAX_TIME_OFFSET_STEP, dt0 + MAX_TIME_OFFSET_STEP
+            kw.update(bounds=(lb, ub), loss=loss,
+                      f_scale=f_scale if residual == "tls" else f_scale * 2.0 * radius)
+        sol = least_squares(model.fun, x0, **kw)
+        x = sol.x.copy()
+        # canonicalise the angles (same rotation; the covariance refers to the final triple)
+        ang = _canonical_angles(x[3:6])
+        x[3:6] = ang if not np.allclose(wrap_angle(ang - x[3:6]), 0.0, atol=1e-12) else wrap_angle(x[3:6])
+        # quality: covariance from the Jacobian of the minimised residual at the solution
+        cov, cond = _covariance(model.jac(x), model.fun(x))
+        return model, x, cov, cond, int(sol.nfev)
 
-    # quality: covariance from the Jacobian of the minimised residual at the solution
-    J = model.jac(x)
-    res_min = model.fun(x)
-    cov, cond = _covariance(J, res_min)
+    model, x, cov, cond, nfev = nonlinear(init_he.params, vel)
+    dt = dt0
+    dt_std = float("nan")
+    dt_corr = float("nan")
+    if vel is not None:
+        k = model.k_dt
+        dt_corr = _multiple_correlation(cov, k, list(range(6)))
+        dt_std = float(np.sqrt(max(cov[k, k], 0.0)))
+        if not np.isfinite(dt_corr) or dt_corr > MAX_TIME_OFFSET_CORRELATION or not np.isfinite(dt_std):
+            dt_observable = False
+            dt_reason = (f"time offset not observable: correlated with the hand-eye parameters "
+                         f"(multiple correlation {dt_corr:.6f} > {MAX_TIME_OFFSET_CORRELATION}); "
+                         f"the motion must change direction during the scan")
+            # re-solve without δ, from the 7-parameter hand-eye (a valid starting point)
+            model, x, cov, cond, nfev2 = nonlinear(x[:6], None)
+            nfev += nfev2
+            vel = None
+            dt_std = float("nan")
+        else:
+            dt = float(x[k])
+            dt_observable = True
+            dt_reason = ""
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    std_he = std[: 6 + int(estimate_radius)]
     tls = model.tls(x)
     rmse = float(np.sqrt(np.mean(tls * tls)))
     r_used = float(x[6]) if estimate_radius else radius
-
-    # canonicalise the angles; the covariance refers to the solved triple, which is the
-    # same rotation — only re-ordering of the Euler branch can change it, so recompute J then
-    ang = _canonical_angles(x[3:6])
-    if not np.allclose(wrap_angle(ang - x[3:6]), 0.0, atol=1e-12):
-        x[3:6] = ang
-        J = model.jac(x)
-        cov, cond = _covariance(J, model.fun(x))
-        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    else:
-        x[3:6] = wrap_angle(x[3:6])
     he = HandEye(x[:3].copy(), x[3:6].copy())
+    p_eff = p if vel is None else p + vel * (dt - dt0)
 
     # sanity: a sphere must be in view and the radius must be right
     if not np.isfinite(rmse) or rmse > 0.1 * r_used:
@@ -455,7 +564,7 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
     free_r = float("nan")
     reasons = []
     if check_radius and not estimate_radius:
-        free_r, free_std = _free_radius(x_s, z_s, p, c, radius, he, seed)
+        free_r, free_std = _free_radius(x_s, z_s, p_eff, c, radius, he, seed)
         if np.isfinite(free_r) and free_std < 0.2 * MAX_RADIUS_MISMATCH * radius:
             if abs(free_r - radius) > MAX_RADIUS_MISMATCH * radius:
                 raise CalibrationError(
@@ -474,10 +583,37 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
         reasons.append(f"std error of t{'xyz'[k]} = {std[k]:.3g} mm > {MAX_STD_TRANSLATION:g} mm")
     ill = any(not r.startswith("radius not verifiable") for r in reasons)
     return Kernel1Result(
-        hand_eye=he, radius=r_used, rmse=rmse, residuals=tls, std_errors=std, covariance=cov,
-        condition_number=cond, ill_conditioned=ill, reason="; ".join(reasons), nfev=int(sol.nfev),
+        hand_eye=he, radius=r_used, rmse=rmse, residuals=tls, std_errors=std_he, covariance=cov,
+        condition_number=cond, ill_conditioned=ill, reason="; ".join(reasons), nfev=nfev,
         time_s=time.perf_counter() - t0, init=init_he, init_source=init_source, residual=residual,
-        loss=loss, method=method, center=c, free_radius=free_r, n=n)
+        loss=loss, method=method, center=c, free_radius=free_r, n=n,
+        time_offset_s=float(dt), time_offset_std_s=dt_std,
+        time_offset_estimated=bool(dt_observable) and estimate_time_offset,
+        time_offset_observable=dt_observable, time_offset_reason=dt_reason,
+        time_offset_correlation=dt_corr)
+
+
+def _multiple_correlation(cov: np.ndarray, k: int, others: list[int]) -> float:
+    """Multiple correlation of parameter k with the parameters ``others`` from a covariance.
+
+    ρ² = 1 − 1 / (Σ_kk · (Σ_SS⁻¹)_kk) over the sub-covariance S = {k} ∪ others (nuisance
+    parameters outside S, e.g. the radius, are marginalised). 1 = k is a combination of
+    the others (not observable), 0 = uncorrelated."""
+    idx = [k] + list(others)
+    S = cov[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(S)):
+        return float("nan")
+    d = np.sqrt(np.clip(np.diag(S), 0.0, None))
+    if np.any(d <= 0):
+        return float("nan")
+    C = S / np.outer(d, d)                     # correlation matrix
+    try:
+        inv00 = np.linalg.inv(C)[0, 0]
+    except np.linalg.LinAlgError:
+        return 1.0
+    if not np.isfinite(inv00) or inv00 <= 0:
+        return 1.0
+    return float(np.sqrt(max(0.0, 1.0 - 1.0 / max(inv00, 1.0))))
 
 
 def _free_radius(x_s, z_s, p, c, radius, he, seed, max_points=20000):

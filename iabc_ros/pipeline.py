@@ -44,6 +44,8 @@ class CellPoints:
         profile_position: (P, 3) p_T of each kept profile, mm.
         n_profiles_in: profiles before synchronisation.
         n_outside, n_gap: profiles dropped (outside the encoder record / across a gap).
+        encoders: the encoder track the positions were interpolated from (kept so the
+            time offset can be re-interpolated, ``timeoffset.PointMotion``); None if unknown.
     """
 
     scan: Scan
@@ -52,6 +54,7 @@ class CellPoints:
     n_profiles_in: int
     n_outside: int
     n_gap: int
+    encoders: EncoderTrack | None = None
 
     @property
     def x_s(self) -> np.ndarray:
@@ -87,7 +90,8 @@ def synchronise(scan: Scan, encoders: EncoderTrack, *, time_offset_s: float = 0.
     kept = scan.select_profiles(sync.ok)
     prof_pos = sync.position[sync.ok]
     tool = np.repeat(prof_pos, np.diff(kept.offsets), axis=0)
-    return CellPoints(kept, tool, prof_pos, scan.n_profiles, int(sync.n_outside), int(sync.n_gap))
+    return CellPoints(kept, tool, prof_pos, scan.n_profiles, int(sync.n_outside), int(sync.n_gap),
+                      encoders=encoders)
 
 
 def load_cell_points(
@@ -156,8 +160,12 @@ class CalibrationSettings:
     loss: str = "linear"
     method: str = "trf"
     time_offset_s: float = 0.0
+    estimate_time_offset: bool = False
     policy: str = "clip"
     max_angle: float | None = None
+    #: an iteration must lower the sphere RMSE by this fraction for IABC to go on (the
+    #: paper stops when the RMSE rises; gains after the first iteration are < 1 % here)
+    min_improvement: float = 0.01
 
     def validate(self) -> None:
         """Raise CalibrationError with a one-line reason for an impossible setting."""
@@ -221,12 +229,21 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         z_l=float(settings.emitter_z_mm), preset=settings.preset, max_points=int(settings.max_points),
         cv_folds=int(settings.cv_folds), max_iterations=int(settings.max_iterations), seed=int(settings.seed),
         workers=int(settings.workers), residual=settings.residual, loss=settings.loss, method=settings.method,
+        min_improvement=float(settings.min_improvement),
+        estimate_time_offset=bool(settings.estimate_time_offset), time_offset_s=float(settings.time_offset_s),
     )
     automl = None
     if settings.dask_scheduler:
         automl = _dask_automl(settings.dask_scheduler)
+    motion = None
+    if settings.estimate_time_offset:
+        if points.encoders is None:
+            raise CalibrationError("estimate_time_offset needs the encoder track (use synchronise())")
+        from .timeoffset import PointMotion
+
+        motion = PointMotion.from_scan(points.scan, points.encoders)
     res = run_iabc(points.x_s, points.z_s, points.tool_position, cfg, progress=progress, cancel=cancel,
-                   automl=automl)
+                   automl=automl, positions_at=motion)
 
     def std_he(std):
         std = np.asarray(std, dtype=float)
@@ -238,7 +255,9 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             cv_rmse=r.cv_rmse, n_points=int(r.n_train) or None,
             time_s=float(sum(r.times.values())) if r.times else None,
             note=r.reason or "", extra={"ill_conditioned": bool(r.ill_conditioned),
-                                        "kernel1_rmse_m": float(r.kernel1_rmse) * 1e-3},
+                                        "kernel1_rmse_m": float(r.kernel1_rmse) * 1e-3,
+                                        "time_offset_s": float(r.time_offset_s),
+                                        "time_offset_std_s": r.time_offset_std_s},
         )
         for r in res.iterations
     ]
@@ -262,7 +281,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         emitter_z=settings.emitter_z_mm,
         hand_eye_std=std_he(best.std_errors), traditional_std=std_he(res.iterations[0].std_errors),
         rmse_traditional=float(res.rmse_traditional), rmse_final=float(res.rmse_final),
-        iterations=iters, time_offset_s=float(settings.time_offset_s),
+        iterations=iters, time_offset_s=float(res.time_offset_s),
         source=calibfile.SourceInfo(
             bags=[str(b) for b in src.get("bags", [])],
             bag_metadata_sha256=[calibfile.bag_metadata_sha256(b) for b in src.get("bags", [])],
@@ -272,7 +291,13 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             n_profiles=int(points.scan.n_profiles), n_points=int(points.n_points),
             extra={"profiles_dropped_outside": points.n_outside, "profiles_dropped_gap": points.n_gap,
                    "preset": settings.preset, "seed": settings.seed, "max_points": settings.max_points,
-                   "cv_folds": settings.cv_folds, "stop_reason": res.stop_reason},
+                   "cv_folds": settings.cv_folds, "stop_reason": res.stop_reason,
+                   "time_offset": {"estimated": bool(res.time_offset_estimated),
+                                   "requested": bool(settings.estimate_time_offset),
+                                   "initial_s": float(settings.time_offset_s),
+                                   "std_s": res.time_offset_std_s,
+                                   "traditional_s": float(res.iterations[0].time_offset_s),
+                                   "warning": res.time_offset_warning}},
         ),
         error_model=model_info, model=res.error_model,
     )
@@ -289,6 +314,10 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "stop_reason": res.stop_reason,
         "time_s": float(res.time_s),
         "ill_conditioned": bool(res.iterations[0].ill_conditioned),
+        "time_offset_s": float(res.time_offset_s),
+        "time_offset_std_s": res.time_offset_std_s,
+        "time_offset_estimated": bool(res.time_offset_estimated),
+        "time_offset_warning": res.time_offset_warning,
     }
     return CalibrationOutcome(cal, res, summary)
 

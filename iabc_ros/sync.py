@@ -15,7 +15,8 @@ import numpy as np
 from .errors import SyncError
 from .types import EncoderTrack
 
-__all__ = ["SyncResult", "tool_positions", "validate_encoders"]
+__all__ = ["SyncResult", "tool_positions", "validate_encoders", "interpolate_positions",
+           "central_velocity"]
 
 
 @dataclass
@@ -144,3 +145,76 @@ def tool_positions(
     pos[idx] = p[i] + w * (p[i + 1] - p[i])
     ok[idx] = True
     return SyncResult(pos, ok, n_outside, n_gap)
+
+
+def _relative_times(profile_stamp_ns, encoders: EncoderTrack, offset_s: float):
+    """(te, tp): encoder and profile(+offset) times in float64 ns since the first encoder sample."""
+    stamps = np.asarray(profile_stamp_ns, dtype=np.int64).reshape(-1)
+    te_i = encoders.stamp_ns
+    if len(encoders) == 0:
+        raise SyncError("no encoder samples")
+    if len(encoders) > 1 and np.any(np.diff(te_i) <= 0):
+        raise SyncError("encoder stamps are not strictly increasing (run validate_encoders)")
+    t0 = te_i[0]
+    te = (te_i - t0).astype(np.float64)
+    tp = (stamps - t0).astype(np.float64) + float(offset_s) * 1e9
+    return te, tp
+
+
+def _interp3(t: np.ndarray, te: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    if te.shape[0] == 1:
+        return np.repeat(pos[:1], t.shape[0], axis=0)
+    return np.column_stack([np.interp(t, te, pos[:, k]) for k in range(3)])
+
+
+def interpolate_positions(profile_stamp_ns: np.ndarray, encoders: EncoderTrack, *,
+                          offset_s: float = 0.0) -> np.ndarray:
+    """Tool position at every profile stamp + offset_s, never dropping a profile.
+
+    The same linear interpolation as :func:`tool_positions`, but for re-evaluating the
+    positions of profiles that were *already* synchronised at another offset (the time-offset
+    estimation moves the lookup time by a few ms): a time outside the encoder record holds
+    the first / last sample, a time inside a gap interpolates across it.
+
+    Args:
+        profile_stamp_ns: (P,) int64 profile stamps.
+        encoders: validated track (strictly increasing stamps), mm.
+        offset_s: constant added to every stamp, seconds.
+    Returns:
+        (P, 3) float64 positions, mm.
+    Raises:
+        SyncError: no encoder samples, or stamps not strictly increasing.
+    """
+    te, tp = _relative_times(profile_stamp_ns, encoders, offset_s)
+    return _interp3(tp, te, encoders.position)
+
+
+def central_velocity(profile_stamp_ns: np.ndarray, encoders: EncoderTrack, *,
+                     offset_s: float = 0.0, half_window_s: float | None = None) -> np.ndarray:
+    """Tool velocity at every profile stamp + offset_s: central difference of the interpolation.
+
+    ``v = (p(t + h) − p(t − h)) / (t₊ − t₋)`` with the linear interpolation of
+    :func:`interpolate_positions`, ``t±`` clipped to the encoder record (one-sided at its
+    ends). ``h`` (``half_window_s``) defaults to two median encoder periods (at least 1 ms):
+    wide enough to average encoder quantisation and noise, short against the path's
+    changes of direction.
+
+    Returns:
+        (P, 3) float64 velocities, mm/s (zeros where the record has a single sample).
+    """
+    te, tp = _relative_times(profile_stamp_ns, encoders, offset_s)
+    if te.shape[0] < 2:
+        return np.zeros((tp.shape[0], 3))
+    if half_window_s is None:
+        h = max(2.0 * float(np.median(np.diff(te))), 1e6)
+    else:
+        h = float(half_window_s) * 1e9
+        if not np.isfinite(h) or h <= 0:
+            raise ValueError(f"half_window_s must be > 0, got {half_window_s!r}")
+    tm = np.clip(tp - h, te[0], te[-1])
+    tq = np.clip(tp + h, te[0], te[-1])
+    dt = tq - tm
+    dp = _interp3(tq, te, encoders.position) - _interp3(tm, te, encoders.position)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = np.where(dt[:, None] > 0, dp / np.where(dt > 0, dt, 1.0)[:, None] * 1e9, 0.0)
+    return v
