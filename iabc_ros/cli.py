@@ -98,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-iterations", type=int, default=5, help="IABC iterations at most (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="parallel AutoML workers (default: %(default)s)")
+    p.add_argument("--dask-scheduler", metavar="ADDRESS", default=None,
+                   help="run Kernel 2 (AutoML) on this Dask scheduler, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--residual", choices=["tls", "lls"], default="tls", help="Kernel 1 residual (default: tls)")
     p.add_argument("--loss", choices=["linear", "huber"], default="linear", help="Kernel 1 loss (default: linear)")
     p.add_argument("--method", choices=["trf", "lm"], default="trf", help="Kernel 1 solver (default: trf)")

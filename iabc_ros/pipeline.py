@@ -334,7 +334,11 @@ def _dask_automl(address: str):
             from distributed import Client
         except ImportError as exc:  # pragma: no cover - optional dependency
             raise CalibrationError(f"dask_scheduler is set but dask.distributed is not installed ({exc})")
-        with Client(address, timeout="10s") as client:
+        try:
+            client = Client(address, timeout="10s")
+        except OSError as exc:
+            raise CalibrationError(f"cannot reach the Dask scheduler {address}: {exc}") from None
+        with client:
             n = max(1, sum(client.nthreads().values()))
             with joblib.parallel_backend("dask"):
                 kw["n_jobs"] = n
