@@ -1,0 +1,546 @@
+"""The compensation node ``iabc_compensation`` (executable ``compensation_node``).
+
+Loads a calibration directory (parameter ``calibration``), subscribes to the profile and
+encoder topics and publishes ``output_topic`` (default ``/iabc/points``): one
+sensor_msgs/PointCloud2 per input profile whose pose can be interpolated, with the input's
+stamp and height × width, fields x, y, z float32 metres in ``workpiece_frame``, NaN where
+a point was invalid or dropped — the clouds ``iabc compensate`` writes for the same bag.
+
+The streaming engine is :class:`iabc_ros.online.StreamCompensator`: a profile is given its
+pose once an encoder sample newer than its stamp (+ ``profile_time_offset``) has arrived;
+Algorithm 2's normals need the neighbouring profiles, so a profile is published once
+``context_profiles`` (default: the organised normals' ±half window, 2) later profiles have
+their pose too. Latency = that many profile periods + about one encoder period + the
+compute time of a block. The end of a scan (no profile for ``flush_timeout`` seconds) is
+flushed with the neighbours that exist, like the end of an offline scan.
+
+Services: ``~/reload`` (std_srvs/Trigger: load the calibration directory again, fully,
+then swap one reference — every cloud is computed with one calibration), and
+``~/set_error_model`` (std_srvs/SetBool: false = hand-eye only — the final hand-eye
+without the error model; true = the full IABC calibration). The parameter
+``traditional:=true`` gives the iteration-0 hand-eye without model instead, i.e. exactly
+``iabc compensate --traditional``.
+Status on ``~/status`` (std_msgs/String JSON) and ``/diagnostics``: input / output rates,
+latency, drops (outside the encoder record, encoder gaps, late, overload, no
+calibration), rejected messages (malformed PointCloud2, refused encoder samples).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rcl_interfaces.msg import SetParametersResult
+
+from ..errors import CloudError, IabcError
+from ..online import (
+    PROFILE_UNITS_LIMIT_M,
+    AxisError,
+    AxisMapper,
+    LatencyStats,
+    RateMeter,
+    StreamCompensator,
+    default_context_profiles,
+)
+from ..bagio import decode_joint_state_cdr
+from ..pointcloud import parse_profile
+from .cdr import decode_pointcloud2, encode_xyz_cloud
+from .common import (
+    ParamSpec,
+    safe_callback,
+    safe_service,
+    declare_params,
+    diagnostic_status,
+    is_finite,
+    json_string,
+    param_values,
+    run_node,
+)
+from .qos import RELIABILITY_CHOICES, AdaptiveSubscription, DirectReader, output_qos, status_qos
+
+__all__ = ["CompensationNode", "main", "PARAMS", "validate_parameter"]
+
+NODE_NAME = "iabc_compensation"
+
+PARAMS = [
+    ParamSpec("calibration", "",
+              "calibration directory (written by iabc calibrate / the calibration node); "
+              "empty = none yet (set it, or call ~/reload after setting it)"),
+    ParamSpec("output_topic", "/iabc/points",
+              "compensated clouds (sensor_msgs/PointCloud2, x y z float32 metres)",
+              read_only=True),
+    ParamSpec("workpiece_frame", "workpiece", "frame_id of the compensated clouds"),
+    ParamSpec("profile_topic", "/lds/profile",
+              "sensor_msgs/PointCloud2 laser profiles in the sensor frame (metres)",
+              read_only=True),
+    ParamSpec("encoder_topic", "/axes/joint_states",
+              "sensor_msgs/JointState axis positions (metres)", read_only=True),
+    ParamSpec("axis_names", ["x", "y", "z"], "joint names of the X, Y, Z axes",
+              "3 different names"),
+    ParamSpec("profile_time_offset", math.nan,
+              "seconds added to every profile stamp for the pose lookup; NaN (default) = "
+              "the calibration's time_offset_s", "NaN or finite, |offset| <= 10 s"),
+    ParamSpec("max_encoder_gap", 0.02,
+              "largest gap (s) between the two encoder samples bracketing a profile", "> 0"),
+    ParamSpec("use_error_model", True,
+              "true: the final hand-eye + the error model (IABC); false: the final hand-eye "
+              "only (also ~/set_error_model)"),
+    ParamSpec("traditional", False,
+              "true: the iteration-0 (traditional) hand-eye without error model, like "
+              "iabc compensate --traditional (overrides use_error_model)"),
+    ParamSpec("normals", "",
+              "normal estimation for the error model: organised | open3d; empty = the "
+              "library default (organised)", "'' | organised | open3d"),
+    ParamSpec("context_profiles", -1,
+              "neighbouring profiles on each side needed by the normals; -1 = the organised "
+              "normals' half window (2)", ">= -1", read_only=True),
+    ParamSpec("flush_timeout", 0.5,
+              "seconds without profiles (or encoders) after which the waiting profiles are "
+              "finished like the end of a scan", "> 0"),
+    ParamSpec("max_block_profiles", 200, "profiles compensated together at most", ">= 1"),
+    ParamSpec("max_backlog_profiles", 5000,
+              "profiles waiting for compensation beyond which the oldest are not published "
+              "(counted as overload drops)", ">= 1"),
+    ParamSpec("max_latency", 2.0,
+              "seconds: a profile whose cloud would be published later than this after it "
+              "arrived is not computed (overload drop; it still serves as a neighbour); "
+              "0 = no limit (e.g. to play a bag faster than real time)", ">= 0"),
+    ParamSpec("qos_reliability", "auto",
+              "input QoS: auto (RELIABLE, BEST_EFFORT while a best-effort publisher is on "
+              "the topic), reliable, best_effort", "auto | reliable | best_effort",
+              read_only=True),
+    ParamSpec("qos_depth", 10_000, "input queue depth (messages)", ">= 10", read_only=True),
+    ParamSpec("output_depth", 1000, "output queue depth (messages)", ">= 1", read_only=True),
+    ParamSpec("status_rate", 1.0, "~/status and /diagnostics rate (Hz)", "> 0",
+              read_only=True),
+]
+
+_CHOICES = {"normals": ("", "organised", "open3d"), "qos_reliability": RELIABILITY_CHOICES}
+_INTS = {"context_profiles": -1, "max_block_profiles": 1, "max_backlog_profiles": 1,
+         "qos_depth": 10, "output_depth": 1}
+
+
+def validate_parameter(name: str, value: Any) -> str | None:
+    """None if acceptable, else the reason."""
+    if name in _CHOICES:
+        if value not in _CHOICES[name]:
+            return f"{name} must be one of {', '.join(repr(c) for c in _CHOICES[name])}"
+    elif name in _INTS:
+        if isinstance(value, bool) or not isinstance(value, int) or value < _INTS[name]:
+            return f"{name} must be an integer >= {_INTS[name]}, got {value!r}"
+    elif name == "axis_names":
+        try:
+            AxisMapper(list(value))
+        except AxisError as exc:
+            return str(exc)
+    elif name == "profile_time_offset":
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            return "profile_time_offset must be a number of seconds (or NaN)"
+        if not math.isnan(v) and (not math.isfinite(v) or abs(v) > 10.0):
+            return f"profile_time_offset must be NaN or within ±10 s, got {value!r}"
+    elif name == "max_latency":
+        if not is_finite(value) or value < 0:
+            return f"max_latency must be >= 0 s (0 = no limit), got {value!r}"
+    elif name in ("max_encoder_gap", "flush_timeout", "status_rate"):
+        if not is_finite(value) or not value > 0:
+            return f"{name} must be > 0, got {value!r}"
+    elif name == "workpiece_frame":
+        if not isinstance(value, str) or not value:
+            return "workpiece_frame must be a non-empty string"
+    return None
+
+
+@dataclass(frozen=True)
+class _Active:
+    """What the next block is computed with (swapped as one reference)."""
+
+    calibration: Any
+    use_model: bool
+    normals: str | None
+    path: str
+    traditional: bool = False
+
+    def mode(self) -> str:
+        if self.traditional:
+            return "traditional (iteration-0 hand-eye, no error model)"
+        if self.use_model and getattr(self.calibration, "has_error_model", False):
+            return "iabc (final hand-eye + error model)"
+        return "hand-eye only (final hand-eye, no error model)"
+
+
+class CompensationNode(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        declare_params(self, PARAMS)
+        self.p = param_values(self, PARAMS)
+        for name, value in self.p.items():
+            reason = validate_parameter(name, value)
+            if reason:
+                raise ValueError(f"{NODE_NAME}: bad parameter: {reason}")
+        self._lock = threading.RLock()
+        self._active: _Active | None = None
+        self._load_error: str | None = None
+        self.mapper = AxisMapper(self.p["axis_names"])
+        ctx = self.p["context_profiles"]
+        self.comp = StreamCompensator(
+            self._compensate, context_profiles=default_context_profiles() if ctx < 0 else ctx,
+            time_offset_s=0.0, max_gap_s=self.p["max_encoder_gap"],
+            flush_timeout_s=self.p["flush_timeout"], max_block=self.p["max_block_profiles"],
+            max_backlog=self.p["max_backlog_profiles"],
+            max_latency_s=self.p["max_latency"] or None)
+        self._counts = {"rejected_messages": 0, "rejected_units": 0, "encoder_axis_errors": 0,
+                        "no_calibration": 0, "published": 0, "publish_errors": 0}
+        self._last_reject: str | None = None
+        self._rate_in = RateMeter()
+        self._rate_out = RateMeter()
+        self._latency = LatencyStats()
+        self._closing = False
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+
+        if self.p["calibration"]:
+            try:
+                self._activate(self._load(self.p["calibration"]))
+            except IabcError as exc:
+                self._load_error = str(exc)
+                self.get_logger().error(f"calibration not loaded: {exc}")
+        else:
+            self.get_logger().warning("no calibration set (parameter 'calibration'); profiles "
+                                      "are counted as dropped until one is loaded")
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import JointState, PointCloud2
+        from std_msgs.msg import String
+        from std_srvs.srv import SetBool, Trigger
+
+        self._srv_group = MutuallyExclusiveCallbackGroup()
+        self._timer_group = MutuallyExclusiveCallbackGroup()
+        self._pub_points = self.create_publisher(PointCloud2, self.p["output_topic"],
+                                                 output_qos(self.p["output_depth"]))
+        self._pub_status = self.create_publisher(String, "~/status", status_qos())
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", status_qos())
+        # inputs are taken by their own thread, not the executor (see DirectReader)
+        self._reader = DirectReader(self)
+        self._subs = [
+            AdaptiveSubscription(self, PointCloud2, self.p["profile_topic"], self._on_profile,
+                                 self.p["qos_reliability"], self.p["qos_depth"],
+                                 reader=self._reader, raw=True),
+            AdaptiveSubscription(self, JointState, self.p["encoder_topic"], self._on_encoder,
+                                 self.p["qos_reliability"], self.p["qos_depth"],
+                                 reader=self._reader, raw=True),
+        ]
+        self._reader.start()
+        self.create_service(Trigger, "~/reload", self._srv_reload,
+                            callback_group=self._srv_group)
+        self.create_service(SetBool, "~/set_error_model", self._srv_set_error_model,
+                            callback_group=self._srv_group)
+        self.create_timer(1.0 / float(self.p["status_rate"]), self.publish_status,
+                          callback_group=self._timer_group)
+        self.create_timer(1.0, self._check_qos, callback_group=self._timer_group)
+        self._worker = threading.Thread(target=self._work, name="iabc-compensation",
+                                        daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"ready: {self.p['profile_topic']} + {self.p['encoder_topic']} -> "
+            f"{self.p['output_topic']} (frame {self.p['workpiece_frame']}, "
+            f"{self.comp.context} context profiles each side)")
+
+    # ------------------------------------------------------------------ calibration
+    def _load(self, path: str, params: dict | None = None) -> _Active:
+        """Load a calibration completely (model verified) into a new _Active."""
+        from ..calibfile import load_calibration
+
+        p = self.p if params is None else params
+        calib = load_calibration(Path(path).expanduser())
+        return _Active(calib, bool(p["use_error_model"]), p["normals"] or None, str(path),
+                       bool(p["traditional"]))
+
+    def _activate(self, act: _Active) -> None:
+        """Swap the active calibration (one reference) and the time offset."""
+        off = self.p["profile_time_offset"]
+        if math.isnan(off):
+            off = float(getattr(act.calibration, "time_offset_s", 0.0) or 0.0)
+        self.comp.set_timing(time_offset_s=off)
+        self._active = act
+        self._load_error = None
+        self.get_logger().info(f"calibration {act.path} active: {act.mode()}, time offset "
+                               f"{off:g} s")
+
+    def _compensate(self, points: Any) -> np.ndarray:
+        act = self._active  # read once: the whole block uses one calibration
+        if act is None:
+            return np.full((points.n_points, 3), np.nan)
+        from ..pipeline import compensate_cell_points
+
+        return compensate_cell_points(points, act.calibration, traditional=act.traditional,
+                                      normals=act.normals, use_error_model=act.use_model)
+
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        new = {}
+        for prm in params:
+            if prm.name not in self.p:
+                continue
+            v = prm.value
+            if hasattr(v, "tolist"):
+                v = v.tolist()
+            reason = validate_parameter(prm.name, v)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+            new[prm.name] = v
+        act = self._active
+        if "calibration" in new and new["calibration"] != self.p["calibration"]:
+            if new["calibration"]:
+                try:
+                    act = self._load(new["calibration"], {**self.p, **new})
+                except IabcError as exc:
+                    return SetParametersResult(successful=False,
+                                               reason=f"calibration not loaded: {exc}")
+            else:
+                act = None
+        with self._lock:
+            self.p.update(new)
+            if "axis_names" in new:
+                self.mapper = AxisMapper(new["axis_names"])
+            if "max_encoder_gap" in new:
+                self.comp.set_timing(max_gap_s=new["max_encoder_gap"])
+            if "flush_timeout" in new:
+                self.comp.flush_timeout_s = float(new["flush_timeout"])
+            if "max_block_profiles" in new:
+                self.comp.max_block = int(new["max_block_profiles"])
+            if "max_backlog_profiles" in new:
+                self.comp.max_backlog = int(new["max_backlog_profiles"])
+            if "max_latency" in new:
+                self.comp.max_latency_s = float(new["max_latency"]) or None
+            if act is not None and any(k in new for k in ("use_error_model", "normals",
+                                                          "traditional")):
+                act = _Active(act.calibration, bool(self.p["use_error_model"]),
+                              self.p["normals"] or None, act.path, bool(self.p["traditional"]))
+            if act is None:
+                self._active = None
+            elif act is not self._active or "profile_time_offset" in new:
+                self._activate(act)
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ services
+    @safe_service
+    def _srv_reload(self, request: Any, response: Any) -> Any:
+        path = self.p["calibration"]
+        if not path:
+            response.success = False
+            response.message = "no calibration directory set (parameter 'calibration')"
+            return response
+        try:
+            act = self._load(path)  # load fully first ...
+        except IabcError as exc:
+            self._load_error = str(exc)
+            response.success = False
+            response.message = f"reload failed, keeping the previous calibration: {exc}"
+            self.get_logger().error(response.message)
+            return response
+        with self._lock:
+            self._activate(act)  # ... then swap one reference
+        real = Path(path).expanduser().resolve()
+        response.success = True
+        response.message = f"calibration reloaded from {real}"
+        self.publish_status()
+        return response
+
+    @safe_service
+    def _srv_set_error_model(self, request: Any, response: Any) -> Any:
+        on = bool(request.data)
+        with self._lock:
+            act = self._active
+            if act is None:
+                response.success = False
+                response.message = "no calibration loaded"
+                return response
+            if on and not getattr(act.calibration, "has_error_model", False):
+                response.success = False
+                response.message = ("the calibration has no error model (hand-eye only); "
+                                    "the output stays hand-eye only")
+                return response
+            self.p["use_error_model"] = on
+            new = _Active(act.calibration, on, act.normals, act.path, act.traditional)
+            self._activate(new)
+        response.success = True
+        response.message = f"error model {'on' if on else 'off'}: {new.mode()}"
+        self.publish_status()
+        return response
+
+    # ------------------------------------------------------------------ data
+    @safe_callback
+    def _on_profile(self, raw: bytes) -> None:
+        recv = time.monotonic()
+        self._rate_in.add()
+        try:
+            prof = parse_profile(decode_pointcloud2(raw))
+        except (CloudError, ValueError, TypeError) as exc:
+            self._counts["rejected_messages"] += 1
+            self._last_reject = f"malformed PointCloud2 refused: {exc}"
+            self.get_logger().warning(self._last_reject, throttle_duration_sec=5.0)
+            return
+        if prof.n_points:
+            # median |(x, z)| > limit  <=>  more than half of the points beyond it
+            lim2 = PROFILE_UNITS_LIMIT_M ** 2
+            far = int(np.count_nonzero(prof.x_m * prof.x_m + prof.z_m * prof.z_m > lim2))
+            if 2 * far > prof.n_points:
+                self._counts["rejected_units"] += 1
+                self._last_reject = ("profile refused: points look like millimetres (most "
+                                     f"are more than {PROFILE_UNITS_LIMIT_M:g} from the "
+                                     "sensor); PointCloud2 must be in metres")
+                self.get_logger().warning(self._last_reject, throttle_duration_sec=5.0)
+                return
+        if self._active is None:
+            self._counts["no_calibration"] += 1
+            return
+        self.comp.push_profile(prof, recv)
+        self._wake.set()
+
+    @safe_callback
+    def _on_encoder(self, raw: bytes) -> None:
+        try:
+            js = decode_joint_state_cdr(raw)
+            pos = self.mapper.positions(js.name, js.position)
+        except (AxisError, IabcError) as exc:
+            self._counts["encoder_axis_errors"] += 1
+            self._last_reject = str(exc)
+            self.get_logger().warning(f"encoder sample refused: {exc}",
+                                      throttle_duration_sec=5.0)
+            return
+        self.comp.push_encoder(js.stamp_ns, pos)
+        self._wake.set()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(0.05)
+            self._wake.clear()
+            try:
+                outs = self.comp.process()
+            except Exception as exc:  # noqa: BLE001 - keep streaming
+                self.comp.counts["errors"] += 1
+                self.comp.last_error = f"{type(exc).__name__}: {exc}"
+                self.get_logger().error(f"compensation error: {exc}",
+                                        throttle_duration_sec=5.0)
+                continue
+            if not outs or self._closing:
+                continue
+            frame = self.p["workpiece_frame"]
+            for o in outs:
+                try:
+                    self._pub_points.publish(encode_xyz_cloud(o.stamp_ns, frame, o.height,
+                                                              o.width, o.xyz))
+                except Exception as exc:  # noqa: BLE001
+                    self._counts["publish_errors"] += 1
+                    if self._closing:
+                        return
+                    self.get_logger().error(f"publish failed: {exc}",
+                                            throttle_duration_sec=5.0)
+                    continue
+                self._counts["published"] += 1
+                self._latency.add(time.monotonic() - o.recv_time)
+            self._rate_out.add(len(outs))
+
+    # ------------------------------------------------------------------ status
+    @safe_callback
+    def _check_qos(self) -> None:
+        if self._closing:
+            return
+        for s in self._subs:
+            try:
+                s.check()
+            except Exception as exc:  # noqa: BLE001
+                self.get_logger().debug(f"qos check failed: {exc}")
+
+    def status(self) -> dict:
+        act = self._active
+        cs = self.comp.status()
+        st = {
+            "node": self.get_fully_qualified_name(),
+            "state": "running" if act is not None else "no_calibration",
+            "calibration": act.path if act is not None else self.p["calibration"] or None,
+            "calibration_loaded": act is not None,
+            "calibration_error": self._load_error,
+            "error_model": bool(act.use_model) if act is not None else None,
+            "mode": act.mode() if act is not None else None,
+            "time_offset_s": self.comp.time_offset_s,
+            "context_profiles": self.comp.context,
+            "input_rate_hz": round(self._rate_in.rate(), 2),
+            "output_rate_hz": round(self._rate_out.rate(), 2),
+            "latency": self._latency.summary(),
+            "profiles_in": cs["profiles_in"],
+            "published": self._counts["published"],
+            "backlog": self.comp.backlog,
+            "pending_pose": cs["pending_pose"],
+            "waiting_context": cs["waiting_context"],
+            "drops": {"outside": cs["outside"], "gap": cs["gap"], "late": cs["late"],
+                      "overload": cs["overload"],
+                      "no_calibration": self._counts["no_calibration"]},
+            "rejected": {"messages": self._counts["rejected_messages"],
+                         "units": self._counts["rejected_units"],
+                         "encoder_samples": cs["encoder_rejected"]
+                         + self._counts["encoder_axis_errors"],
+                         "encoder_nonfinite": cs["encoder_nonfinite"],
+                         "encoder_duplicate": cs["encoder_duplicate"]},
+            "errors": cs["errors"] + self._counts["publish_errors"],
+            "last_error": self.comp.last_error or self._last_reject,
+            "qos": [s.describe() for s in self._subs],
+        }
+        return st
+
+    @safe_callback
+    def publish_status(self) -> None:
+        if self._closing:
+            return
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        st = self.status()
+        level, msg = "ok", (f"{st['output_rate_hz']:.0f} clouds/s, latency p95 "
+                            f"{st['latency']['p95_ms']} ms")
+        if not st["calibration_loaded"]:
+            level, msg = "error", f"no calibration loaded: {st['calibration_error'] or 'not set'}"
+        elif st["drops"]["overload"] or st["errors"]:
+            level, msg = "warn", f"overload / errors: {st['last_error']}"
+        elif st["rejected"]["messages"] or st["rejected"]["units"]:
+            level, msg = "warn", f"malformed messages refused: {st['last_error']}"
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [diagnostic_status(f"{NODE_NAME}: compensation", level, msg,
+                                        {k: st[k] for k in ("calibration", "error_model",
+                                                            "input_rate_hz", "output_rate_hz",
+                                                            "latency", "drops", "rejected",
+                                                            "backlog", "last_error")},
+                                        hardware_id=self.p["profile_topic"])]
+        try:
+            self._pub_status.publish(json_string(st))
+            self._pub_diag.publish(arr)
+        except Exception as exc:  # noqa: BLE001
+            self.get_logger().debug(f"status not published: {exc}")
+
+    # ------------------------------------------------------------------ shutdown
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._worker.join(timeout=10.0)
+        self._reader.stop()
+        self._closing = True
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(CompensationNode, args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

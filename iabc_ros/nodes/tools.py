@@ -1,0 +1,458 @@
+"""ROS subcommands of ``iabc`` (rclpy): ``play``, ``call``, ``echo``, ``status``.
+
+They make the nodes drivable without the ``ros2`` CLI (the test machines and many cell
+PCs have rclpy but not ros2cli)::
+
+    iabc play BAG [--rate X | --fast] [--topics T ...] [--loop] [--wait-subscribers S]
+    iabc call /iabc_calibration/calibrate            # std_srvs/Trigger (default)
+    iabc call /iabc_compensation/set_error_model setbool --data false
+    iabc echo /iabc_calibration/result --once --timeout 600
+    iabc status [iabc_calibration | iabc_compensation]
+
+``call`` prints the response as one JSON line and exits 0 if ``success`` is true, 1 if it
+is false, 3 if the service is not available / does not answer within ``--timeout``.
+``echo`` prints each std_msgs/String ``data`` on its own line (the nodes' status and
+result JSON); exit 3 when nothing arrives within ``--timeout``.
+
+Each handler is ``handler(args, progress) -> int`` (mounted by :mod:`iabc_ros.cli`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = ["add_ros_subcommands", "cmd_play", "cmd_call", "cmd_echo", "cmd_status", "main"]
+
+EXIT_FALSE = 1
+EXIT_TIMEOUT = 3
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _msg_class(msgtype: str) -> Any:
+    """'sensor_msgs/msg/PointCloud2' -> the rclpy message class (ImportError if absent)."""
+    import importlib
+
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def _node(name: str) -> Any:
+    from rclpy.node import Node
+
+    return Node(name, start_parameter_services=False, enable_rosout=False)
+
+
+class _Ros:
+    """rclpy.init without rclpy's signal handlers; SIGINT sets ``stop``; clean shutdown."""
+
+    def __init__(self) -> None:
+        from .common import ros_context
+
+        self._ctx = ros_context([])
+        self.stop: threading.Event | None = None
+
+    def __enter__(self) -> "_Ros":
+        self.stop = self._ctx.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._ctx.__exit__(*exc)
+
+
+def _spin_until(node: Any, done: Any, timeout: float, stop: threading.Event) -> bool:
+    """Spin ``node`` until ``done()`` is true (True) or timeout / SIGINT (False)."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    t_end = time.monotonic() + timeout if timeout > 0 else float("inf")
+    try:
+        while not done():
+            if stop.is_set() or time.monotonic() > t_end:
+                return False
+            ex.spin_once(timeout_sec=min(0.1, max(t_end - time.monotonic(), 0.0)))
+        return True
+    finally:
+        ex.shutdown()
+
+
+# --------------------------------------------------------------------------- play
+
+
+def _bag_readers(path: Path) -> list[Path]:
+    if not path.exists():
+        raise FileNotFoundError(f"bag not found: {path}")
+    if path.is_dir():
+        if (path / "metadata.yaml").exists():
+            return [path]
+        files = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+        if not files:
+            raise FileNotFoundError(f"not a rosbag2: {path}")
+        return files
+    return [path]
+
+
+def _wait_subscribers(node: Any, pubs: dict, timeout: float, stop: threading.Event,
+                      settle: float = 1.0) -> bool:
+    """Wait until every publisher has a subscriber (True) or timeout (False).
+
+    The writer sees the reader before the reader has matched the writer; a VOLATILE reader
+    drops what was sent before its side of the match, so wait ``settle`` seconds more."""
+    if timeout <= 0:
+        return True
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end and not stop.is_set():
+        missing = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+        if not missing:
+            stop.wait(settle)
+            return True
+        time.sleep(0.05)
+    missing = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+    if missing:
+        print(f"iabc play: no subscriber on {', '.join(missing)} after {timeout:g} s; "
+              "playing anyway", file=sys.stderr)
+    return not missing
+
+
+def _wait_acked(pubs: dict, timeout: float, stop: threading.Event) -> list[str]:
+    """Wait until every subscriber acknowledged everything; the topics still unacked."""
+    from rclpy.duration import Duration
+
+    t_end = time.monotonic() + timeout
+    pending = dict(pubs)
+    while pending and not stop.is_set() and time.monotonic() < t_end:
+        for topic, p in list(pending.items()):
+            if p.get_subscription_count() == 0 or p.wait_for_all_acked(Duration(seconds=0.5)):
+                del pending[topic]
+    return sorted(pending)
+
+
+def cmd_play(args: argparse.Namespace, progress: Any = None) -> int:
+    """Publish a bag's messages (raw CDR, header stamps as recorded) at the recorded rate."""
+    from rclpy.duration import Duration
+    from rosbags.rosbag2 import Reader
+
+    from .qos import player_qos
+
+    if args.rate is not None and not args.rate > 0:
+        print("iabc: error: --rate must be > 0", file=sys.stderr)
+        return 2
+    try:
+        sources = _bag_readers(Path(args.bag))
+    except FileNotFoundError as exc:
+        print(f"iabc: error: {exc}", file=sys.stderr)
+        return 2
+    with _Ros() as ros:
+        node = _node("iabc_play")
+        try:
+            pubs: dict[str, Any] = {}
+            conns_by_src = []
+            for src in sources:
+                with Reader(src) as reader:
+                    conns = []
+                    for c in reader.connections:
+                        if args.topics and c.topic not in args.topics:
+                            continue
+                        try:
+                            cls = _msg_class(c.msgtype)
+                        except (ImportError, AttributeError, ValueError):
+                            print(f"iabc play: skipping {c.topic} ({c.msgtype}: no rclpy type)",
+                                  file=sys.stderr)
+                            continue
+                        if c.topic not in pubs:
+                            pubs[c.topic] = node.create_publisher(
+                                cls, c.topic, player_qos(args.qos_depth,
+                                                         reliable=not args.best_effort))
+                        conns.append(c.id)
+                    conns_by_src.append((src, conns))
+            if args.topics:
+                absent = sorted(set(args.topics) - set(pubs))
+                if absent:
+                    print(f"iabc: error: topic(s) not in the bag: {', '.join(absent)}",
+                          file=sys.stderr)
+                    return 2
+            if not pubs:
+                print("iabc: error: nothing to play", file=sys.stderr)
+                return 2
+            _wait_subscribers(node, pubs, args.wait_subscribers, ros.stop, args.settle)
+            rate = None if args.fast else (args.rate or 1.0)
+            n_total = 0
+            t_start = time.monotonic()
+            loops = 0
+            while not ros.stop.is_set():
+                loops += 1
+                t_wall0 = time.monotonic()
+                t_log0 = None
+                since_ack = 0
+                for src, conn_ids in conns_by_src:
+                    with Reader(src) as reader:
+                        conns = [c for c in reader.connections if c.id in conn_ids]
+                        for conn, t_log, raw in reader.messages(connections=conns):
+                            if ros.stop.is_set():
+                                break
+                            if rate is not None:
+                                if t_log0 is None:
+                                    t_log0 = t_log
+                                due = t_wall0 + (t_log - t_log0) * 1e-9 / rate
+                                delay = due - time.monotonic()
+                                if delay > 0:
+                                    time.sleep(delay)
+                            pubs[conn.topic].publish(bytes(raw))
+                            n_total += 1
+                            since_ack += 1
+                            if args.ack_every and since_ack >= args.ack_every:
+                                # flow control: the writers' history never overflows
+                                for p in pubs.values():
+                                    p.wait_for_all_acked(Duration(seconds=5))
+                                since_ack = 0
+                if not args.loop:
+                    break
+            # a reader holds a few thousand samples; the rest waits in our (KEEP_ALL)
+            # history until acknowledged: exiting before that would lose them
+            unacked = _wait_acked(pubs, args.ack_timeout, ros.stop)
+            dt = time.monotonic() - t_start
+            if unacked:
+                print(f"iabc play: {', '.join(unacked)}: not all messages acknowledged "
+                      f"within {args.ack_timeout:g} s", file=sys.stderr)
+                return 1
+            if not args.quiet_play:
+                print(f"iabc play: {n_total} messages on {len(pubs)} topic(s) in {dt:.2f} s"
+                      f"{f' ({loops} loops)' if args.loop else ''}", file=sys.stderr)
+        finally:
+            node.destroy_node()
+    return 0
+
+
+# --------------------------------------------------------------------------- call
+
+
+_SERVICE_TYPES = {
+    "trigger": "std_srvs/srv/Trigger",
+    "std_srvs/srv/trigger": "std_srvs/srv/Trigger",
+    "std_srvs/trigger": "std_srvs/srv/Trigger",
+    "setbool": "std_srvs/srv/SetBool",
+    "std_srvs/srv/setbool": "std_srvs/srv/SetBool",
+    "std_srvs/setbool": "std_srvs/srv/SetBool",
+}
+
+
+def _parse_bool(text: str) -> bool:
+    t = text.strip().lower()
+    if t in ("true", "1", "yes", "on"):
+        return True
+    if t in ("false", "0", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def cmd_call(args: argparse.Namespace, progress: Any = None) -> int:
+    """Call a Trigger / SetBool service; print the response as JSON."""
+    stype = args.type
+    if stype is None:
+        stype = "setbool" if args.data is not None else "trigger"
+    full = _SERVICE_TYPES.get(stype.lower().replace("/msg/", "/srv/"))
+    if full is None:
+        print(f"iabc: error: unsupported service type {args.type!r} (Trigger or SetBool)",
+              file=sys.stderr)
+        return 2
+    srv_cls = _msg_class(full)
+    with _Ros() as ros:
+        node = _node("iabc_call")
+        try:
+            client = node.create_client(srv_cls, args.service)
+            t_end = time.monotonic() + args.timeout
+            while not client.wait_for_service(timeout_sec=0.1):
+                if ros.stop.is_set() or time.monotonic() > t_end:
+                    print(json.dumps({"service": args.service, "success": False,
+                                      "message": f"service not available within "
+                                                 f"{args.timeout:g} s"}))
+                    return EXIT_TIMEOUT
+            req = srv_cls.Request()
+            if full.endswith("SetBool"):
+                if args.data is None:
+                    print("iabc: error: SetBool needs --data true|false", file=sys.stderr)
+                    return 2
+                req.data = bool(args.data)
+            fut = client.call_async(req)
+            ok = _spin_until(node, fut.done, max(t_end - time.monotonic(), 0.1), ros.stop)
+            if not ok or fut.result() is None:
+                print(json.dumps({"service": args.service, "success": False,
+                                  "message": f"no response within {args.timeout:g} s"}))
+                return EXIT_TIMEOUT
+            res = fut.result()
+            print(json.dumps({"service": args.service, "success": bool(res.success),
+                              "message": res.message}))
+            node.destroy_client(client)
+            return 0 if res.success else EXIT_FALSE
+        finally:
+            node.destroy_node()
+
+
+# --------------------------------------------------------------------------- echo
+
+
+def _matching_qos(node: Any, topic: str, wait_s: float, stop: threading.Event) -> Any:
+    """QoS compatible with the topic's publishers (transient local if they all are)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    t_end = time.monotonic() + wait_s
+    infos = []
+    while not stop.is_set():
+        infos = node.get_publishers_info_by_topic(topic)
+        if infos or time.monotonic() > t_end:
+            break
+        time.sleep(0.05)
+    reliable = bool(infos) and all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                                   for i in infos)
+    latched = bool(infos) and all(
+        i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable or not infos
+                      else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                      else DurabilityPolicy.VOLATILE)
+
+
+def cmd_echo(args: argparse.Namespace, progress: Any = None) -> int:
+    """Print std_msgs/String messages of a topic (one ``data`` per line)."""
+    from std_msgs.msg import String
+
+    with _Ros() as ros:
+        node = _node("iabc_echo")
+        try:
+            qos = _matching_qos(node, args.topic, min(args.timeout, 5.0) if args.timeout > 0
+                                else 5.0, ros.stop)
+            got: list[str] = []
+            want = 1 if args.once else (args.count or 0)
+
+            def cb(msg: Any) -> None:
+                if args.match and args.match not in msg.data:
+                    return
+                got.append(msg.data)
+                print(msg.data, flush=True)
+
+            node.create_subscription(String, args.topic, cb, qos)
+            done = (lambda: len(got) >= want) if want else (lambda: False)
+            _spin_until(node, done, args.timeout, ros.stop)
+            if want and len(got) < want:
+                print(f"iabc echo: {len(got)} of {want} message(s) on {args.topic} within "
+                      f"{args.timeout:g} s", file=sys.stderr)
+                return EXIT_TIMEOUT
+            if not got and not ros.stop.is_set():
+                return EXIT_TIMEOUT
+            return 0
+        finally:
+            node.destroy_node()
+
+
+def cmd_status(args: argparse.Namespace, progress: Any = None) -> int:
+    """One status message of a node (pretty JSON)."""
+    from std_msgs.msg import String
+
+    name = args.node.strip("/")
+    topic = f"/{name}/status"
+    with _Ros() as ros:
+        node = _node("iabc_status")
+        try:
+            got: list[str] = []
+            node.create_subscription(String, topic, lambda m: got.append(m.data), 10)
+            _spin_until(node, lambda: bool(got), args.timeout, ros.stop)
+            if not got:
+                print(f"iabc status: nothing on {topic} within {args.timeout:g} s (is the node "
+                      "running, in this ROS_DOMAIN_ID?)", file=sys.stderr)
+                return EXIT_TIMEOUT
+            try:
+                print(json.dumps(json.loads(got[0]), indent=2))
+            except ValueError:
+                print(got[0])
+            return 0
+        finally:
+            node.destroy_node()
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def add_ros_subcommands(sub: Any) -> None:
+    """Add play / call / echo / status to the ``iabc`` subparsers."""
+    p = sub.add_parser("play", help="play a rosbag2 onto its topics (rclpy)",
+                       description="Publish the messages of a rosbag2 (sqlite3 or mcap) with "
+                                   "their recorded header stamps, at the recorded rate (or "
+                                   "--rate X, or --fast), RELIABLE with a deep queue, after "
+                                   "waiting for subscribers.")
+    p.add_argument("bag", type=Path, help="bag directory or .mcap/.db3 file")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--rate", type=float, default=None, help="playback speed factor (default 1)")
+    g.add_argument("--fast", action="store_true", help="as fast as the subscribers take it")
+    p.add_argument("--topics", nargs="+", default=None, metavar="T",
+                   help="only these topics (default: every topic with an rclpy type)")
+    p.add_argument("--loop", action="store_true", help="play again and again (SIGINT stops)")
+    p.add_argument("--wait-subscribers", type=float, default=10.0, metavar="S",
+                   help="wait up to S seconds for a subscriber on every topic (default "
+                        "%(default)s; 0 = do not wait)")
+    p.add_argument("--settle", type=float, default=1.0, metavar="S",
+                   help="seconds to wait after the subscribers are matched, so that their "
+                        "side of the match completes too (default %(default)s)")
+    p.add_argument("--qos-depth", type=int, default=1000, help="publisher queue depth")
+    p.add_argument("--best-effort", action="store_true",
+                   help="publish BEST_EFFORT (like many sensor drivers) instead of RELIABLE")
+    p.add_argument("--ack-timeout", type=float, default=300.0, metavar="S",
+                   help="at the end, wait up to S seconds until the subscribers acknowledged "
+                        "every message (exit 1 if not; default %(default)s)")
+    p.add_argument("--ack-every", type=int, default=0, metavar="N",
+                   help="wait for the subscribers' acknowledgements every N messages "
+                        "(slow flow control; default 0 = only at the end)")
+    p.add_argument("--quiet-play", action="store_true", help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_play)
+
+    p = sub.add_parser("call", help="call a std_srvs Trigger / SetBool service (rclpy)",
+                       description="Call a service and print the response as JSON; exit 0 "
+                                   "if success is true, 1 if false, 3 on timeout.")
+    p.add_argument("service", help="e.g. /iabc_calibration/calibrate")
+    p.add_argument("type", nargs="?", default=None,
+                   help="trigger (default) | setbool | std_srvs/srv/Trigger | "
+                        "std_srvs/srv/SetBool")
+    p.add_argument("--data", type=_parse_bool, default=None, metavar="true|false",
+                   help="SetBool request data")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S")
+    p.set_defaults(func=cmd_call)
+
+    p = sub.add_parser("echo", help="print std_msgs/String messages of a topic (rclpy)",
+                       description="Print the data of std_msgs/String messages (the nodes' "
+                                   "status and result JSON), one per line. Transient-local "
+                                   "topics (~/result) deliver their last message.")
+    p.add_argument("topic")
+    p.add_argument("--once", action="store_true", help="exit after the first message")
+    p.add_argument("--count", type=int, default=None, help="exit after N messages")
+    p.add_argument("--match", default=None, metavar="TEXT",
+                   help="only messages containing TEXT")
+    p.add_argument("--timeout", type=float, default=0.0, metavar="S",
+                   help="give up after S seconds (exit 3 if nothing arrived); 0 = no limit")
+    p.set_defaults(func=cmd_echo)
+
+    p = sub.add_parser("status", help="print one ~/status message of a node (rclpy)")
+    p.add_argument("node", nargs="?", default="iabc_calibration",
+                   help="iabc_calibration (default) or iabc_compensation")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    p.set_defaults(func=cmd_status)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Standalone entry (``python -m iabc_ros.nodes.tools play ...``)."""
+    ap = argparse.ArgumentParser(prog="iabc")
+    sub = ap.add_subparsers(dest="command", required=True)
+    add_ros_subcommands(sub)
+    args = ap.parse_args(argv)
+    return int(args.func(args, None) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
