@@ -22,9 +22,9 @@ EPILOG = """\
 examples:
   iabc demo
   iabc simulate /tmp/sim --seed 3
-  iabc calibrate bags/calibration_sphere --sphere-radius 0.0099969 --out /tmp/calib
-  iabc compensate bags/verify_big_sphere_pos1.mcap --calibration /tmp/calib --out /tmp/big_iabc
-  iabc verify bags/verify_big_sphere_pos1.mcap --calibration /tmp/calib --artifact sphere:0.0127075
+  iabc calibrate bags/calibration --sphere-radius 0.0099969 --out /tmp/calib
+  iabc compensate bags/big_sphere_pos1 --calibration /tmp/calib --out /tmp/big_iabc
+  iabc verify bags/big_sphere_pos1 --calibration /tmp/calib --artifact sphere:0.0127075
 
 All lengths are metres, angles radians, times seconds (REP 103). See README.md.
 """
@@ -154,8 +154,25 @@ def build_parser() -> argparse.ArgumentParser:
         pass
 
     # report ------------------------------------------------------------------------
-    p = sub.add_parser("report", help="plots for a calibration directory (HTML + PNG)")
-    p.add_argument("calibration", type=Path)
+    p = sub.add_parser("report", help="plots for a calibration directory (HTML + PNG)",
+                       description="Write report.html (RMSE per iteration, leaderboard, residuals, "
+                                   "coverage, PDP/ICE of the error model) for a calibration directory.")
+    from . import coverage as _coverage, planning as _planning, report as _report
+
+    _report.add_arguments(p)
+    p.set_defaults(func=_report.run)
+
+    p = sub.add_parser("coverage", help="how well a sphere scan covers x_s, d_SZ, alpha, beta",
+                       description="Check a calibration scan's feature coverage before calibrating "
+                                   "(exit 1 when it is too thin for a reliable error model).")
+    _coverage.add_arguments(p)
+    p.set_defaults(func=_coverage.run)
+
+    p = sub.add_parser("plan-path", help="calibration path (paper Fig. 7) as waypoints and G-code",
+                       description="Plan the sphere calibration path from the sensor range, the sphere "
+                                   "and the hand-eye guess; write CSV/YAML waypoints (metres) and G-code.")
+    _planning.add_arguments(p)
+    p.set_defaults(func=_planning.run)
 
     # demo --------------------------------------------------------------------------
     p = sub.add_parser("demo", help="end to end on the bundled bags: calibrate, compensate, verify",

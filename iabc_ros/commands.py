@@ -18,7 +18,6 @@ __all__ = [
     "cmd_compensate",
     "cmd_verify",
     "cmd_simulate",
-    "cmd_report",
     "cmd_demo",
     "calibrate_bags",
     "verify_bag",
@@ -229,12 +228,6 @@ def cmd_simulate(args, progress) -> int:
     from .simulate import run_simulate
 
     return int(run_simulate(args) or 0)
-
-
-def cmd_report(args, progress) -> int:
-    from . import report as report_mod
-
-    return int(report_mod.run(args, progress) or 0)
 
 
 # ----------------------------------------------------------------------------- demo
