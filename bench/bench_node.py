@@ -205,7 +205,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--node-log", type=Path, default=None, help="write the node's output here")
     a = ap.parse_args(argv)
 
-    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from std_msgs.msg import String

@@ -603,6 +603,37 @@ class _Prof:
     recv_time: float
     position: np.ndarray | None = None  # (3,) mm
     skip: bool = False  # kept as context but not published (overload)
+    epoch: int = 0      # +1 at every jump back in time of the profile stamps
+
+
+class _Track:
+    """Encoder samples of one epoch: t0 (first stamp), trimmed stamps and positions (mm)."""
+
+    __slots__ = ("t0", "te", "pe")
+
+    def __init__(self) -> None:
+        self.t0: int | None = None
+        self.te = np.zeros(0, np.int64)
+        self.pe = np.zeros((0, 3))
+
+    def append(self, new_t: list[int], new_p: list[tuple]) -> None:
+        if not new_t:
+            return
+        if self.t0 is None:
+            self.t0 = int(new_t[0])
+        pm = np.array(new_p, dtype=np.float64).reshape(-1, 3)
+        pm *= 1000.0  # metres -> mm exactly like the offline reader
+        self.te = np.concatenate([self.te, np.array(new_t, np.int64)])
+        self.pe = np.concatenate([self.pe, pm])
+        new_t.clear()
+        new_p.clear()
+
+    def trim(self, te_rel: np.ndarray, t_keep: float) -> None:
+        """Drop samples no longer needed for times >= t_keep (te_rel = te - t0)."""
+        j = int(np.searchsorted(te_rel, t_keep, side="right")) - 2
+        if j > 0:
+            self.te = self.te[j:]
+            self.pe = self.pe[j:]
 
 
 class StreamCompensator:
@@ -631,9 +662,9 @@ class StreamCompensator:
 
     Profiles arriving with a stamp older than one already decided are ``late`` (dropped).
     A jump back in time by more than ``time_jump_s`` (a bag played again, ``--loop``)
-    starts a new stream: on the encoder topic, the waiting profiles are decided against
-    the old track and a new track begins; on the profile topic, the old scan's window is
-    finished (like the end of a scan) and a new window begins.
+    starts a new epoch on that topic: profiles are decided only against the encoder track
+    of their own epoch, whichever topic jumps first, and the old scan's window is finished
+    (like the end of a scan) before the first profile of the new one is kept.
     Overload: if more than ``max_backlog`` decided profiles wait for compensation, or a
     profile arrived more than ``max_latency_s`` ago when its turn comes, it is not
     computed (``overload``, no cloud) but stays in the window as a neighbour of the others,
@@ -673,10 +704,11 @@ class StreamCompensator:
             self._in_prof.clear()
             self._in_enc.clear()
         self._enc_store = _LastSample()
-        self._t0: int | None = None
-        self._te: np.ndarray = np.zeros(0, np.int64)   # trimmed encoder stamps (int ns)
-        self._pe: np.ndarray = np.zeros((0, 3))         # positions, mm
-        self._pending: list[_Prof] = []                 # waiting for a pose (stamp order)
+        self._track = _Track()                          # encoder track of the current epoch
+        self._old_tracks: dict[int, _Track] = {}        # finished epochs still needed
+        self._enc_epoch = 0                             # +1 at every jump back in time
+        self._prof_epoch = 0
+        self._pending: list[_Prof] = []                 # waiting for a pose ((epoch, stamp) order)
         self._kept: deque[_Prof] = deque()              # context + waiting for compensation
         self._n_done_in_kept = 0                        # leading kept profiles already output
         self._last_decided: int | None = None           # stamp of the last decided profile
@@ -720,17 +752,14 @@ class StreamCompensator:
             return bool(self._in_prof or self._in_enc)
 
     # -- worker
-    def _append_encoders(self, new_t: list[int], new_p: list[np.ndarray]) -> None:
-        if new_t:
-            pm = np.array(new_p, dtype=np.float64).reshape(-1, 3)
-            pm *= 1000.0  # metres -> mm exactly like the offline reader
-            self._te = np.concatenate([self._te, np.array(new_t, np.int64)])
-            self._pe = np.concatenate([self._pe, pm])
-            new_t.clear()
-            new_p.clear()
-
     def _drain(self) -> list[CompensatedProfile]:
-        """Move the input queues into the state; returns clouds flushed by time jumps."""
+        """Move the input queues into the state; returns clouds flushed by time jumps.
+
+        A jump back in time (more than ``time_jump_s``) on a topic starts a new *epoch* of
+        that topic; a profile is only ever decided against the encoder track of its own
+        epoch (profiles of a newer epoch than the encoders wait for them, the track of an
+        older epoch is kept until its profiles are decided), whichever topic jumps first.
+        """
         with self._in_lock:
             profs = list(self._in_prof)
             self._in_prof.clear()
@@ -742,18 +771,16 @@ class StreamCompensator:
         if encs:
             self._last_enc_time = now
             new_t: list[int] = []
-            new_p: list[np.ndarray] = []
+            new_p: list[tuple] = []
             for t, p_m in encs:
                 self.counts["encoder_in"] += 1
                 st = self._enc_store.check(t, p_m)
                 if st == "backwards" and t < self._enc_store.stamp - jump_ns:
-                    # the encoder clock jumped back (a bag played again, a clock reset):
-                    # decide what waits against the old track, then start a new track
-                    self._append_encoders(new_t, new_p)
-                    self._decide(force=True)
-                    self._t0 = None
-                    self._te = np.zeros(0, np.int64)
-                    self._pe = np.zeros((0, 3))
+                    # the encoder clock jumped back (a bag played again, a clock reset)
+                    self._track.append(new_t, new_p)
+                    self._old_tracks[self._enc_epoch] = self._track
+                    self._track = _Track()
+                    self._enc_epoch += 1
                     self._enc_store.clear()
                     self.counts["time_jumps"] += 1
                     st = "ok"
@@ -765,31 +792,36 @@ class StreamCompensator:
                         self.last_error = f"encoder sample at {t} ns refused ({st})"
                     continue
                 self._enc_store.set(t, p_m)
-                if self._t0 is None:
-                    self._t0 = t
                 new_t.append(t)
                 new_p.append(p_m)
-            self._append_encoders(new_t, new_p)
+            self._track.append(new_t, new_p)
         if profs:
             self._last_prof_time = now
             for p in profs:
                 self.counts["profiles_in"] += 1
                 if self._last_decided is not None and p.stamp_ns < self._last_decided:
                     if p.stamp_ns < self._last_decided - jump_ns:
-                        # the profile clock jumped back: finish the old scan, start anew
-                        out.extend(self._finish_window())
+                        # the profile clock jumped back: a new scan
+                        self._prof_epoch += 1
                         self._last_decided = None
                         self.counts["time_jumps"] += 1
                     else:
                         self.counts["late"] += 1
                         continue
-                # insert in stamp order (stable: after equal stamps)
+                elif self._pending and p.stamp_ns < self._pending[-1].stamp_ns - jump_ns \
+                        and self._pending[-1].epoch == self._prof_epoch:
+                    self._prof_epoch += 1
+                    self._last_decided = None
+                    self.counts["time_jumps"] += 1
+                p.epoch = self._prof_epoch
+                # insert in (epoch, stamp) order (stable: after equal stamps)
                 pend = self._pending
-                if not pend or pend[-1].stamp_ns <= p.stamp_ns:
+                if not pend or (pend[-1].epoch, pend[-1].stamp_ns) <= (p.epoch, p.stamp_ns):
                     pend.append(p)
                 else:
                     k = len(pend)
-                    while k > 0 and pend[k - 1].stamp_ns > p.stamp_ns:
+                    while k > 0 and (pend[k - 1].epoch, pend[k - 1].stamp_ns) > \
+                            (p.epoch, p.stamp_ns):
                         k -= 1
                     pend.insert(k, p)
         return out
@@ -807,37 +839,72 @@ class StreamCompensator:
         self._n_done_in_kept = 0
         return out
 
-    def _decide(self, force: bool, limit: int | None = None) -> None:
-        """Give the pending profiles a pose (or drop them) where the track allows it
-        (``force``: against the track as it is; ``limit``: at most that many)."""
-        if not self._pending:
-            return
-        if self._t0 is None:
-            if force and limit is not None:  # no encoder at all yet: the oldest are outside
-                n = min(int(limit), len(self._pending))
-                self.counts["outside"] += n
-                self._last_decided = self._pending[n - 1].stamp_ns
-                del self._pending[:n]
-            return
-        t0 = self._t0
-        te = (self._te - t0).astype(np.float64)
-        stamps = np.array([p.stamp_ns for p in self._pending], dtype=np.int64)
+    def _decide(self, force: bool, limit: int | None = None) -> list[CompensatedProfile]:
+        """Give the pending profiles a pose (or drop them) where their epoch's track allows
+        it (``force``: against the track as it is; ``limit``: at most that many). Returns
+        clouds of a previous scan finished because a new scan's profiles became kept."""
+        out: list[CompensatedProfile] = []
+        budget = None if limit is None else int(limit)
+        while self._pending and (budget is None or budget > 0):
+            e = self._pending[0].epoch
+            run = 1
+            while run < len(self._pending) and self._pending[run].epoch == e:
+                run += 1
+            if e < self._enc_epoch:
+                track, run_force = self._old_tracks.get(e, _Track()), True
+            elif e == self._enc_epoch:
+                track, run_force = self._track, force
+            else:  # the encoders have not jumped to this epoch yet
+                if not force:
+                    break
+                track, run_force = _Track(), True
+            n = run if budget is None else min(run, budget)
+            n_done = self._decide_run(track, e, n, run_force, out)
+            if budget is not None:
+                budget -= n_done
+            if n_done < run:
+                break  # the rest of this epoch waits for encoders
+        # a finished epoch's track is needed while its profiles may still come or wait
+        live = {p.epoch for p in self._pending} | {self._prof_epoch}
+        for e in [e for e in self._old_tracks if e not in live]:
+            del self._old_tracks[e]
+        return out
+
+    def _note_decided(self, p: "_Prof") -> None:
+        """Remember the newest decided stamp of the current profile epoch (late check)."""
+        if p.epoch == self._prof_epoch:
+            self._last_decided = p.stamp_ns
+
+    def _decide_run(self, track: "_Track", epoch: int, n: int, force: bool,
+                    out: list[CompensatedProfile]) -> int:
+        """Decide up to ``n`` leading pending profiles (one epoch) against ``track``."""
+        if track.t0 is None:
+            if not force:
+                return 0
+            for p in self._pending[:n]:
+                self.counts["outside"] += 1
+                self._note_decided(p)
+            del self._pending[:n]
+            return n
+        t0 = track.t0
+        te = (track.te - t0).astype(np.float64)
+        stamps = np.array([p.stamp_ns for p in self._pending[:n]], dtype=np.int64)
         tp = (stamps - t0).astype(np.float64) + self.time_offset_s * 1e9
         if force:
-            n_dec = stamps.shape[0] if limit is None else min(int(limit), stamps.shape[0])
+            n_dec = n
         else:
-            # decidable: a strictly later encoder sample exists
-            n_dec = int(np.searchsorted(tp, te[-1], side="left")) if te.shape[0] else 0
-            # (tp is sorted because pending is kept in stamp order)
+            # decidable: a strictly later encoder sample exists (tp sorted within an epoch)
+            n_dec = int(np.searchsorted(tp, te[-1], side="left"))
         if n_dec == 0:
-            return
+            return 0
         tpd = tp[:n_dec]
-        pos, ok, gap = interpolate_positions(tpd, te, self._pe, self.max_gap_s * 1e9)
-        # profiles older than the trimmed track start (only after a late arrival) are late
+        pos, ok, gap = interpolate_positions(tpd, te, track.pe, self.max_gap_s * 1e9)
         late = tpd < te[0]          # te[0] > 0 once the track was trimmed
-        before_first = tpd < 0.0    # before the first encoder sample of the stream
+        before_first = tpd < 0.0    # before the first encoder sample of the epoch
         for k in range(n_dec):
             p = self._pending[k]
+            if self._kept and self._kept[-1].epoch != p.epoch:
+                out.extend(self._finish_window())  # a new scan: finish the old one first
             if before_first[k]:
                 self.counts["outside"] += 1
             elif late[k]:  # older than the trimmed track: only after a late arrival
@@ -849,17 +916,16 @@ class StreamCompensator:
                 self.counts["gap"] += 1
             else:
                 self.counts["outside"] += 1
-            self._last_decided = p.stamp_ns
+            self._note_decided(p)
         del self._pending[:n_dec]
         # trim the track: keep from the sample bracketing the oldest undecided time
-        if self._pending:
-            t_keep = (self._pending[0].stamp_ns - t0) + self.time_offset_s * 1e9
+        nxt = self._pending[0] if self._pending else None
+        if nxt is not None and nxt.epoch == epoch:
+            t_keep = (nxt.stamp_ns - t0) + self.time_offset_s * 1e9
         else:
             t_keep = float(tpd[-1])
-        j = int(np.searchsorted(te, t_keep, side="right")) - 2
-        if j > 0:
-            self._te = self._te[j:]
-            self._pe = self._pe[j:]
+        track.trim(te, t_keep)
+        return n_dec
 
     def _block(self, flush: bool) -> tuple[int, int] | None:
         """(first, last+1) indices in _kept of the next block to compute, or None.
@@ -976,10 +1042,10 @@ class StreamCompensator:
         # starved for a moment on a busy machine must not look like the end of the record)
         idle = (now - self._last_enc_time > self.flush_timeout_s
                 and now - self._last_prof_time > self.flush_timeout_s)
-        self._decide(force=bool(flush) or idle)
+        out.extend(self._decide(force=bool(flush) or idle))
         if len(self._pending) > self.max_pending:
             # the encoder stream stalled while profiles keep coming: decide the oldest
-            self._decide(force=True, limit=len(self._pending) - self.max_pending)
+            out.extend(self._decide(force=True, limit=len(self._pending) - self.max_pending))
         while True:
             blk = self._block(flush=bool(flush) or (idle and not self._pending))
             if blk is None:
@@ -998,7 +1064,7 @@ class StreamCompensator:
     def status(self) -> dict[str, Any]:
         return {**self.counts, "pending_pose": len(self._pending),
                 "waiting_context": len(self._kept) - self._n_done_in_kept,
-                "encoder_window": int(self._te.shape[0])}
+                "encoder_window": int(self._track.te.shape[0])}
 
 
 # --------------------------------------------------------------------------- stats

@@ -10,13 +10,13 @@ oversubscribed.
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
 import pytest
 
 from test_nodes_support import (  # noqa: F401 - procs is a fixture
+    ROOT,
     Watch,
     call,
     echo_once,
@@ -73,12 +73,15 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
     st = status.wait(lambda s: s["profiles"] == scan_ref.n_profiles
                      and s["encoder_samples"] == len(enc_ref),
                      timeout=60, what="holding every profile and encoder sample")
-    assert st["state"] == "capturing" and st["points"] == scan_ref.n_points
-    assert st["points_synchronised"] == scan_ref.n_points and st["drops"]["outside"] == 0
+    assert st["state"] == "capturing" and st["points"] == scan_ref.n_points, st
 
     r = call("/iabc_calibration/calibrate", check=False)
     assert r["success"] is False and "stop_capture" in r["message"]
+    mark = status.count()
     assert call("/iabc_calibration/stop_capture")["success"]
+    # (while capturing, the synchronisation counts are refreshed every 2 s only)
+    st = status.wait(lambda s: not s["capturing"], timeout=30, since=mark)
+    assert st["points_synchronised"] == scan_ref.n_points and st["drops"]["outside"] == 0
     t0 = time.monotonic()
     r = call("/iabc_calibration/calibrate")
     assert "started" in r["message"]
@@ -96,8 +99,8 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
     assert (out / "latest").resolve().name == res["output_dir"].split("/")[-1]
     summ = res["summary"]
     assert summ["rmse_final_m"] <= summ["rmse_traditional_m"]
-    st = status.wait(lambda s: s["sphere_fit"] is not None, timeout=60,
-                     what="showing the sphere fit")
+    st = status.wait(lambda s: s["sphere_fit"] is not None and s["state"] == "done",
+                     timeout=60, what="showing the sphere fit")
     assert st["state"] == "done" and st["output_dir"] == res["output_dir"]
     assert abs(st["sphere_fit"]["radius_m"] - RADIUS) < 5e-5
 
@@ -179,3 +182,44 @@ def test_parameters_cancel_best_effort_and_sigint(bags, procs, tmp_path):
     assert "Traceback" not in node.output, node.output
     print(f"\ncancel -> result {t_cancel:.1f} s, SIGINT during a job -> exit "
           f"{time.monotonic() - t2:.1f} s, test {time.monotonic() - t0:.1f} s")
+
+
+BUNDLED = ROOT / "bags" / "calibration"
+
+
+@pytest.mark.skipif(not (BUNDLED / "metadata.yaml").exists(), reason="bags/ not generated")
+def test_bundled_calibration_bag_capture(procs, tmp_path):
+    """The bundled sphere scan (4672 profiles, 247 k points, 16 k encoder samples) played
+    as fast as the node takes it: the capture holds exactly the bag's data (saved and
+    read back), and synchronises like the offline path."""
+    from iabc_ros.bagio import read_cell_bag
+    from iabc_ros.pipeline import load_cell_points
+
+    scan_ref, enc_ref, _ = read_cell_bag(BUNDLED)
+    pts_ref, _ = load_cell_points(BUNDLED)
+    node = procs(node_exe("calibration_node") + ros_params(
+        sphere_radius=RADIUS, output_dir=str(tmp_path / "out")), "calibration_node")
+    node.wait_for("ready:")
+    status = Watch(procs, "/iabc_calibration/status")
+    assert call("/iabc_calibration/start_capture")["success"]
+    t0 = time.monotonic()
+    run(iabc_cmd("play", str(BUNDLED), "--fast"), timeout=300)
+    st = status.wait(lambda s: s["profiles"] == scan_ref.n_profiles
+                     and s["encoder_samples"] == len(enc_ref), timeout=120,
+                     what="holding the whole bag")
+    t_play = time.monotonic() - t0
+    mark = status.count()
+    assert call("/iabc_calibration/stop_capture")["success"]
+    st = status.wait(lambda s: not s["capturing"], timeout=30, since=mark)
+    assert st["points"] == scan_ref.n_points
+    assert st["points_synchronised"] == pts_ref.n_points
+    assert st["drops"]["outside"] == pts_ref.n_outside and st["drops"]["gap"] == pts_ref.n_gap
+    saved = call("/iabc_calibration/save_capture", timeout=120)["message"]
+    scan_s, enc_s, _ = read_cell_bag(saved)
+    for f in ("stamp_ns", "offsets", "x_s", "z_s", "pixel", "height", "width"):
+        assert np.array_equal(getattr(scan_s, f), getattr(scan_ref, f)), f
+    assert np.array_equal(enc_s.stamp_ns, enc_ref.stamp_ns)
+    np.testing.assert_allclose(enc_s.position, enc_ref.position, rtol=0, atol=1e-9)
+    assert node.sigint() == 0, node.output
+    print(f"\nbundled bag: {scan_ref.n_profiles + len(enc_ref)} messages captured in "
+          f"{t_play:.1f} s (--fast)")

@@ -132,7 +132,9 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
     run(iabc_cmd("play", str(verify_bag), "--fast"), timeout=120)
     assert coll.wait(240) == 0, coll.output
     live_off = load_collected(tmp_path / "live_off.npz")
-    assert len(live_off) == len(ref), (coll.output, status.messages()[-1])
+    last = status.messages()[-1]
+    assert len(live_off) == len(ref), (coll.output, {k: last[k] for k in (
+        "profiles_in", "published", "backlog", "drops", "latency", "last_error")})
     # without the model there are no normals: equal to the ulp, every value
     assert_same_clouds(live_off, offline_clouds(verify_bag, cal, use_error_model=False),
                        strict_fraction=1.0)

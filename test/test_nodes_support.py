@@ -250,7 +250,9 @@ def offline_calibrate(bag, out, radius: float, solve: list[str]):
 # ----------------------------------------------------------------------------- quick checks
 
 
+@pytest.mark.ros
 def test_parameter_validation_rejects_bad_values():
+    pytest.importorskip("rclpy")
     from iabc_ros.nodes.calibration_node import validate_parameter as vcal
     from iabc_ros.nodes.compensation_node import validate_parameter as vcomp
 
@@ -289,6 +291,52 @@ def test_tools_parser_and_handlers():
     assert isinstance(ap, argparse.ArgumentParser)
 
 
+@pytest.mark.ros
+def test_cdr_codec_equals_rclpy():
+    """The nodes' raw CDR paths: encode gives the message rclpy would send; decode +
+    parse_profile == parse_profile of the rclpy message, for an odd layout too."""
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    from iabc_ros.nodes.cdr import decode_pointcloud2, encode_xyz_cloud
+    from iabc_ros.nodes.common import xyz_cloud_msg
+    from iabc_ros.pointcloud import parse_profile
+
+    xyz = np.random.default_rng(0).random((2 * 40, 3)).astype(np.float32)
+    xyz[::7] = np.nan
+    raw = encode_xyz_cloud(1_700_000_000_123_456_789, "workpiece", 2, 40, xyz)
+    ref = xyz_cloud_msg(1_700_000_000_123_456_789, "workpiece", 2, 40, xyz)
+    assert len(raw) == len(serialize_message(ref))  # (alignment padding bytes are undefined)
+    back = deserialize_message(raw, PointCloud2)
+    assert back == ref  # every field, data included
+    # odd input layout: intensity between x and z, float64 z, row padding, 2 rows
+    dt = np.dtype({"names": ["x", "i", "z"], "formats": ["<f4", "<u2", "<f8"],
+                   "offsets": [0, 4, 8], "itemsize": 24})
+    arr = np.zeros((2, 50), dt)
+    arr["x"] = np.random.default_rng(1).random((2, 50))
+    arr["z"] = np.random.default_rng(2).random((2, 50))
+    arr["x"][0, 3] = np.nan
+    rows = [np.concatenate([np.frombuffer(arr[r].tobytes(), np.uint8), np.zeros(8, np.uint8)])
+            for r in range(2)]
+    m = PointCloud2(height=2, width=50, point_step=24, row_step=24 * 50 + 8, is_dense=False,
+                    fields=[PointField(name="x", offset=0, datatype=7, count=1),
+                            PointField(name="intensity", offset=4, datatype=4, count=1),
+                            PointField(name="z", offset=8, datatype=8, count=1)],
+                    data=np.concatenate(rows).tobytes())
+    m.header.frame_id = "lds"
+    m.header.stamp.sec, m.header.stamp.nanosec = 5, 7
+    a, b = parse_profile(m), parse_profile(decode_pointcloud2(serialize_message(m)))
+    for f in ("x_m", "z_m", "pixel"):
+        assert np.array_equal(getattr(a, f), getattr(b, f))
+    assert (b.stamp_ns, b.frame_id, b.height, b.width) == (5_000_000_007, "lds", 2, 50)
+    from iabc_ros.errors import CloudError
+
+    with pytest.raises(CloudError):
+        decode_pointcloud2(serialize_message(m)[:60])
+
+
+@pytest.mark.ros
 def test_call_times_out_without_service():
     """A real process: no such service -> exit 3 after --timeout, JSON on stdout."""
     r = run(iabc_cmd("call", "/no_such_node/trigger", "--timeout", "1"), check=False,
@@ -297,8 +345,24 @@ def test_call_times_out_without_service():
     assert json.loads(r.stdout)["success"] is False
 
 
-def clouds_equal(a: np.ndarray, b: np.ndarray) -> bool:
-    return bool(np.all((a == b) | (np.isnan(a) & np.isnan(b))))
+@pytest.mark.ros
+def test_play_loop_sigint_exits_0(tmp_path):
+    """``iabc play --loop`` runs until SIGINT, then exits 0 (no rclpy abort)."""
+    from iabc_ros.bagio import write_cell_bag
+    from iabc_ros.simulate import verification_scenarios
+
+    scan, enc, _ = verification_scenarios(seed=5, names=["step_gauge_pos1"],
+                                          n_pixels=32)[0].run()
+    bag = write_cell_bag(tmp_path / "bag", scan, enc)
+    p = Proc(iabc_cmd("play", str(bag), "--loop", "--rate", "5", "--wait-subscribers", "0"),
+             "play")
+    try:
+        time.sleep(4.0)
+        assert p.p.poll() is None, p.output
+        assert p.sigint() == 0, p.output
+        assert "interrupted" in p.output
+    finally:
+        p.kill()
 
 
 # ----------------------------------------------------------------------------- collector
@@ -344,6 +408,7 @@ def _collect_main(argv: list[str]) -> int:
         print("collector ready", flush=True)
         t0 = time.monotonic()
         matched = False
+        reason = "signal"
         while not stop.is_set():
             ex.spin_once(timeout_sec=0.1)
             now = time.monotonic()
@@ -351,10 +416,13 @@ def _collect_main(argv: list[str]) -> int:
                 matched = True
                 print("collector matched", flush=True)
             if last[0] is not None and now - last[0] > a.idle:
+                reason = f"idle {a.idle:g} s"
                 break
             if a.expect and len(clouds) >= a.expect:
+                reason = "expected count"
                 break
             if now - t0 > a.max_wait:
+                reason = "max wait"
                 break
         ex.shutdown()
         node.destroy_node()
@@ -364,7 +432,7 @@ def _collect_main(argv: list[str]) -> int:
              width=np.array([c[2] for c in clouds], np.int64),
              frames=np.array(frames),
              xyz=np.concatenate([c[4] for c in clouds]) if clouds else np.zeros((0, 3), np.float32))
-    print(f"collected {len(clouds)}", flush=True)
+    print(f"collected {len(clouds)} ({reason})", flush=True)
     return 0
 
 

@@ -222,23 +222,28 @@ def offline_reference(path, compensate, offset_s=0.0, gap_s=0.02):
     return pts, list(output_clouds(pts.scan, out))
 
 
-def run_stream(msgs, comp, clock, every=7, delay_profiles=0):
-    """Feed messages in order (profiles optionally delayed by N messages), process
-    every `every` messages, then let the idle timeouts flush the end."""
+def run_stream(msgs, comp, clock, every=7, delay_profiles=0, delay_encoders=0):
+    """Feed messages in order (one topic optionally delayed by N messages of its own),
+    process every `every` messages, then let the idle timeouts flush the end."""
     outs = []
-    delayed = []
+    dp, de = [], []
     for k, (kind, m) in enumerate(msgs):
         clock.t += 1e-4
         if kind == "profile":
-            delayed.append(m)
-            if len(delayed) > delay_profiles:
-                comp.push_profile(delayed.pop(0))
+            dp.append(m)
+            if len(dp) > delay_profiles:
+                comp.push_profile(dp.pop(0))
         else:
-            comp.push_encoder(m.stamp_ns, m.position[:3])
+            de.append(m)
+            if len(de) > delay_encoders:
+                e = de.pop(0)
+                comp.push_encoder(e.stamp_ns, e.position[:3])
         if k % every == 0:
             outs += comp.process()
-    for m in delayed:
+    for m in dp:
         comp.push_profile(m)
+    for e in de:
+        comp.push_encoder(e.stamp_ns, e.position[:3])
     outs += comp.process()
     clock.t += 10.0
     outs += comp.process()
@@ -261,6 +266,24 @@ def test_stream_compensator_equals_offline(sim_bag, offset_s, delay, block):
     st = comp.status()
     assert st["outside"] == pts.n_outside and st["gap"] == pts.n_gap
     assert st["late"] == 0 and st["overload"] == 0 and comp.backlog == 0
+
+
+@pytest.mark.parametrize("delay_profiles, delay_encoders", [(0, 0), (40, 0), (0, 120)])
+def test_stream_replayed_bag_is_a_new_scan(sim_bag, delay_profiles, delay_encoders):
+    """The same bag twice in a row (``iabc play --loop``): both passes give the offline
+    clouds, whichever topic jumps back in time first."""
+    pts, ref = offline_reference(sim_bag, fake_compensate)
+    clock = FakeClock()
+    comp = StreamCompensator(fake_compensate, clock=clock)
+    msgs = bag_messages(sim_bag)
+    outs = run_stream(msgs + msgs, comp, clock, delay_profiles=delay_profiles,
+                      delay_encoders=delay_encoders)
+    assert len(outs) == 2 * len(ref), comp.status()
+    for o, (stamp, h, w, xyz) in zip(outs, ref + ref):
+        assert o.stamp_ns == stamp
+        assert_float32_equal(o.xyz, xyz)
+    st = comp.status()
+    assert st["time_jumps"] == 2 and st["late"] == 0 and st["outside"] == 2 * pts.n_outside
 
 
 def test_stream_compensator_gap_and_outside_counts():
@@ -313,6 +336,34 @@ def test_stream_compensator_late_and_overload():
     clock.t += 5
     outs = comp.process()
     assert len(outs) == 1 and comp.backlog == 0
+
+
+def test_stream_compensator_latency_bound_skips_stale_profiles():
+    """max_latency_s: profiles whose turn comes too late are not computed (overload), the
+    fresh ones are, and the skipped ones still serve as neighbours."""
+    clock = FakeClock()
+    seen = []
+
+    def comp_fn(p):
+        seen.append(p.scan.n_profiles)
+        return np.zeros((p.n_points, 3))
+
+    comp = StreamCompensator(comp_fn, clock=clock, context_profiles=1, max_latency_s=1.0)
+
+    def prof(t):
+        return ParsedProfile(np.zeros(1), np.zeros(1), np.zeros(1, np.int32), 1, 1, t, "lds")
+
+    for k in range(12):
+        comp.push_encoder(k * 1000, (0.0, 0.0, 0.0))
+    for k in range(1, 6):
+        comp.push_profile(prof(k * 1000), recv_time=0.0)   # arrived at t = 0
+    for k in range(6, 11):
+        comp.push_profile(prof(k * 1000), recv_time=1.9)   # arrived at t = 1.9
+    clock.t = 2.0
+    outs = comp.process()
+    assert [o.stamp_ns for o in outs] == [6000, 7000, 8000, 9000]  # 10000 waits for 11000
+    assert comp.counts["overload"] == 5
+    assert seen and seen[0] == 6  # 5000 (skipped) is the left neighbour of 6000
 
 
 def test_stream_compensator_error_is_reported_not_raised():

@@ -27,7 +27,6 @@ so a compensation node with ``calibration:=<output_dir>/latest`` picks it up on
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import threading
@@ -38,7 +37,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rcl_interfaces.msg import SetParametersResult
@@ -369,8 +367,10 @@ class CalibrationNode(Node):
 
         key = (self.capture.profiles.n_profiles, len(self.capture.encoders),
                self.p["profile_time_offset"], self.p["max_encoder_gap"])
-        if self._sync_cache is not None and self._sync_cache[0] == key:
-            return self._sync_cache[1]
+        if self._sync_cache is not None and (
+                self._sync_cache[0] == key
+                or (self.capture.capturing and time.monotonic() - self._sync_cache[2] < 2.0)):
+            return self._sync_cache[1]  # unchanged, or recomputed < 2 s ago while capturing
         out = {"profiles_synchronised": 0, "points_synchronised": 0, "outside": 0, "gap": 0}
         n_prof = key[0]
         if n_prof and key[1]:
@@ -389,7 +389,7 @@ class CalibrationNode(Node):
                 pass
         elif n_prof:
             out["outside"] = n_prof
-        self._sync_cache = (key, out)
+        self._sync_cache = (key, out, time.monotonic())
         return out
 
     def status(self) -> dict:

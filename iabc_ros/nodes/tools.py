@@ -122,6 +122,33 @@ def _wait_subscribers(node: Any, pubs: dict, timeout: float, stop: threading.Eve
     return not missing
 
 
+def _publish(pub: Any, raw: bytes, stop: threading.Event, stats: dict,
+             timeout: float = 120.0) -> bool:
+    """Publish, retrying while the KEEP_ALL history is full (the subscribers have not
+    acknowledged enough yet: rmw gives up after its blocking time with 'cannot publish
+    data'); that is the flow control of a fast playback. False on SIGINT / timeout."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    RCLError = _rclpy.RCLError
+    t_end = None
+    while True:
+        try:
+            pub.publish(raw)
+            return True
+        except RCLError:
+            stats["retries"] += 1
+            if t_end is None:
+                t_end = time.monotonic() + timeout
+            if stop.is_set() or time.monotonic() > t_end:
+                return False
+            stop.wait(0.005)
+
+
+def _retries_note(stats: dict) -> str:
+    n = stats.get("retries", 0)
+    return f", waited {n} times for the subscribers to catch up" if n else ""
+
+
 def _wait_acked(pubs: dict, timeout: float, stop: threading.Event) -> list[str]:
     """Wait until every subscriber acknowledged everything; the topics still unacked."""
     from rclpy.duration import Duration
@@ -184,6 +211,7 @@ def cmd_play(args: argparse.Namespace, progress: Any = None) -> int:
                 return 2
             _wait_subscribers(node, pubs, args.wait_subscribers, ros.stop, args.settle)
             rate = None if args.fast else (args.rate or 1.0)
+            stats = {"retries": 0}
             n_total = 0
             t_start = time.monotonic()
             loops = 0
@@ -205,7 +233,8 @@ def cmd_play(args: argparse.Namespace, progress: Any = None) -> int:
                                 delay = due - time.monotonic()
                                 if delay > 0:
                                     time.sleep(delay)
-                            pubs[conn.topic].publish(bytes(raw))
+                            if not _publish(pubs[conn.topic], bytes(raw), ros.stop, stats):
+                                break
                             n_total += 1
                             since_ack += 1
                             if args.ack_every and since_ack >= args.ack_every:
@@ -215,6 +244,9 @@ def cmd_play(args: argparse.Namespace, progress: Any = None) -> int:
                                 since_ack = 0
                 if not args.loop:
                     break
+            if ros.stop.is_set():
+                print(f"iabc play: interrupted after {n_total} messages", file=sys.stderr)
+                return 0
             # a reader holds a few thousand samples; the rest waits in our (KEEP_ALL)
             # history until acknowledged: exiting before that would lose them
             unacked = _wait_acked(pubs, args.ack_timeout, ros.stop)
@@ -225,7 +257,9 @@ def cmd_play(args: argparse.Namespace, progress: Any = None) -> int:
                 return 1
             if not args.quiet_play:
                 print(f"iabc play: {n_total} messages on {len(pubs)} topic(s) in {dt:.2f} s"
-                      f"{f' ({loops} loops)' if args.loop else ''}", file=sys.stderr)
+                      f"{f' ({loops} loops)' if args.loop else ''}"
+                      f"{_retries_note(stats)}",
+                      file=sys.stderr)
         finally:
             node.destroy_node()
     return 0
