@@ -51,6 +51,7 @@ FLOAT32 = 7
 FLOAT64 = 8
 _FLOAT_SIZES = {FLOAT32: 4, FLOAT64: 8}
 _DATATYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 8: 8}
+_MAX_POINTS = 2**31 - 1  # pixel indices are int32
 
 
 class FieldSpec(NamedTuple):
@@ -204,10 +205,13 @@ def _check_shape(msg: Any) -> tuple[int, int]:
     width = int(msg.width)
     if height < 0 or width < 0:
         raise CloudError(f"PointCloud2 has negative shape {height}x{width}")
+    if height * width > _MAX_POINTS:
+        raise CloudError(f"PointCloud2 has {height}x{width} points, more than "
+                         f"{_MAX_POINTS} (pixel indices are int32)")
     return height, width
 
 
-def parse_profile(msg: Any) -> ParsedProfile:
+def parse_profile(msg: Any, *, allow_empty: bool = True) -> ParsedProfile:
     """Parse one PointCloud2 laser profile into its valid (x, z) points.
 
     Accepts any field layout that has float32/float64 ``x`` and ``z`` fields (``y`` and
@@ -216,16 +220,21 @@ def parse_profile(msg: Any) -> ParsedProfile:
 
     Args:
         msg: a PointCloud2 (rosbags or rclpy message, or anything with the same attributes).
+        allow_empty: False refuses a cloud with height*width == 0 (the live nodes: such a
+            message has no pixel at all, unlike a profile whose points are all NaN).
 
     Returns:
         ParsedProfile with (n,) x_m, z_m float64 metres and (n,) int32 pixel indices.
-        A cloud with height*width == 0 gives an empty profile.
+        A cloud with height*width == 0 gives an empty profile (if allow_empty).
 
     Raises:
         CloudError: missing x/z field, unsupported datatype, a field outside point_step,
-            row_step < width*point_step, or data shorter than height*row_step.
+            row_step < width*point_step, data shorter than height*row_step, a negative or
+            absurd shape, or (allow_empty=False) height*width == 0.
     """
     height, width = _check_shape(msg)
+    if not allow_empty and height * width == 0:
+        raise CloudError(f"PointCloud2 has no points (height x width = {height}x{width})")
     stamp_ns = stamp_to_ns(msg.header.stamp)
     frame_id = str(msg.header.frame_id)
     if height * width == 0:
@@ -256,10 +265,11 @@ def parse_xyz(msg: Any) -> np.ndarray:
         CloudError: as :func:`parse_profile`, or no ``y`` field.
     """
     height, width = _check_shape(msg)
-    out = np.empty((height * width, 3), dtype=np.float64)
     if height * width == 0:
-        return out
-    for k, v in enumerate(_field_views(msg, ("x", "y", "z"))):
+        return np.empty((0, 3), dtype=np.float64)
+    views = _field_views(msg, ("x", "y", "z"))  # validate before allocating anything
+    out = np.empty((height * width, 3), dtype=np.float64)
+    for k, v in enumerate(views):
         out[:, k] = v.ravel()
     return out
 
