@@ -712,10 +712,14 @@ class StreamCompensator:
         self._kept: deque[_Prof] = deque()              # context + waiting for compensation
         self._n_done_in_kept = 0                        # leading kept profiles already output
         self._last_decided: int | None = None           # stamp of the last decided profile
-        self._last_enc_time = self.clock()
+        self._last_enc_time = self.clock()   # when the last input was pushed (any thread)
         self._last_prof_time = self.clock()
+        self._quiet_since: float | None = None  # first process() that found no new input
+        self._had_input = False
         self.counts = {"profiles_in": 0, "profiles_out": 0, "outside": 0, "gap": 0,
                        "late": 0, "overload": 0, "time_jumps": 0, "encoder_in": 0,
+                       "outside_before": 0, "outside_after": 0, "outside_no_track": 0,
+                       "forced": 0,
                        "encoder_rejected": 0,
                        "encoder_nonfinite": 0, "encoder_duplicate": 0, "errors": 0}
         self.last_error: str | None = None
@@ -733,12 +737,14 @@ class StreamCompensator:
                   self.clock() if recv_time is None else float(recv_time))
         with self._in_lock:
             self._in_prof.append(p)
+            self._last_prof_time = p.recv_time
 
     def push_encoder(self, stamp_ns: int, position_m: Any) -> None:
         """One encoder sample: (x, y, z) metres of the configured axes."""
         p = tuple(float(v) for v in position_m)
         with self._in_lock:
             self._in_enc.append((int(stamp_ns), p))
+            self._last_enc_time = self.clock()
 
     @property
     def backlog(self) -> int:
@@ -765,11 +771,10 @@ class StreamCompensator:
             self._in_prof.clear()
             encs = list(self._in_enc)
             self._in_enc.clear()
-        now = self.clock()
         out: list[CompensatedProfile] = []
         jump_ns = int(self.time_jump_s * 1e9)
+        self._had_input = bool(encs or profs)
         if encs:
-            self._last_enc_time = now
             new_t: list[int] = []
             new_p: list[tuple] = []
             for t, p_m in encs:
@@ -796,7 +801,6 @@ class StreamCompensator:
                 new_p.append(p_m)
             self._track.append(new_t, new_p)
         if profs:
-            self._last_prof_time = now
             for p in profs:
                 self.counts["profiles_in"] += 1
                 if self._last_decided is not None and p.stamp_ns < self._last_decided:
@@ -883,6 +887,7 @@ class StreamCompensator:
                 return 0
             for p in self._pending[:n]:
                 self.counts["outside"] += 1
+                self.counts["outside_no_track"] += 1
                 self._note_decided(p)
             del self._pending[:n]
             return n
@@ -907,6 +912,7 @@ class StreamCompensator:
                 out.extend(self._finish_window())  # a new scan: finish the old one first
             if before_first[k]:
                 self.counts["outside"] += 1
+                self.counts["outside_before"] += 1
             elif late[k]:  # older than the trimmed track: only after a late arrival
                 self.counts["late"] += 1
             elif ok[k]:
@@ -916,6 +922,7 @@ class StreamCompensator:
                 self.counts["gap"] += 1
             else:
                 self.counts["outside"] += 1
+                self.counts["outside_after"] += 1
             self._note_decided(p)
         del self._pending[:n_dec]
         # trim the track: keep from the sample bracketing the oldest undecided time
@@ -1040,8 +1047,19 @@ class StreamCompensator:
         now = self.clock()
         # end of the stream: no input on either topic for flush_timeout (an input thread
         # starved for a moment on a busy machine must not look like the end of the record)
-        idle = (now - self._last_enc_time > self.flush_timeout_s
-                and now - self._last_prof_time > self.flush_timeout_s)
+        # ... and quiet as observed by this worker for that long: after a long block the
+        # worker must look again before it calls the stream ended
+        if self._had_input:
+            self._quiet_since = None
+        elif self._quiet_since is None:
+            self._quiet_since = now
+        with self._in_lock:
+            last_in = max(self._last_enc_time, self._last_prof_time)
+        idle = (self._quiet_since is not None
+                and now - self._quiet_since > self.flush_timeout_s
+                and now - last_in > self.flush_timeout_s)
+        if (flush or idle) and self._pending:
+            self.counts["forced"] += 1
         out.extend(self._decide(force=bool(flush) or idle))
         if len(self._pending) > self.max_pending:
             # the encoder stream stalled while profiles keep coming: decide the oldest
@@ -1063,6 +1081,7 @@ class StreamCompensator:
 
     def status(self) -> dict[str, Any]:
         return {**self.counts, "pending_pose": len(self._pending),
+                "epochs": [self._prof_epoch, self._enc_epoch],
                 "waiting_context": len(self._kept) - self._n_done_in_kept,
                 "encoder_window": int(self._track.te.shape[0])}
 

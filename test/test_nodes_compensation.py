@@ -113,7 +113,15 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
     run(iabc_cmd("--quiet", "compensate", str(verify_bag), "--calibration", str(cal),
                  "--out", str(off_bag)), timeout=300, env={"OMP_NUM_THREADS": "1"})
     ref = [(s, h, w, xyz.astype(np.float32)) for s, h, w, xyz in read_points_bag(off_bag)]
-    assert len(live) == len(ref) == 549
+    def diag():
+        last = status.messages()[-1] if status.messages() else {}
+        d = {k: last.get(k) for k in ("profiles_in", "published", "backlog", "drops",
+                                      "rejected", "stream", "last_error")}
+        print("\nDIAG " + json.dumps(d) + "\n" + coll.output)
+        return json.dumps(d)
+
+    assert len(ref) == 549
+    assert len(live) == len(ref), diag()
     n, n_bad, worst = assert_same_clouds(live, ref)  # every cloud, the scan's ends included
 
     st = status.wait(lambda s: s["published"] == len(ref), timeout=30, what="published all")
@@ -132,9 +140,7 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
     run(iabc_cmd("play", str(verify_bag), "--fast"), timeout=120)
     assert coll.wait(240) == 0, coll.output
     live_off = load_collected(tmp_path / "live_off.npz")
-    last = status.messages()[-1]
-    assert len(live_off) == len(ref), (coll.output, {k: last[k] for k in (
-        "profiles_in", "published", "backlog", "drops", "latency", "last_error")})
+    assert len(live_off) == len(ref), diag()
     # without the model there are no normals: equal to the ulp, every value
     assert_same_clouds(live_off, offline_clouds(verify_bag, cal, use_error_model=False),
                        strict_fraction=1.0)

@@ -222,6 +222,16 @@ def offline_reference(path, compensate, offset_s=0.0, gap_s=0.02):
     return pts, list(output_clouds(pts.scan, out))
 
 
+def finish(comp, clock):
+    """The end of a stream: quiet for longer than the flush timeout, as the worker sees it
+    (one look that finds nothing, then another after the timeout)."""
+    outs = comp.process()
+    clock.t += 10.0
+    outs += comp.process()
+    clock.t += 10.0
+    return outs + comp.process()
+
+
 def run_stream(msgs, comp, clock, every=7, delay_profiles=0, delay_encoders=0):
     """Feed messages in order (one topic optionally delayed by N messages of its own),
     process every `every` messages, then let the idle timeouts flush the end."""
@@ -244,10 +254,7 @@ def run_stream(msgs, comp, clock, every=7, delay_profiles=0, delay_encoders=0):
         comp.push_profile(m)
     for e in de:
         comp.push_encoder(e.stamp_ns, e.position[:3])
-    outs += comp.process()
-    clock.t += 10.0
-    outs += comp.process()
-    return outs
+    return outs + finish(comp, clock)
 
 
 @pytest.mark.parametrize("offset_s, delay, block", [(0.0, 0, 256), (0.0013, 5, 3)])
@@ -305,8 +312,7 @@ def test_stream_compensator_gap_and_outside_counts():
     for t, p in zip(te, enc.position):
         comp.push_encoder(int(t), p / 1000.0)
         outs += comp.process()
-    clock.t += 5
-    outs += comp.process()
+    outs += finish(comp, clock)
     assert [o.stamp_ns for o in outs] == list(pts.scan.stamp_ns)
     assert comp.counts["outside"] == pts.n_outside and comp.counts["gap"] == pts.n_gap
     ref = lds_to_workpiece(pts.x_s, pts.z_s, pts.tool_position, HE)
@@ -333,9 +339,36 @@ def test_stream_compensator_late_and_overload():
     comp.push_profile(prof(500))  # older than the decided ones
     comp.process()
     assert comp.counts["late"] == 1
-    clock.t += 5
-    outs = comp.process()
+    outs = finish(comp, clock)
     assert len(outs) == 1 and comp.backlog == 0
+
+
+def test_stream_end_is_not_declared_after_a_long_block():
+    """A block that computes for longer than the flush timeout (a slow error model)
+    must not make the worker think the stream ended: the profiles still waiting for
+    their encoder samples are not dropped as 'outside'."""
+    clock = FakeClock()
+
+    def slow(points):
+        clock.t += 2.0  # 2 s of compute
+        return np.zeros((points.n_points, 3))
+
+    comp = StreamCompensator(slow, clock=clock, context_profiles=0, flush_timeout_s=0.5)
+
+    def prof(t):
+        return ParsedProfile(np.zeros(1), np.zeros(1), np.zeros(1, np.int32), 1, 1, t, "lds")
+
+    for k in range(1, 11):
+        comp.push_profile(prof(k * 1000))
+    for k in range(6):
+        comp.push_encoder(k * 1000, (0.0, 0.0, 0.0))
+    outs = comp.process()   # profiles 1..4 decided and computed (slowly)
+    outs += comp.process()  # nothing new yet: not the end of the stream
+    assert comp.counts["outside"] == 0 and len(outs) == 4
+    for k in range(6, 12):
+        comp.push_encoder(k * 1000, (0.0, 0.0, 0.0))
+    outs += finish(comp, clock)
+    assert len(outs) == 10 and comp.counts["outside"] == 0
 
 
 def test_stream_compensator_latency_bound_skips_stale_profiles():

@@ -106,7 +106,7 @@ PARAMS = [
     ParamSpec("cv_folds", 3, "cross-validation folds", ">= 2"),
     ParamSpec("max_iterations", 5, "IABC iterations at most", ">= 0"),
     ParamSpec("seed", 0, "random seed (same seed, same data -> same numbers)", ">= 0"),
-    ParamSpec("workers", 1, "parallel AutoML workers", ">= 1"),
+    ParamSpec("workers", 1, "parallel AutoML workers (-1 = all cores)", ">= 1 or -1"),
     ParamSpec("dask_scheduler", "",
               "optional Dask scheduler address (e.g. tcp://host:8786) for the AutoML; "
               "empty = local"),
@@ -147,6 +147,8 @@ def validate_parameter(name: str, value: Any, *, startup: bool = False) -> str |
     if name in _CHOICES:
         if value not in _CHOICES[name]:
             return f"{name} must be one of {', '.join(_CHOICES[name])}, got {value!r}"
+    elif name == "workers" and value == -1:
+        return None
     elif name in _POSITIVE_INT:
         if isinstance(value, bool) or not isinstance(value, int) or value < _POSITIVE_INT[name]:
             return f"{name} must be an integer >= {_POSITIVE_INT[name]}, got {value!r}"

@@ -495,6 +495,9 @@ class CompensationNode(Node):
                          "encoder_nonfinite": cs["encoder_nonfinite"],
                          "encoder_duplicate": cs["encoder_duplicate"]},
             "errors": cs["errors"] + self._counts["publish_errors"],
+            "stream": {k: cs[k] for k in ("time_jumps", "epochs", "encoder_in", "forced",
+                                          "outside_before", "outside_after",
+                                          "outside_no_track")},
             "last_error": self.comp.last_error or self._last_reject,
             "qos": [s.describe() for s in self._subs],
         }
