@@ -299,6 +299,12 @@ class ProfileStore:
     def stamps(self) -> np.ndarray:
         return np.array(self._stamp, dtype=np.int64)
 
+    def profile(self, k: int, frame_id: str | None = None) -> ParsedProfile:
+        """Profile k as it was appended (the frame is the store's first one unless given)."""
+        frame = frame_id or (next(iter(self.frames)) if self.frames else "lds")
+        return ParsedProfile(self._x[k], self._z[k], self._pix[k], self._h[k], self._w[k],
+                             self._stamp[k], frame)
+
     @property
     def last_stamp(self) -> int | None:
         return self._stamp[-1] if self._stamp else None
@@ -408,6 +414,11 @@ class CaptureBuffer:
         self.counts = {"profiles_rejected": 0, "profiles_full": 0, "encoders_rejected": 0,
                        "encoders_nonfinite": 0, "encoders_duplicate": 0, "time_jumps": 0}
         self.last_error: str | None = None
+        #: optional :class:`iabc_ros.spool.CaptureSpool`: every buffered profile and encoder
+        #: sample, start / stop and clear are written to it as they happen
+        self.spool: Any = None
+        #: incremented by clear() (a job can tell whether the buffer it froze is still there)
+        self.generation = 0
 
     def set_axis_names(self, axis_names: Sequence[str]) -> None:
         self.mapper = AxisMapper(axis_names)
@@ -420,19 +431,23 @@ class CaptureBuffer:
         self.capturing = True
         self._tail_open = False
         self.n_segments += 1
+        if self.spool is not None:
+            self.spool.start()
         if self._ring:
             newest = self._ring[-1][0]
             lo = newest - int(self.preroll_s * 1e9)
             last = self.encoders.last_stamp
             for t, p in self._ring:
                 if t >= lo and (last is None or t > last):
-                    self.encoders.add(t, p)
+                    self._store_encoder(t, p)
 
     def stop(self) -> None:
         if not self.capturing:
             return
         self.capturing = False
         self._tail_open = self.profiles.n_profiles > 0
+        if self.spool is not None:
+            self.spool.stop()
 
     def clear(self) -> None:
         self.profiles.clear()
@@ -441,6 +456,48 @@ class CaptureBuffer:
         self.n_segments = 1 if self.capturing else 0
         self.counts = dict.fromkeys(self.counts, 0)
         self.last_error = None
+        self.generation += 1
+        if self.spool is not None:
+            self.spool.reset()
+            if self.capturing:
+                self.spool.start()
+
+    def _store_encoder(self, stamp_ns: int, pos: tuple) -> str:
+        st = self.encoders.add(stamp_ns, pos)
+        if st == "ok" and self.spool is not None:
+            self.spool.encoder(stamp_ns, pos)
+        return st
+
+    def restore(self, profiles: Sequence[ParsedProfile],
+                encoders: Sequence[tuple[int, Any]], segments: int = 1) -> None:
+        """Put a recovered capture (from the spool) into the empty buffer, not capturing;
+        a later start() appends a new segment to it as usual. Nothing is re-spooled."""
+        spool, self.spool = self.spool, None
+        try:
+            self.clear()
+            for prof in profiles:
+                self.profiles.append(prof)
+            for t, p in encoders:
+                self.encoders.add(int(t), tuple(float(v) for v in p))
+            self.n_segments = int(segments)
+            self.capturing = False
+            self._tail_open = False
+        finally:
+            self.spool = spool
+
+    def respool(self, skip_profiles: int = 0, skip_encoders: int = 0) -> None:
+        """Rewrite the spool with the buffer's profiles / encoder samples beyond the first
+        ``skip_*`` (after a calibration of those: what was captured since is kept)."""
+        if self.spool is None:
+            return
+        self.spool.reset()
+        for k in range(skip_profiles, self.profiles.n_profiles):
+            self.spool.profile(self.profiles.profile(k))
+        t, p = self.encoders.stamps(), self.encoders.positions_m()
+        for k in range(skip_encoders, t.shape[0]):
+            self.spool.encoder(int(t[k]), tuple(p[k]))
+        if self.capturing:
+            self.spool.start()
 
     @property
     def empty(self) -> bool:
@@ -455,6 +512,8 @@ class CaptureBuffer:
             self.counts["profiles_full"] += 1
             return False
         self.profiles.append(prof)
+        if self.spool is not None:
+            self.spool.profile(prof)
         return True
 
     def reject_profile(self, reason: str) -> None:
@@ -495,7 +554,7 @@ class CaptureBuffer:
         self._ring_store.set(stamp_ns, pos)
         self._ring.append((stamp_ns, pos))
         if self.capturing or self._tail_open:
-            st2 = self.encoders.add(stamp_ns, pos)
+            st2 = self._store_encoder(stamp_ns, pos)
             if st2 != "ok":
                 self.counts["encoders_rejected"] += 1
                 self.last_error = ("the encoder clock went back in time during the capture "
