@@ -18,6 +18,13 @@ Services (std_srvs/Trigger)
     ``~/start_capture``, ``~/stop_capture``, ``~/clear``, ``~/calibrate``, ``~/cancel``,
     ``~/save_capture``
 
+Capture spool: while capturing, every buffered profile and encoder sample is appended to
+``<spool_dir>/<node name>.spool`` (default ``spool_dir`` = ``<output_dir>/spool``; see
+:mod:`iabc_ros.spool`). A node that was killed finds its capture there when it starts
+again (not capturing; ``~/status`` ``spool.recovered`` says what was recovered); a torn
+last record is dropped. The spool is emptied by ``~/clear`` and after a successful
+calibration (what was captured while the job ran is kept); ``spool:=false`` turns it off.
+
 Output directory: every calibration is written to ``<output_dir>/calibration_<UTC time>``
 (``save_outcome``), and the symlink ``<output_dir>/latest`` is switched to it atomically,
 so a compensation node with ``calibration:=<output_dir>/latest`` picks it up on
@@ -132,6 +139,12 @@ PARAMS = [
     ParamSpec("qos_depth", 10_000, "input queue depth (messages)", ">= 10", read_only=True),
     ParamSpec("status_rate", 1.0, "~/status and /diagnostics rate (Hz)", "> 0",
               read_only=True),
+    ParamSpec("spool", True,
+              "spool the capture to disk as it is buffered (recovered after a crash)",
+              read_only=True),
+    ParamSpec("spool_dir", "",
+              "directory of the capture spool <node name>.spool; empty = <output_dir>/spool",
+              read_only=True),
 ]
 
 _CHOICES = {"preset": PRESETS, "residual": ("tls", "lls"), "loss": ("linear", "huber"),
@@ -187,7 +200,7 @@ def validate_parameter(name: str, value: Any, *, startup: bool = False) -> str |
         if len(v) not in (0, 6) or not all(is_finite(x) for x in v):
             return "preview_hand_eye must be empty or [tx, ty, tz (m), a, b, c (rad)]"
     elif name in ("output_dir", "dask_scheduler", "workpiece_frame", "profile_topic",
-                  "encoder_topic"):
+                  "encoder_topic", "spool_dir"):
         if not isinstance(value, str):
             return f"{name} must be a string"
         if name == "workpiece_frame" and not value:
@@ -236,6 +249,10 @@ class CalibrationNode(Node):
         self._closing = False
         self._last_status_pub = 0.0
         self._job_started = 0.0
+        self._job_frozen: tuple[int, int, int] | None = None  # generation, profiles, encoders
+        self._spool_recovered: dict | None = None
+        self._spool_error: str | None = None
+        self._open_spool()
 
         self._srv_group = MutuallyExclusiveCallbackGroup()
         self._timer_group = MutuallyExclusiveCallbackGroup()
@@ -273,8 +290,72 @@ class CalibrationNode(Node):
         self.get_logger().info(
             f"ready: profiles on {self.p['profile_topic']}, encoders on "
             f"{self.p['encoder_topic']} (axes {', '.join(self.p['axis_names'])}), output in "
-            f"{self.output_dir}")
+            f"{self.output_dir}, capture spool "
+            f"{self.capture.spool.path if self.capture.spool is not None else 'off'}")
         self.publish_status(force=True)
+
+    # ------------------------------------------------------------------ spool
+    @property
+    def spool_path(self) -> Path:
+        d = self.p["spool_dir"] or str(self.output_dir / "spool")
+        name = self.get_fully_qualified_name().strip("/").replace("/", "__") or NODE_NAME
+        return Path(os.path.expanduser(d)) / f"{name}.spool"
+
+    def _open_spool(self) -> None:
+        """Recover a capture left in the spool by a previous run, then append to it."""
+        from ..spool import CaptureSpool, SpoolError, read_spool
+
+        if not self.p["spool"]:
+            return
+        path = self.spool_path
+        log = self.get_logger()
+        contents = None
+        if path.exists():
+            try:
+                contents = read_spool(path)
+            except (SpoolError, OSError) as exc:
+                bad = path.with_name(f"{path.name}.unreadable-{_utc_stamp()}")
+                try:
+                    os.replace(path, bad)
+                    log.error(f"capture spool not readable ({exc}); kept as {bad}")
+                except OSError:
+                    log.error(f"capture spool not readable ({exc})")
+        if contents is not None and not contents.empty:
+            self.capture.restore(contents.profiles, contents.encoders,
+                                 max(contents.segments, 1))
+            self._spool_recovered = contents.summary()
+            msg = (f"recovered the capture from {path}: {len(contents.profiles)} profiles, "
+                   f"{contents.n_points} points, {len(contents.encoders)} encoder samples"
+                   + (" (the node stopped while capturing)" if contents.capturing else ""))
+            if contents.dropped_bytes:
+                msg += (f"; {contents.dropped_bytes} bytes after the last complete record "
+                        f"dropped ({contents.problem})")
+            if contents.header.get("axis_names") not in (None, list(self.p["axis_names"])):
+                msg += f"; spooled with axis_names {contents.header['axis_names']}"
+            log.warning(msg)
+        spool = CaptureSpool(path, {"node": self.get_fully_qualified_name(),
+                                    "axis_names": list(self.p["axis_names"]),
+                                    "profile_topic": self.p["profile_topic"],
+                                    "encoder_topic": self.p["encoder_topic"]})
+        try:
+            if contents is not None and contents.good_bytes:
+                spool.open(keep_bytes=contents.good_bytes, records=contents.records)
+            else:
+                spool.open()
+        except SpoolError as exc:
+            self._spool_error = str(exc)
+            log.error(f"{exc}; capturing without a spool")
+            return
+        self.capture.spool = spool
+
+    def _spool_status(self) -> dict:
+        sp = self.capture.spool
+        st = sp.status() if sp is not None else {"path": None, "active": False,
+                                                  "error": self._spool_error}
+        if not self.p["spool"]:
+            st["error"] = "disabled (spool:=false)"
+        st["recovered"] = self._spool_recovered
+        return st
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -319,7 +400,7 @@ class CalibrationNode(Node):
     @safe_callback
     def _on_profile(self, raw: bytes) -> None:
         try:
-            prof = parse_profile(decode_pointcloud2(raw))
+            prof = parse_profile(decode_pointcloud2(raw), allow_empty=False)
         except (CloudError, ValueError, TypeError) as exc:
             with self._lock:
                 self._received["profiles"] += 1
@@ -428,6 +509,7 @@ class CalibrationNode(Node):
                               if self._job_running() else None),
                 "qos": [s.describe() for s in self._subs],
                 "sphere_radius_m": self.p["sphere_radius"] or None,
+                "spool": self._spool_status(),
             }
         return st
 
@@ -456,6 +538,8 @@ class CalibrationNode(Node):
         elif any(drops[k] for k in ("profiles_buffer_full", "profiles_malformed",
                                     "encoders_rejected")):
             level, msg = "warn", f"{st['state']}: messages refused (see drops)"
+        elif st["spool"]["error"] and self.p["spool"]:
+            level, msg = "warn", f"{st['state']}: {st['spool']['error']}"
         elif any(not q["reliability"] == "reliable" for q in st["qos"]):
             level, msg = "warn", f"{st['state']}: best-effort input (may lose messages)"
         if st["state"] == "calibrating":
@@ -472,6 +556,9 @@ class CalibrationNode(Node):
 
     @safe_callback
     def _on_timer(self) -> None:
+        sp = self.capture.spool
+        if sp is not None:
+            sp.sync()  # fsync at most every second (SIGKILL loses nothing written anyway)
         self.publish_status(force=True)
 
     # ------------------------------------------------------------------ services
@@ -566,6 +653,7 @@ class CalibrationNode(Node):
             profiles, encoders = self.capture.frozen()
             params = dict(self.p)
             capture_bag = self._capture_bag
+            self._job_frozen = (self.capture.generation, profiles.n_profiles, len(encoders))
             self._cancel = threading.Event()
             self._progress = {"fraction": 0.0, "stage": "starting", "message": ""}
             self._last_error = None
@@ -676,6 +764,7 @@ class CalibrationNode(Node):
                       "summary": getattr(outcome, "summary", None)}
             with self._lock:
                 self._last_output = str(path)
+                self._retire_spooled()
         except Cancelled:
             state = "cancelled"
             result = {"success": False, "error": "cancelled"}
@@ -718,6 +807,16 @@ class CalibrationNode(Node):
         self.publish_status(force=True)
         if state == "done" and points is not None:
             self._visualise_calibrated(points, Path(result["output_dir"]), params)
+
+    def _retire_spooled(self) -> None:
+        """After a successful calibration: the calibrated part of the buffer leaves the
+        spool (it stays in memory for ~/save_capture); what came since is kept."""
+        frozen = self._job_frozen
+        if self.capture.spool is None or frozen is None:
+            return
+        if self.capture.generation == frozen[0]:  # not cleared while the job ran
+            self.capture.respool(skip_profiles=frozen[1], skip_encoders=frozen[2])
+        self._spool_recovered = None
 
     @staticmethod
     def _link_latest(root: Path, target: Path) -> None:
@@ -816,6 +915,9 @@ class CalibrationNode(Node):
             self._job.join(timeout=10.0)
         self._reader.stop()
         self._closing = True
+        with self._lock:
+            if self.capture.spool is not None:
+                self.capture.spool.close()
 
 
 def main(args: list[str] | None = None) -> int:

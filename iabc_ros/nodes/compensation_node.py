@@ -386,7 +386,7 @@ class CompensationNode(Node):
         recv = time.monotonic()
         self._rate_in.add()
         try:
-            prof = parse_profile(decode_pointcloud2(raw))
+            prof = parse_profile(decode_pointcloud2(raw), allow_empty=False)
         except (CloudError, ValueError, TypeError) as exc:
             self._counts["rejected_messages"] += 1
             self._last_reject = f"malformed PointCloud2 refused: {exc}"
