@@ -7,7 +7,9 @@
 Sections (each prints a header line "== <name> ==" and a few lines of figures):
 
 1. kernel1      Kernel 1 (closed form + analytic-Jacobian TRF) at 250 k / 2.5 M (/ 25 M) points:
-                wall time and peak RSS, one subprocess per size (``resource`` maxrss).
+                wall time and peak RSS, one subprocess per size (``resource`` maxrss); above
+                500 k points the two-stage path (TRF on 250 k, then chunked Gauss-Newton on
+                all points; ``kernel1`` docstring), the number of full passes is printed.
                 Against it, the paper's approach at 250 k: scipy ``least_squares`` with a
                 finite-difference ('2-point') Jacobian, method 'trf', from random initial
                 guesses (one per seed); a run whose TLS RMSE is > 0.05 mm is NOK (paper's
@@ -137,7 +139,9 @@ def _k1_child(npz: str, n: int, mode: str, seed: int) -> dict:
             from iabc_ros.kernel1 import solve_hand_eye
 
             res = solve_hand_eye(xs, zs, p, radius=R)
-            out = {"rmse_mm": float(res.rmse), "nfev": int(res.nfev)}
+            out = {"rmse_mm": float(res.rmse), "nfev": int(res.nfev), "passes": int(res.stage2_passes),
+                   "std_errors": [float(v) for v in res.std_errors],
+                   "params": [float(v) for v in res.hand_eye.params]}
         else:
             out = _paper_solve(xs, zs, p, R, seed)
         wall = time.perf_counter() - t0
@@ -190,8 +194,9 @@ def section_kernel1(a, tmp: str, results: dict) -> None:
     for n in sizes:
         r = run_child([npz, str(n), "ours", "0"], timeout=3600)
         rows.append(r)
+        path = f"two-stage, {r['passes']} passes" if r["passes"] else "direct"
         print(f"  ours   N={n:>10,}  {r['wall_s']:7.2f} s  {n / r['wall_s'] / 1e6:6.2f} M pts/s  "
-              f"nfev {r['nfev']:3d}  rmse {r['rmse_mm'] * 1e3:6.2f} um  peak RSS {r['rss_peak_mb']:7.0f} MB "
+              f"nfev {r['nfev']:3d} ({path})  rmse {r['rmse_mm'] * 1e3:6.2f} um  peak RSS {r['rss_peak_mb']:7.0f} MB "
               f"(data {r['rss_data_mb']:.0f} MB, solver +{r['rss_peak_mb'] - r['rss_data_mb']:.0f} MB, "
               f"{(r['rss_peak_mb'] - r['rss_data_mb']) * 2**20 / n:.0f} B/pt)")
     n_paper = sizes[0]

@@ -27,6 +27,24 @@ so no rotation is excluded (a truth near ±π is not fenced off by a fixed (−�
 output angles are canonicalised (``b ∈ [−π/2, π/2]``, all in (−π, π]). The radius, when
 estimated, is bounded to [0.75 r, 1.25 r] like the paper. LM runs unbounded.
 
+Large N (two-stage path, N > ``DIRECT_MAX_POINTS``): holding the (N, 6) Jacobian and the
+solver's copies costs ~455 B/point (25 M points ≈ 11 GB). Instead: stage 1 runs the
+``least_squares`` solve above (same options, bounds, loss) on a seeded subsample of
+``STAGE1_POINTS``; stage 2 refines on **all** points by Gauss-Newton on the normal
+equations, evaluating residuals and Jacobian in chunks of ``CHUNK_POINTS`` and accumulating
+only JᵀWJ (k×k) and JᵀWe (k), so the working set is O(chunk) (≈ 8 B/point for the output
+residuals, plus the input). Huber loss: iteratively reweighted (W = min(1, f_scale/|e|),
+the same minimiser as scipy's robust loss); linear loss W = 1. Bounds: a step that leaves
+the TRF box is clipped to it (projected Gauss-Newton; the angle box is ±π wide, stage 1
+already lies well inside it); LM is unbounded as above. A step that raises the cost is
+halved (≤ 10 times). Stops when the step is below 1e-12 relative (scipy's ``xtol``) or the
+cost changes by < 1e-15 relative, at most ``MAX_STAGE2_PASSES`` passes. The standard errors
+and the condition number come from a final chunked pass at the solution that accumulates
+the R factor of the Jacobian (TSQR: QR of [R; J_chunk] per chunk), i.e. the same
+column-scaled QR + SVD as the direct path without the (N, k) matrix. float32 inputs are
+accepted and upcast per chunk (no full float64 copy); the closed form, stage 1 and every
+chunk compute in float64. The solution equals the direct path's to the solver tolerance.
+
 Quality: standard errors from ``s² (JᵀJ)⁻¹`` (statistical only — systematic sensor errors
 are not in them), the condition number of the column-scaled Jacobian, and an
 ``ill_conditioned`` flag with a reason. Sanity checks after the solve: TLS RMSE > 0.1 r → no
@@ -86,6 +104,15 @@ MAX_RADIUS_MISMATCH = 0.02
 MAX_TIME_OFFSET_CORRELATION = 0.999
 #: TRF bound of the time offset around its initial value, s (|δ − δ₀| ≤ this).
 MAX_TIME_OFFSET_STEP = 0.1
+#: Up to this many points the non-linear solve is one scipy ``least_squares`` call on all
+#: points (the "direct" path); above it, the two-stage chunked path (module docstring).
+DIRECT_MAX_POINTS = 500_000
+#: Points of the stage-1 subsample of the two-stage path.
+STAGE1_POINTS = 250_000
+#: Points per chunk of the chunked passes (temporaries ~40 arrays x CHUNK x 8 B ≈ 10 MB).
+CHUNK_POINTS = 32_768
+#: Most Gauss-Newton passes over all points in stage 2.
+MAX_STAGE2_PASSES = 30
 
 
 @dataclass
@@ -118,6 +145,8 @@ class Kernel1Result:
         time_offset_reason: why δ was not estimated ('' when it was or was not requested).
         time_offset_correlation: multiple correlation of δ with the six hand-eye parameters
             (nan when not computed); ≥ ``MAX_TIME_OFFSET_CORRELATION`` → not observable.
+        stage2_passes: passes over all points of the two-stage path's stage 2 (incl. the
+            final covariance pass; 0 = direct path, one ``least_squares`` on all points).
         covariance / std_errors: with δ estimated the covariance is (7, 7) (or (8, 8) with
             the radius), δ last; ``std_errors`` stays the hand-eye (+ radius) part.
     """
@@ -147,6 +176,7 @@ class Kernel1Result:
     time_offset_observable: bool | None = None
     time_offset_reason: str = ""
     time_offset_correlation: float = float("nan")
+    stage2_passes: int = 0
 
     def summary(self) -> dict:
         """Plain-dict summary (floats / lists) for logs, JSON and YAML."""
@@ -194,10 +224,20 @@ def _canonical_angles(angles: np.ndarray) -> np.ndarray:
     return matrix_to_euler_xyz(euler_xyz_to_matrix(wrap_angle(angles)))
 
 
+def _as_float(a) -> np.ndarray:
+    """float32 stays float32 (upcast later, per chunk or after subsampling); else float64."""
+    a = np.asarray(a)
+    return a if a.dtype == np.float32 else np.asarray(a, dtype=np.float64)
+
+
+def _f64(a) -> np.ndarray:
+    return np.asarray(a, dtype=np.float64)
+
+
 def _validate(x_s, z_s, tool_position, radius, center):
-    x_s = np.asarray(x_s, dtype=np.float64).ravel()
-    z_s = np.asarray(z_s, dtype=np.float64).ravel()
-    p = np.asarray(tool_position, dtype=np.float64)
+    x_s = _as_float(x_s).ravel()
+    z_s = _as_float(z_s).ravel()
+    p = _as_float(tool_position)
     if p.ndim != 2 or p.shape[1] != 3:
         raise CalibrationError(f"kernel 1: tool_position must be (N, 3), got {p.shape}")
     n = x_s.shape[0]
@@ -244,6 +284,7 @@ def closed_form_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.nda
     if n > max_points:
         idx = np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
         x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
+    x_s, z_s, p = _f64(x_s), _f64(z_s), _f64(p)
     pc = p - c
     m = pc.mean(axis=0)
     pp = pc - m                       # unknown becomes u' = t + m
@@ -415,6 +456,167 @@ def _covariance(J: np.ndarray, res: np.ndarray) -> tuple[np.ndarray, float]:
     return cov, cond
 
 
+def _covariance_from_r(Rf: np.ndarray, ss: float, n: int) -> tuple[np.ndarray, float]:
+    """:func:`_covariance` from the R factor of J (TSQR) and ``ss = Σ e²``: the column norms
+    of R are those of J, so ``R / scale`` is the R factor of the column-scaled Jacobian."""
+    k = Rf.shape[1]
+    scale = np.sqrt(np.einsum("ij,ij->j", Rf, Rf))
+    scale = np.where(scale > 0, scale, 1.0)
+    _, sv, Vt = np.linalg.svd(Rf / scale)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    s2 = float(ss) / max(n - k, 1)
+    with np.errstate(divide="ignore", over="ignore"):
+        inv = np.where(sv > 0, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, np.inf)
+        cov_s = (Vt.T * inv) @ Vt
+    cov = s2 * cov_s / np.outer(scale, scale)
+    return cov, cond
+
+
+class _ChunkedModel:
+    """The residuals and Jacobian of :class:`_Model`, evaluated chunk by chunk over all N
+    points; a pass accumulates only k×k / k sums (no (N, k) or (N, 3) temporaries).
+
+    Inputs are referenced, not copied (float32 allowed: each chunk is upcast to float64)."""
+
+    def __init__(self, x_s, z_s, p, center, radius, residual, estimate_radius,
+                 velocity=None, dt0=0.0, chunk: int | None = None):
+        self.x_s, self.z_s, self.p = x_s, z_s, p
+        self.c = np.asarray(center, dtype=np.float64)
+        self.radius = radius
+        self.residual = residual
+        self.est_r = estimate_radius
+        self.vel = velocity
+        self.est_dt = velocity is not None
+        self.k_dt = 7 if estimate_radius else 6
+        self.k = 6 + int(estimate_radius) + int(self.est_dt)
+        self.dt0 = float(dt0)
+        self.n = x_s.shape[0]
+        self.chunk = int(CHUNK_POINTS if chunk is None else chunk)
+
+    def _chunk(self, x, R, dR, sl):
+        xs = _f64(self.x_s[sl])
+        zs = _f64(self.z_s[sl])
+        pc = _f64(self.p[sl])
+        c = self.c
+        v0 = pc[:, 0] + (x[0] - c[0]) + xs * R[0, 0] + zs * R[0, 2]
+        v1 = pc[:, 1] + (x[1] - c[1]) + xs * R[1, 0] + zs * R[1, 2]
+        v2 = pc[:, 2] + (x[2] - c[2]) + xs * R[2, 0] + zs * R[2, 2]
+        if self.est_dt:
+            vel = _f64(self.vel[sl])
+            s = x[self.k_dt] - self.dt0
+            v0 = v0 + s * vel[:, 0]
+            v1 = v1 + s * vel[:, 1]
+            v2 = v2 + s * vel[:, 2]
+        d = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        r = x[6] if self.est_r else self.radius
+        tls = d - r
+        if self.residual == "tls":
+            e = tls
+            inv = 1.0 / np.where(d > 0, d, 1.0)
+            g0, g1, g2 = v0 * inv, v1 * inv, v2 * inv
+        else:
+            e = d * d - r * r
+            g0, g1, g2 = 2.0 * v0, 2.0 * v1, 2.0 * v2
+        J = np.empty((d.shape[0], self.k), order="F")
+        J[:, 0], J[:, 1], J[:, 2] = g0, g1, g2
+        for k in range(3):
+            a = dR[k][:, 0]
+            b = dR[k][:, 2]
+            J[:, 3 + k] = (xs * (g0 * a[0] + g1 * a[1] + g2 * a[2])
+                           + zs * (g0 * b[0] + g1 * b[1] + g2 * b[2]))
+        if self.est_r:
+            J[:, 6] = -1.0 if self.residual == "tls" else -2.0 * x[6]
+        if self.est_dt:
+            J[:, self.k_dt] = g0 * vel[:, 0] + g1 * vel[:, 1] + g2 * vel[:, 2]
+        return e, J, tls
+
+    def accumulate(self, x, huber_scale: float | None = None, tls_out: np.ndarray | None = None,
+                   qr: bool = False):
+        """One pass over all points at x → (cost, JᵀWJ, JᵀWe, Σe², R of J or None).
+
+        cost = ½ Σ e² (linear) or scipy's Huber cost ½ Σ ρ (``huber_scale`` = f_scale in
+        the residual's unit); W = IRLS Huber weights (1 for linear). ``tls_out`` (N,)
+        receives the TLS residuals; ``qr`` accumulates the R factor of the unweighted J."""
+        R, dR = rotation_derivatives(x[3:6])
+        k = self.k
+        A = np.zeros((k, k))
+        b = np.zeros(k)
+        cost = 0.0
+        ss = 0.0
+        Rf = None
+        for i in range(0, self.n, self.chunk):
+            sl = slice(i, min(i + self.chunk, self.n))
+            e, J, tls = self._chunk(x, R, dR, sl)
+            if tls_out is not None:
+                tls_out[sl] = tls
+            e2 = float(e @ e)
+            ss += e2
+            if huber_scale is None:
+                cost += 0.5 * e2
+                A += J.T @ J
+                b += J.T @ e
+            else:
+                fs = huber_scale
+                ae = np.abs(e)
+                inl = ae <= fs
+                w = np.where(inl, 1.0, fs / np.where(inl, 1.0, ae))
+                cost += 0.5 * float(np.sum(np.where(inl, e * e, 2.0 * fs * ae - fs * fs)))
+                Jw = J * w[:, None]
+                A += Jw.T @ J
+                b += Jw.T @ e
+            if qr:
+                Rc = np.linalg.qr(J, mode="r")
+                Rf = Rc if Rf is None else np.linalg.qr(np.vstack([Rf, Rc]), mode="r")
+        return cost, A, b, ss, Rf
+
+
+def _gn_step(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Gauss-Newton step of the normal equations A dx = −b (column-equilibrated, lstsq)."""
+    dscale = np.sqrt(np.clip(np.diag(A), 0.0, None))
+    dscale = np.where(dscale > 0, dscale, 1.0)
+    As = A / np.outer(dscale, dscale)
+    sol = np.linalg.lstsq(As, -b / dscale, rcond=1e-15)[0]
+    return sol / dscale
+
+
+def _refine_all_points(model: _ChunkedModel, x0: np.ndarray, lb: np.ndarray | None,
+                       ub: np.ndarray | None, huber_scale: float | None,
+                       xtol: float = 1e-12, ftol: float = 1e-12) -> tuple[np.ndarray, int]:
+    """Stage 2 of the two-stage path (module docstring) → (x, passes over all points)."""
+    x = np.asarray(x0, dtype=np.float64).copy()
+    cost, A, b, _, _ = model.accumulate(x, huber_scale)
+    passes = 1
+    while passes < MAX_STAGE2_PASSES:
+        dx = _gn_step(A, b)
+        if not np.all(np.isfinite(dx)):
+            break
+        accepted = False
+        converged = False
+        for _ in range(10):
+            x_new = x + dx
+            if lb is not None:
+                x_new = np.clip(x_new, lb, ub)
+            if np.linalg.norm(x_new - x) <= xtol * (xtol + np.linalg.norm(x)):
+                converged = True
+                break
+            cost_n, A_n, b_n, _, _ = model.accumulate(x_new, huber_scale)
+            passes += 1
+            # the sum of N squares carries round-off ~1e-16 sqrt(N): tolerate that much
+            if cost_n <= cost * (1.0 + 1e-13):
+                accepted = True
+                break
+            dx = 0.5 * dx
+            if passes >= MAX_STAGE2_PASSES:
+                break
+        if converged or not accepted:
+            break
+        dcost = cost - cost_n
+        x, cost, A, b = x_new, cost_n, A_n, b_n
+        if abs(dcost) <= ftol * cost:
+            break
+    return x, passes
+
+
 @single_thread_blas
 def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, *,
                    radius: float, center=(0.0, 0.0, 0.0), init: HandEye | None = None,
@@ -423,7 +625,8 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
                    max_nfev: int | None = 200, check_radius: bool = True,
                    seed: int = 0, tool_velocity: np.ndarray | None = None,
                    estimate_time_offset: bool = False,
-                   time_offset_init: float = 0.0) -> Kernel1Result:
+                   time_offset_init: float = 0.0,
+                   direct_max_points: int | None = None) -> Kernel1Result:
     """Solve the hand-eye parameters from sphere scans (Kernel 1).
 
     Args:
@@ -449,6 +652,8 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
             the six-parameter solution at δ = ``time_offset_init`` is returned with
             ``time_offset_observable = False`` and the reason.
         time_offset_init: the offset (s) at which ``tool_position`` was interpolated.
+        direct_max_points: above this many points the two-stage chunked path is used
+            (module docstring); None → ``DIRECT_MAX_POINTS``.
     Returns:
         :class:`Kernel1Result`.
     Raises:
@@ -477,7 +682,7 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
     if estimate_time_offset:
         if tool_velocity is None:
             raise CalibrationError("kernel 1: estimate_time_offset needs the per-point tool_velocity")
-        vel = np.asarray(tool_velocity, dtype=np.float64)
+        vel = _as_float(tool_velocity)
         if vel.shape != (n, 3):
             raise CalibrationError(f"kernel 1: tool_velocity must be ({n}, 3), got {vel.shape}")
         if not np.all(np.isfinite(vel)):
@@ -497,15 +702,24 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
             raise CalibrationError("kernel 1: the initial hand-eye contains NaN or Inf")
         init_source = "given"
 
-    def nonlinear(x_he: np.ndarray, velocity):
-        model = _Model(x_s, z_s, p, c, radius, residual, estimate_radius, velocity, dt0)
-        x0 = np.asarray(x_he, dtype=np.float64)
-        if estimate_radius:
-            x0 = np.concatenate([x0, [radius]])
-        if velocity is not None:
-            x0 = np.concatenate([x0, [dt0]])
+    n_direct = DIRECT_MAX_POINTS if direct_max_points is None else int(direct_max_points)
+    two_stage = n > n_direct
+    if not two_stage:
+        x_s, z_s, p = _f64(x_s), _f64(z_s), _f64(p)
+        vel = None if vel is None else _f64(vel)
+    k_dt = 7 if estimate_radius else 6
+    f_scale_res = f_scale if residual == "tls" else f_scale * 2.0 * radius
+
+    def canonical(x):
+        # canonicalise the angles (same rotation; the covariance refers to the final triple)
+        ang = _canonical_angles(x[3:6])
+        x[3:6] = ang if not np.allclose(wrap_angle(ang - x[3:6]), 0.0, atol=1e-12) else wrap_angle(x[3:6])
+        return x
+
+    def least_squares_solve(model, x0):
         kw: dict = dict(jac=model.jac, method=method, x_scale="jac", max_nfev=max_nfev,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        lb = ub = None
         if method == "trf":
             lb = np.full(x0.size, -np.inf)
             ub = np.full(x0.size, np.inf)
@@ -513,25 +727,49 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
             ub[3:6] = x0[3:6] + np.pi
             if estimate_radius:
                 lb[6], ub[6] = 0.75 * radius, 1.25 * radius
-            if velocity is not None:
-                lb[model.k_dt], ub[model.k_dt] = dt0 - MAX_TIME_OFFSET_STEP, dt0 + MAX_TIME_OFFSET_STEP
-            kw.update(bounds=(lb, ub), loss=loss,
-                      f_scale=f_scale if residual == "tls" else f_scale * 2.0 * radius)
+            if model.est_dt:
+                lb[k_dt], ub[k_dt] = dt0 - MAX_TIME_OFFSET_STEP, dt0 + MAX_TIME_OFFSET_STEP
+            kw.update(bounds=(lb, ub), loss=loss, f_scale=f_scale_res)
         sol = least_squares(model.fun, x0, **kw)
-        x = sol.x.copy()
-        # canonicalise the angles (same rotation; the covariance refers to the final triple)
-        ang = _canonical_angles(x[3:6])
-        x[3:6] = ang if not np.allclose(wrap_angle(ang - x[3:6]), 0.0, atol=1e-12) else wrap_angle(x[3:6])
-        # quality: covariance from the Jacobian of the minimised residual at the solution
-        cov, cond = _covariance(model.jac(x), model.fun(x))
-        return model, x, cov, cond, int(sol.nfev)
+        return sol, lb, ub
 
-    model, x, cov, cond, nfev = nonlinear(init_he.params, vel)
+    def nonlinear(x_he: np.ndarray, velocity):
+        """→ (x, cov, cond, nfev, TLS residuals (N,), stage-2 passes (0 = direct path))."""
+        x0 = np.asarray(x_he, dtype=np.float64)
+        if estimate_radius:
+            x0 = np.concatenate([x0, [radius]])
+        if velocity is not None:
+            x0 = np.concatenate([x0, [dt0]])
+        if not two_stage:
+            model = _Model(x_s, z_s, p, c, radius, residual, estimate_radius, velocity, dt0)
+            sol, _, _ = least_squares_solve(model, x0)
+            x = canonical(sol.x.copy())
+            # quality: covariance from the Jacobian of the minimised residual at the solution
+            cov, cond = _covariance(model.jac(x), model.fun(x))
+            return x, cov, cond, int(sol.nfev), model.tls(x), 0
+        # stage 1: the same solve on a seeded subsample (float64 copies of STAGE1_POINTS)
+        idx = np.sort(np.random.default_rng(seed + 2).choice(n, size=min(STAGE1_POINTS, n), replace=False))
+        sub = _Model(_f64(x_s[idx]), _f64(z_s[idx]), _f64(p[idx]), c, radius, residual, estimate_radius,
+                     None if velocity is None else _f64(velocity[idx]), dt0)
+        sol, lb, ub = least_squares_solve(sub, x0)
+        del sub, idx
+        # stage 2: Gauss-Newton on all points, chunked normal equations
+        cm = _ChunkedModel(x_s, z_s, p, c, radius, residual, estimate_radius, velocity, dt0)
+        huber = f_scale_res if (method == "trf" and loss == "huber") else None
+        x, passes = _refine_all_points(cm, sol.x, lb, ub, huber)
+        x = canonical(x)
+        tls = np.empty(n)
+        _, _, _, ss, Rf = cm.accumulate(x, None, tls_out=tls, qr=True)
+        passes += 1
+        cov, cond = _covariance_from_r(Rf, ss, n)
+        return x, cov, cond, int(sol.nfev) + passes, tls, passes
+
+    x, cov, cond, nfev, tls, passes = nonlinear(init_he.params, vel)
     dt = dt0
     dt_std = float("nan")
     dt_corr = float("nan")
     if vel is not None:
-        k = model.k_dt
+        k = k_dt
         dt_corr = _multiple_correlation(cov, k, list(range(6)))
         dt_std = float(np.sqrt(max(cov[k, k], 0.0)))
         if not np.isfinite(dt_corr) or dt_corr > MAX_TIME_OFFSET_CORRELATION or not np.isfinite(dt_std):
@@ -540,8 +778,9 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
                          f"(multiple correlation {dt_corr:.6f} > {MAX_TIME_OFFSET_CORRELATION}); "
                          f"the motion must change direction during the scan")
             # re-solve without δ, from the 7-parameter hand-eye (a valid starting point)
-            model, x, cov, cond, nfev2 = nonlinear(x[:6], None)
+            x, cov, cond, nfev2, tls, passes2 = nonlinear(x[:6], None)
             nfev += nfev2
+            passes += passes2
             vel = None
             dt_std = float("nan")
         else:
@@ -550,11 +789,9 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
             dt_reason = ""
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     std_he = std[: 6 + int(estimate_radius)]
-    tls = model.tls(x)
     rmse = float(np.sqrt(np.mean(tls * tls)))
     r_used = float(x[6]) if estimate_radius else radius
     he = HandEye(x[:3].copy(), x[3:6].copy())
-    p_eff = p if vel is None else p + vel * (dt - dt0)
 
     # sanity: a sphere must be in view and the radius must be right
     if not np.isfinite(rmse) or rmse > 0.1 * r_used:
@@ -564,7 +801,8 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
     free_r = float("nan")
     reasons = []
     if check_radius and not estimate_radius:
-        free_r, free_std = _free_radius(x_s, z_s, p_eff, c, radius, he, seed)
+        free_r, free_std = _free_radius(x_s, z_s, p, c, radius, he, seed,
+                                        velocity=vel, shift=dt - dt0)
         if np.isfinite(free_r) and free_std < 0.2 * MAX_RADIUS_MISMATCH * radius:
             if abs(free_r - radius) > MAX_RADIUS_MISMATCH * radius:
                 raise CalibrationError(
@@ -590,7 +828,7 @@ def solve_hand_eye(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
         time_offset_s=float(dt), time_offset_std_s=dt_std,
         time_offset_estimated=bool(dt_observable) and estimate_time_offset,
         time_offset_observable=dt_observable, time_offset_reason=dt_reason,
-        time_offset_correlation=dt_corr)
+        time_offset_correlation=dt_corr, stage2_passes=passes)
 
 
 def _multiple_correlation(cov: np.ndarray, k: int, others: list[int]) -> float:
@@ -616,12 +854,18 @@ def _multiple_correlation(cov: np.ndarray, k: int, others: list[int]) -> float:
     return float(np.sqrt(max(0.0, 1.0 - 1.0 / max(inv00, 1.0))))
 
 
-def _free_radius(x_s, z_s, p, c, radius, he, seed, max_points=20000):
-    """Refit (t, a, b, c, r) from the solution on a subsample → (r, std of r)."""
+def _free_radius(x_s, z_s, p, c, radius, he, seed, max_points=20000, velocity=None, shift=0.0):
+    """Refit (t, a, b, c, r) from the solution on a subsample → (r, std of r).
+
+    The tool positions are ``p + velocity * shift`` (the solved time offset) when given."""
     n = x_s.shape[0]
     if n > max_points:
         idx = np.random.default_rng(seed + 1).choice(n, size=max_points, replace=False)
         x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
+        velocity = None if velocity is None else velocity[idx]
+    x_s, z_s, p = _f64(x_s), _f64(z_s), _f64(p)
+    if velocity is not None:
+        p = p + _f64(velocity) * shift
     model = _Model(x_s, z_s, p, c, radius, "tls", True)
     x0 = np.concatenate([he.params, [radius]])
     lb = np.full(7, -np.inf)

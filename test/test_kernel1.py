@@ -188,3 +188,65 @@ def test_no_sphere_in_view():
     s = scan(Plane((0, 0, 5), (0, 0.1, 1)), p, HE_A, n_pixels=60, noise=0.002)
     with pytest.raises(CalibrationError, match="no sphere in view"):
         solve_hand_eye(s.x_s, s.z_s, s.tool_position, radius=10.0)
+
+
+# ---------------------------------------------------------------- two-stage (large N) path
+
+@pytest.fixture
+def small_stages(monkeypatch):
+    """Make the two-stage path run on a test-sized scan: stage 1 on 2000 points, chunks of 1000."""
+    from iabc_ros import kernel1
+
+    monkeypatch.setattr(kernel1, "STAGE1_POINTS", 2000)
+    monkeypatch.setattr(kernel1, "CHUNK_POINTS", 1000)
+
+
+@pytest.mark.parametrize("opts", [dict(), dict(residual="lls"), dict(loss="huber", f_scale=0.005),
+                                  dict(method="lm"), dict(residual="lls", method="lm"),
+                                  dict(estimate_radius=True, radius=10.3),
+                                  dict(estimate_radius=True, radius=10.3, method="lm")],
+                         ids=["tls", "lls", "huber", "lm", "lls-lm", "radius", "radius-lm"])
+def test_two_stage_path_equals_the_direct_solve(clean_scan, small_stages, opts):
+    s = clean_scan
+    kw = {"radius": 10.0, **opts}
+    a = solve_hand_eye(s.x_s, s.z_s, s.tool_position, **kw)
+    b = solve_hand_eye(s.x_s, s.z_s, s.tool_position, direct_max_points=1000, **kw)
+    assert a.stage2_passes == 0 and b.stage2_passes >= 2
+    np.testing.assert_allclose(b.hand_eye.params, a.hand_eye.params, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.std_errors, a.std_errors, rtol=1e-8)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-7, atol=1e-20)
+    assert b.condition_number == pytest.approx(a.condition_number, rel=1e-8)
+    assert b.rmse == pytest.approx(a.rmse, rel=1e-9)
+    np.testing.assert_allclose(b.residuals, a.residuals, rtol=0, atol=1e-9)
+    assert b.radius == pytest.approx(a.radius, abs=1e-9) and b.ill_conditioned == a.ill_conditioned
+
+
+def test_two_stage_path_float32_input_and_checks(clean_scan, small_stages):
+    s = clean_scan
+    ref = solve_hand_eye(s.x_s, s.z_s, s.tool_position, radius=10.0)
+    f32 = [np.asarray(v, dtype=np.float32) for v in (s.x_s, s.z_s, s.tool_position)]
+    r = solve_hand_eye(*f32, radius=10.0, direct_max_points=1000)
+    assert r.stage2_passes >= 2 and r.residuals.dtype == np.float64
+    # float32 quantisation of ~100 mm tool positions is ~4 nm; the solution moves < 1 nm
+    np.testing.assert_allclose(r.hand_eye.params, ref.hand_eye.params, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(r.std_errors, ref.std_errors, rtol=1e-3)
+    with pytest.raises(CalibrationError, match="wrong radius"):
+        solve_hand_eye(s.x_s, s.z_s, s.tool_position, radius=10.5, direct_max_points=1000)
+    tiny = solve_hand_eye(s.x_s, s.z_s, s.tool_position, radius=10.0, direct_max_points=1000,
+                          check_radius=False, init=HandEye(HE_B.translation + 0.3, HE_B.angles + 0.02))
+    np.testing.assert_allclose(tiny.hand_eye.params, ref.hand_eye.params, rtol=0, atol=1e-9)
+
+
+def test_two_stage_path_with_time_offset(small_stages):
+    from test_timeoffset import MS, cell
+
+    pts, m, truth, sc = cell(-5 * MS)
+    c, r = sc.scene[0].center, sc.scene[0].radius
+    kw = dict(radius=r, center=c, tool_velocity=m.velocity_at(0.0), estimate_time_offset=True)
+    a = solve_hand_eye(pts.x_s, pts.z_s, pts.tool_position, **kw)
+    b = solve_hand_eye(pts.x_s, pts.z_s, pts.tool_position, direct_max_points=1000, **kw)
+    assert a.time_offset_estimated and b.time_offset_estimated and b.stage2_passes >= 2
+    assert b.time_offset_s == pytest.approx(a.time_offset_s, abs=1e-10)
+    assert b.time_offset_std_s == pytest.approx(a.time_offset_std_s, rel=1e-6)
+    np.testing.assert_allclose(b.hand_eye.params, a.hand_eye.params, rtol=0, atol=1e-8)
+    assert b.time_offset_correlation == pytest.approx(a.time_offset_correlation, abs=1e-8)
