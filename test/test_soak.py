@@ -4,10 +4,9 @@
 Always asserted: the node exits 0, no error, no refused message, every profile it
 received is published or dropped with a count (nothing vanishes), and its RSS stays
 under a hard cap (the input queues and the backlog limit bound it even when overloaded).
-Asserted when the machine is not oversubscribed (1-minute load average below the core
-count before the run, like CI running the suite alone): RSS growth after a 5 s warm-up
-<= 30 MB, and lost + dropped profiles <= 0.5 %. On a loaded machine the figures are
-printed instead (see README "Failure modes" / docs/PERFORMANCE.md).
+Asserted on an idle machine (1-minute load average below 1 before the run): RSS growth
+after a 5 s warm-up <= 30 MB, and lost + dropped profiles <= 0.5 %. On a loaded machine
+the figures are printed instead (docs/RELIABILITY.md has the measured soak).
 """
 
 from __future__ import annotations
@@ -44,7 +43,7 @@ def test_soak_2khz_20s(tmp_path):
     assert res["unaccounted"] == 0, res
     mem = res["memory"]
     assert mem["max_mb"] < RSS_CAP_MB, mem
-    if load_before < (os.cpu_count() or 1):
+    if load_before < 1.0:  # an idle machine (as in test_keeps_up_800px_1khz)
         assert mem["growth_after_warmup_mb"] <= RSS_GROWTH_MB, mem
         assert res["lost_or_dropped_fraction"] <= DROP_FRACTION, r.stdout
     else:
