@@ -4,6 +4,8 @@ Layout (DESIGN section 3)::
 
     <dir>/calibration.yaml     schema_version 1, every length in metres (SI)
     <dir>/error_model.skops    the Kernel-2 estimator (absent for a hand-eye-only calibration)
+    <dir>/error_table.npz      optional: the model tabulated on a 4-D grid (plain arrays,
+                               :mod:`iabc_ros.modeltable`), the fast compensation path
     <dir>/leaderboard.csv      the AutoML leaderboard (optional)
 
 :class:`Calibration` holds **library units** (mm, rad) and is what the CLI, the nodes and
@@ -15,7 +17,12 @@ joblib. :func:`load_calibration` (1) checks the file's sha256 against the YAML *
 reading it, (2) lists the types it would create with ``skops.io.get_untrusted_types`` and
 refuses the file if any of them is outside :data:`iabc_ros.automl.SKOPS_TRUSTED_TYPES`,
 and only then (3) loads it with exactly those trusted types. A pickle (or anything that is
-not a skops archive) is refused without being unpickled.
+not a skops archive) is refused without being unpickled. The optional model table
+(``error_model.table`` in the YAML: file, sha256, shape) is bound the same way: a table
+whose sha256 does not match is refused; it is read with ``np.load(allow_pickle=False)``.
+Directories written before the table existed (no ``error_model.table``) load as before:
+``Calibration.model_table`` is None and compensation uses the model itself (or builds the
+table in memory, :func:`iabc_ros.pipeline.compensate_cell_points`).
 
 Writes are atomic: everything goes into a temporary directory next to ``out_dir``, is
 fsync'ed and renamed into place; with ``overwrite=True`` an existing directory is moved
@@ -47,6 +54,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "CALIBRATION_YAML",
     "MODEL_FILE",
+    "TABLE_FILE",
     "LEADERBOARD_FILE",
     "IterationRecord",
     "SourceInfo",
@@ -66,6 +74,7 @@ __all__ = [
 SCHEMA_VERSION = 1
 CALIBRATION_YAML = "calibration.yaml"
 MODEL_FILE = "error_model.skops"
+TABLE_FILE = "error_table.npz"
 LEADERBOARD_FILE = "leaderboard.csv"
 
 _MM = 1e-3  # mm -> m
@@ -151,7 +160,9 @@ class Calibration:
 
     ``hand_eye`` / ``traditional`` are ``tool_T_lds`` (P_T = t + Rx(a) Ry(b) Rz(c) P_S);
     the ``*_std`` HandEye objects hold standard errors (translation mm, angles rad).
-    ``model`` is the fitted estimator (``predict((N, 4) mm/rad) -> (N, 2) mm``) or None.
+    ``model`` is the fitted estimator (``predict((N, 4) mm/rad) -> (N, 2) mm``) or None;
+    ``model_table`` its tabulation (:class:`iabc_ros.modeltable.ModelTable`, same
+    ``predict``) or None (hand-eye only, or a directory written without a table).
     """
 
     hand_eye: HandEye
@@ -168,6 +179,7 @@ class Calibration:
     source: SourceInfo = field(default_factory=SourceInfo)
     error_model: "ErrorModelInfo | None" = None
     model: Any = None
+    model_table: Any = None
     leaderboard_file: "str | None" = None
     created: "str | None" = None
     software_version: "str | None" = None
@@ -348,6 +360,21 @@ def _model_yaml(info: ErrorModelInfo, sha: str) -> dict:
     }
 
 
+def _table_yaml(table: Any, sha: str) -> dict:
+    err = dict(table.info.get("error") or {})
+    return {
+        "file": TABLE_FILE,
+        "sha256": sha,
+        "format": "npz",
+        "shape": [int(v) for v in table.shape],
+        "targets": ["dz_s"] if table.ray else list(TARGET_NAMES),
+        "interpolation": "multilinear, float32, clamped to the trained ranges",
+        "error_vs_model": {k: (float(v) / 1000.0 if k.endswith("_mm") else v)
+                           for k, v in err.items()} if err else None,
+        "error_units_note": "error_vs_model: *_mm keys are converted to metres (suffix kept)",
+    }
+
+
 def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: Any = None,
                      leaderboard: Any = None, overwrite: bool = False) -> Path:
     """Write a calibration directory atomically; returns its path.
@@ -404,6 +431,11 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
                 raise CalibrationFileError("the error model contains types load_calibration would "
                                            f"refuse: {', '.join(bad)}")
             model_info = _model_yaml(calib.error_model, sha256_file(mpath))
+            table = calib.model_table
+            if table is not None:
+                tpath = tmp / TABLE_FILE
+                table.save(tpath)
+                model_info["table"] = _table_yaml(table, sha256_file(tpath))
         lb_name = None
         if rows is not None:
             write_leaderboard_csv(rows, tmp / LEADERBOARD_FILE, units="m")
@@ -615,6 +647,18 @@ def load_calibration(cal_dir: "str | os.PathLike", load_model: bool = True) -> C
         path=str(d.absolute()))
     if info is not None and load_model:
         calib.model = _load_model(d, info)
+        tinfo = em.get("table") if isinstance(em, dict) else None
+        if tinfo is not None:
+            table = _load_table(d, tinfo)
+            want = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=np.float64)
+            have = np.column_stack([table.lo, table.hi])
+            widened = ~(want[:, 1] > want[:, 0])   # tabulate_model widens a degenerate range
+            bad = np.abs(have - want) > 1e-9 * np.maximum(1.0, np.abs(want))
+            bad[widened, 1] = False
+            if np.any(bad):
+                raise CalibrationFileError(f"model table {d / TABLE_FILE}: its grid does not span "
+                                           "the trained ranges of calibration.yaml")
+            calib.model_table = table
     return calib
 
 
@@ -649,6 +693,39 @@ def _parse_model_info(em: Any) -> ErrorModelInfo:
         max_angle=_num(em, "max_angle_rad", optional=True),
         file=em["file"], sha256=em["sha256"].lower(), format="skops",
         params=dict(em.get("params") or {}))
+
+
+def _load_table(d: Path, tinfo: Any) -> Any:
+    from .modeltable import ModelTable, TableError
+
+    if not isinstance(tinfo, dict):
+        raise CalibrationFileError(f"{CALIBRATION_YAML}: 'error_model.table' must be a mapping")
+    name, sha = tinfo.get("file"), tinfo.get("sha256")
+    if not isinstance(name, str) or not isinstance(sha, str) or not name or not sha:
+        raise CalibrationFileError(f"{CALIBRATION_YAML}: 'error_model.table' needs file and sha256")
+    if os.path.basename(name) != name or name in (".", ".."):
+        raise CalibrationFileError(f"error_model.table.file must be a file name inside the "
+                                   f"calibration directory, got {name!r}")
+    tpath = d / name
+    if not tpath.is_file():
+        raise CalibrationFileError(f"model table missing: {tpath}")
+    actual = sha256_file(tpath)
+    if actual != sha.lower():
+        raise CalibrationFileError(f"model table was modified (sha256 {actual[:12]}... does not "
+                                   f"match calibration.yaml {sha.lower()[:12]}...): {tpath}")
+    try:
+        table = ModelTable.load(tpath)
+    except TableError as e:
+        raise CalibrationFileError(str(e)) from None
+    shape = tinfo.get("shape")
+    if shape is not None and [int(v) for v in shape] != list(table.shape):
+        raise CalibrationFileError(f"model table {tpath}: shape {list(table.shape)} differs from "
+                                   f"calibration.yaml {shape}")
+    err = tinfo.get("error_vs_model")
+    if isinstance(err, dict):
+        table.info["error"] = {k: (float(v) * 1000.0 if k.endswith("_mm") and v is not None else v)
+                               for k, v in err.items()}
+    return table
 
 
 def _load_model(d: Path, info: ErrorModelInfo) -> Any:

@@ -92,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="virtual emission point z_L of the laser fan in the sensor frame, metres (default: 0.080, LJ-V7060)")
     p.add_argument("--preset", choices=["fast", "paper"], default="fast",
                    help="AutoML candidates: fast (a few HGBM variants) or paper (the 108 candidates) (default: %(default)s)")
+    p.add_argument("--search", choices=["auto", "exhaustive", "halving"], default="auto",
+                   help="AutoML search: halving (successive halving on growing subsamples, the finalists "
+                        "cross-validated on all points), exhaustive (every candidate on all points), "
+                        "auto = the preset's default, halving (default: %(default)s)")
     p.add_argument("--max-points", type=int, default=250_000, metavar="N",
                    help="random subsample used for training (default: %(default)s)")
     p.add_argument("--cv-folds", type=int, default=3, help="cross-validation folds (default: %(default)s)")
@@ -124,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workpiece-frame", default="workpiece")
     p.add_argument("--normals", choices=["organised", "open3d"], default=None,
                    help="normal estimation for the error model (default: the library default)")
+    p.add_argument("--exact-model", action="store_true",
+                   help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--overwrite", action="store_true")
     _add_input_args(p)
 
@@ -136,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--artifact", required=True, metavar="KIND:SIZE",
                    help="sphere:R (radius), cylinder:D (diameter) or step:H (height), metres")
     p.add_argument("--traditional", action="store_true", help="only the traditional method")
+    p.add_argument("--exact-model", action="store_true",
+                   help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="crop to this workpiece-frame box first, metres")
     p.add_argument("--json", type=Path, help="also write the results as JSON here")

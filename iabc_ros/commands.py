@@ -87,7 +87,8 @@ def _settings_from_args(args):
 
     return CalibrationSettings(
         sphere_radius_mm=args.sphere_radius * M, sphere_center_mm=tuple(v * M for v in args.sphere_center),
-        emitter_z_mm=args.emitter_z * M, preset=args.preset, max_points=args.max_points,
+        emitter_z_mm=args.emitter_z * M, preset=args.preset, search=getattr(args, "search", "auto"),
+        max_points=args.max_points,
         cv_folds=args.cv_folds, max_iterations=args.max_iterations, seed=args.seed, workers=args.workers,
         residual=args.residual, loss=args.loss, method=args.method,
         dask_scheduler=getattr(args, "dask_scheduler", None),
@@ -130,12 +131,13 @@ def cmd_calibrate(args, progress) -> int:
 
 # ----------------------------------------------------------------------------- compensate
 def compensate_bag(bag: Path, calibration, *, traditional: bool, input_kwargs: dict, normals=None,
-                   progress=None):
+                   progress=None, exact_model: bool = False):
     """(CellPoints, (N,3) mm points) of a bag compensated with a calibration."""
     from .pipeline import compensate_cell_points, load_cell_points
 
     points, _ = load_cell_points([bag], progress=getattr(progress, "bag", None), **input_kwargs)
-    P = compensate_cell_points(points, calibration, traditional=traditional, normals=normals)
+    P = compensate_cell_points(points, calibration, traditional=traditional, normals=normals,
+                               exact_model=exact_model)
     return points, P
 
 
@@ -148,7 +150,8 @@ def cmd_compensate(args, progress) -> int:
         raise IabcError(f"{args.out} exists; choose another --out or pass --overwrite")
     cal = load_calibration(args.calibration, load_model=not args.traditional)
     points, P = compensate_bag(args.bag, cal, traditional=args.traditional,
-                               input_kwargs=_input_kwargs(args, cal), normals=args.normals, progress=progress)
+                               input_kwargs=_input_kwargs(args, cal), normals=args.normals, progress=progress,
+                               exact_model=bool(getattr(args, "exact_model", False)))
     scan = points.scan
     clouds = ((h, w, xyz) for _, h, w, xyz in output_clouds(scan, P))
     n = write_points_bag(args.out, scan.stamp_ns, clouds, topic=args.output_topic,
@@ -159,7 +162,7 @@ def cmd_compensate(args, progress) -> int:
 
 # ----------------------------------------------------------------------------- verify
 def verify_bag(bag: Path, calibration, spec, *, input_kwargs: dict, methods=("traditional", "iabc"),
-               box_mm=None, progress=None) -> dict:
+               box_mm=None, progress=None, exact_model: bool = False) -> dict:
     """Fit ``spec`` to the bag compensated by each method; {method: ArtifactResult}."""
     from .pipeline import compensate_cell_points, load_cell_points
     from .verify import verify_points
@@ -167,7 +170,8 @@ def verify_bag(bag: Path, calibration, spec, *, input_kwargs: dict, methods=("tr
     points, _ = load_cell_points([bag], progress=getattr(progress, "bag", None), **input_kwargs)
     out = {}
     for m in methods:
-        P = compensate_cell_points(points, calibration, traditional=(m == "traditional"))
+        P = compensate_cell_points(points, calibration, traditional=(m == "traditional"),
+                                   exact_model=exact_model)
         P = P[np.all(np.isfinite(P), axis=1)]
         kw = {}
         if box_mm is not None:
@@ -191,7 +195,7 @@ def cmd_verify(args, progress) -> int:
     methods = ("traditional",) if args.traditional else ("traditional", "iabc")
     box = [v * M for v in args.box] if args.box else None
     res = verify_bag(args.bag, cal, spec, input_kwargs=_input_kwargs(args, cal), methods=methods, box_mm=box,
-                     progress=progress)
+                     progress=progress, exact_model=bool(getattr(args, "exact_model", False)))
     size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height"}[spec.kind]
     print(f"{args.bag}: {spec.kind}, nominal {size_name} {spec.nominal_mm:.4f} mm")
     print(f"  {'method':<12} {size_name + ' mm':>12} {'deviation um':>13} {'form RMSE um':>13} {'points':>8}")

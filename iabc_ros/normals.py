@@ -210,13 +210,224 @@ def _heightfield_refine(idx, n0, t0, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, str
     return nr
 
 
+#: sentinel coordinate of an empty grid cell (float32): every distance gate fails on it
+_EMPTY = np.float32(1e6)
+#: grid cells per chunk of the dense path (float32 temporaries stay in the L2 cache)
+_CHUNK_CELLS = 24576
+
+
+def _solve_spd6(G: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Solve the (n, 6, 6) symmetric positive (semi-)definite systems G c = g (n, 6) by
+    vectorised Gaussian elimination without pivoting (SPD: stable); singular rows give
+    non-finite values (the caller falls back). float64, ~0.1 µs per system."""
+    A = [[G[:, i, j].copy() for j in range(6)] for i in range(6)]
+    r = [g[:, i].copy() for i in range(6)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for kk in range(6):
+            inv = 1.0 / A[kk][kk]
+            for i in range(kk + 1, 6):
+                f = A[i][kk] * inv
+                for j in range(kk + 1, 6):
+                    A[i][j] -= f * A[kk][j]
+                r[i] -= f * r[kk]
+        c = [None] * 6
+        for i in range(5, -1, -1):
+            acc = r[i].copy()
+            for j in range(i + 1, 6):
+                acc -= A[i][j] * c[j]
+            c[i] = acc / A[i][i]
+    return np.stack(c, axis=1)
+
+
+def _dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
+    """Padded dense (3, rows, cols) float32 grid of the points relative to their mean
+    (empty cells = :data:`_EMPTY`), and each point's (row, col) in the unpadded grid."""
+    o = P.mean(axis=0)
+    r = prof - int(prof.min())
+    c = pix - int(pix.min())
+    n_rows, n_cols = int(r.max()) + 1, int(c.max()) + 1
+    G = np.full((3, n_rows + 2 * m, n_cols + 2 * k), _EMPTY, dtype=np.float32)
+    for i in range(3):
+        G[i, r + m, c + k] = P[:, i] - o[i]
+    return G, r, c, n_rows, n_cols
+
+
+def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
+    """Mirrored-pair slopes and (optionally) the height-field refit for the grid rows
+    [r0, r1) — the same estimator as the gather path, on shifted views of the dense grid
+    in float32 (no gathers). Returns float32 arrays of shape (rows, cols): a (3), b (3),
+    use_pairs, and the refined normal (3) + its validity (or None without refine)."""
+    f32 = np.float32
+    rs, re_ = m + r0, m + r1
+    C = [np.ascontiguousarray(G[i, rs:re_, k:k + n_cols]) for i in range(3)]
+    shp = C[0].shape
+    md2f = f32(min(md2, 1e10))
+
+    def view(i, dp, dc):
+        return G[i, rs + dp:re_ + dp, k + dc:k + dc + n_cols]
+
+    puu = np.zeros(shp, f32)
+    pvv = np.zeros(shp, f32)
+    puv = np.zeros(shp, f32)
+    pU = [np.zeros(shp, f32) for _ in range(3)]
+    pV = [np.zeros(shp, f32) for _ in range(3)]
+    t = np.empty(shp, f32)
+    for dp in range(0, m + 1):
+        for dc in range(-k, k + 1):
+            if dp == 0 and dc <= 0:
+                continue
+            fp = [view(i, dp, dc) - C[i] for i in range(3)]
+            fm = [C[i] - view(i, -dp, -dc) for i in range(3)]
+            dp2 = fp[0] * fp[0]
+            dp2 += fp[1] * fp[1]
+            dp2 += fp[2] * fp[2]
+            dm2 = fm[0] * fm[0]
+            dm2 += fm[1] * fm[1]
+            dm2 += fm[2] * fm[2]
+            w = ((dp2 <= md2f) & (dm2 <= md2f)).astype(f32)
+            if dc:
+                puu += w * f32(dc * dc)
+                wu = w * f32(dc)
+            if dp:
+                pvv += w * f32(dp * dp)
+                wv = w * f32(dp)
+                if dc:
+                    puv += w * f32(dc * dp)
+            for i in range(3):
+                np.add(fp[i], fm[i], out=t)       # ΔP = P(+) − P(−)
+                if dc:
+                    pU[i] += wu * t
+                if dp:
+                    pV[i] += wv * t
+    det = puu * pvv - puv * puv
+    use = (puu > 0) & (pvv > 0) & (det > 0)
+    inv = f32(1.0) / np.where(use, det, f32(1.0))
+    a = [(pvv * pU[i] - puv * pV[i]) * inv for i in range(3)]
+    b = [(puu * pV[i] - puv * pU[i]) * inv for i in range(3)]
+    if not refine:
+        return a, b, use, None, None
+    # first normal n0 = a x b (unit), frame t1 = unit(a − (a·n0) n0) = unit(a), t2 = n0 x t1
+    n0 = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ln = np.sqrt(n0[0] * n0[0] + n0[1] * n0[1] + n0[2] * n0[2])
+        ok0 = use & (ln > 0)
+        il = np.where(ok0, f32(1.0) / ln, f32(0.0))
+        n0 = [x * il for x in n0]
+        la = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        ia = np.where(la > 0, f32(1.0) / la, f32(0.0))
+    t1 = [x * ia for x in a]
+    t2 = [n0[1] * t1[2] - n0[2] * t1[1], n0[2] * t1[0] - n0[0] * t1[2], n0[0] * t1[1] - n0[1] * t1[0]]
+    iL = f32(1.0 / L)
+    A_ = [x * iL for x in t1]
+    B_ = [x * iL for x in t2]
+    N_ = [x * iL for x in n0]
+    names = ("1", "u", "v", "uu", "uv", "vv", "uuu", "uuv", "uvv", "vvv",
+             "uuuu", "uuuv", "uuvv", "uvvv", "vvvv", "h", "uh", "vh", "uuh", "uvh", "vvh")
+    S = {nm: np.zeros(shp, f32) for nm in names}
+    S["1"] += 1.0
+    d = [np.empty(shp, f32) for _ in range(3)]
+    for dp in range(-m, m + 1):
+        for dc in range(-k, k + 1, stride):
+            if dp == 0 and dc == 0:
+                continue
+            for i in range(3):
+                np.subtract(view(i, dp, dc), C[i], out=d[i])
+            d2 = d[0] * d[0]
+            d2 += d[1] * d[1]
+            d2 += d[2] * d[2]
+            w = (d2 <= md2f).astype(f32)
+            for i in range(3):
+                d[i] *= w
+            u = d[0] * A_[0]
+            u += d[1] * A_[1]
+            u += d[2] * A_[2]
+            v = d[0] * B_[0]
+            v += d[1] * B_[1]
+            v += d[2] * B_[2]
+            h = d[0] * N_[0]
+            h += d[1] * N_[1]
+            h += d[2] * N_[2]
+            uu, uv, vv = u * u, u * v, v * v
+            S["1"] += w
+            S["u"] += u; S["v"] += v
+            S["uu"] += uu; S["uv"] += uv; S["vv"] += vv
+            S["uuu"] += uu * u; S["uuv"] += uu * v; S["uvv"] += uv * v; S["vvv"] += vv * v
+            S["uuuu"] += uu * uu; S["uuuv"] += uu * uv; S["uuvv"] += uu * vv
+            S["uvvv"] += uv * vv; S["vvvv"] += vv * vv
+            S["h"] += h; S["uh"] += u * h; S["vh"] += v * h
+            S["uuh"] += uu * h; S["uvh"] += uv * h; S["vvh"] += vv * h
+    sel = ok0.ravel()
+    nsel = int(sel.sum())
+    rows = [["1", "u", "v", "uu", "uv", "vv"],
+            ["u", "uu", "uv", "uuu", "uuv", "uvv"],
+            ["v", "uv", "vv", "uuv", "uvv", "vvv"],
+            ["uu", "uuu", "uuv", "uuuu", "uuuv", "uuvv"],
+            ["uv", "uuv", "uvv", "uuuv", "uuvv", "uvvv"],
+            ["vv", "uvv", "vvv", "uuvv", "uvvv", "vvvv"]]
+    Gm = np.empty((nsel, 6, 6))
+    flat = {nm: S[nm].ravel()[sel].astype(np.float64) for nm in names}
+    for i in range(6):
+        for jj in range(6):
+            Gm[:, i, jj] = flat[rows[i][jj]]
+    Gm += np.diag([0.0, 1e-9, 1e-9, 1e-6, 1e-6, 1e-6])
+    g = np.stack([flat[x] for x in ("h", "uh", "vh", "uuh", "uvh", "vvh")], axis=1)
+    c = _solve_spd6(Gm, g)
+    nn = np.stack([x.ravel()[sel] for x in n0], axis=1).astype(np.float64)
+    T1 = np.stack([x.ravel()[sel] for x in t1], axis=1).astype(np.float64)
+    T2 = np.stack([x.ravel()[sel] for x in t2], axis=1).astype(np.float64)
+    nr = nn - c[:, 1:2] * T1 - c[:, 2:3] * T2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nr /= np.linalg.norm(nr, axis=1)[:, None]
+    few = ~(flat["1"] >= 8) | ~np.all(np.isfinite(nr), axis=1)
+    nr[few] = nn[few]
+    out = np.full((shp[0] * shp[1], 3), np.nan)
+    out[sel] = nr
+    return a, b, use, out.reshape(shp + (3,)), ok0
+
+
+def _normals_dense(P, prof, pix, m, k, md2, refine, stride, threads=1):
+    """Dense-grid evaluation of the mirrored-pair slopes (and the refit of every point with a
+    two-sided window) chunk by chunk. Returns per point: a (N, 3), b (N, 3), use_pairs (N,),
+    refined normals (N, 3) (NaN where not refined) or None."""
+    G, r, c, n_rows, n_cols = _dense_grid(P, prof, pix, m, k)
+    L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    rc = max(1, _CHUNK_CELLS // max(n_cols, 1))
+    spans = [(r0, min(r0 + rc, n_rows)) for r0 in range(0, n_rows, rc)]
+    A = np.empty((3, n_rows, n_cols), np.float32)
+    B = np.empty((3, n_rows, n_cols), np.float32)
+    U = np.empty((n_rows, n_cols), bool)
+    NR = np.empty((n_rows, n_cols, 3)) if refine else None
+
+    def run(span):
+        r0, r1 = span
+        a, b, use, nr, _ = _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L)
+        for i in range(3):
+            A[i, r0:r1] = a[i]
+            B[i, r0:r1] = b[i]
+        U[r0:r1] = use
+        if refine:
+            NR[r0:r1] = nr
+
+    if threads > 1 and len(spans) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            list(ex.map(run, spans))
+    else:
+        for sp in spans:
+            run(sp)
+    a = np.stack([A[i, r, c] for i in range(3)], axis=1).astype(np.float64)
+    b = np.stack([B[i, r, c] for i in range(3)], axis=1).astype(np.float64)
+    return a, b, U[r, c], (NR[r, c] if refine else None)
+
+
 @single_thread_blas
 def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np.ndarray,
                       viewpoints: np.ndarray | None = None, *, half_window_pixels: int = 6,
                       half_window_profiles: int = 2, max_distance: float | None = None,
                       laser_plane_normal: np.ndarray | None = None, refine: str = "all",
                       refine_angle: float = 0.6, refine_stride: int = 1,
-                      return_info: bool = False):
+                      return_info: bool = False, dense: bool = True, threads: int = 1):
     """Normals from the organised profile grid: ``n = ∂P/∂u × ∂P/∂v``, refined where needed.
 
     The two tangents are the least-squares slopes of the points over the window of ±k pixels
@@ -257,7 +468,14 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
             without them every point counts as steep).
         refine_stride: use every n-th pixel offset of the window in the refit (speed).
         return_info: also return a dict (n_one_sided, n_refined, n_fallback, n_nan,
-            max_distance, pixel_spacing, profile_spacing).
+            max_distance, pixel_spacing, profile_spacing, path).
+        dense: evaluate the window sums on a dense float32 (profile × pixel) grid with
+            shifted views, chunk by chunk (default; no per-offset gathers, ~10x faster);
+            False, or a grid larger than ``_DENSE_GRID_LIMIT`` cells, uses the gather path
+            (float64 pair sums). Both are the same estimator; the dense one computes the
+            refit of every two-sided point (``'steep'`` is then not faster).
+        threads: row chunks of the dense path run in this many threads (NumPy releases the
+            GIL); 1 = this thread only.
     Returns:
         (N, 3) unit normals (and the info dict when ``return_info``).
     """
@@ -303,6 +521,15 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
             max_distance = np.inf
     info["max_distance"] = float(max_distance)
     md2 = float(max_distance) ** 2
+
+    p_rows = int(prof.max() - prof.min()) + 1 + 2 * m
+    p_cols = int(pix.max() - pix.min()) + 1 + 2 * k
+    use_dense = dense and p_rows * p_cols <= _DENSE_GRID_LIMIT
+    info["path"] = "dense" if use_dense else "gather"
+    if use_dense:
+        return _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc,
+                                       m, k, md2, refine, refine_angle, refine_stride,
+                                       laser_plane_normal, info, return_info, threads)
 
     # mirrored-pair sums: S_uu, S_vv, S_uv and Σ u ΔP, Σ v ΔP with ΔP = P(+) − P(−)
     puu = np.zeros(n)
@@ -373,6 +600,57 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     bad = ~good
     if np.any(bad) and laser_plane_normal is not None:
         # no tangent across profiles: in the laser plane, perpendicular to the profile
+        e = np.asarray(laser_plane_normal, dtype=np.float64).reshape(3)
+        e = e / np.linalg.norm(e)
+        nf = np.cross(e, a[bad])
+        lf = np.linalg.norm(nf, axis=1)
+        nf = nf / np.where(lf > 0, lf, np.nan)[:, None]
+        normals[bad] = nf
+        info["n_fallback"] = int(np.sum(np.all(np.isfinite(nf), axis=1)))
+    if viewpoints is not None:
+        normals = orient_towards(normals, P, viewpoints)
+    info["n_nan"] = int(np.sum(~np.all(np.isfinite(normals), axis=1)))
+    return (normals, info) if return_info else normals
+
+
+def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2,
+                           refine, refine_angle, refine_stride, laser_plane_normal, info,
+                           return_info, threads):
+    """The rest of :func:`normals_organised` on the dense path (same steps and fallbacks)."""
+    stride = max(int(refine_stride), 1)
+    a, b, use_pairs, nr_dense = _normals_dense(P, prof, pix, m, k, md2, refine != "none", stride,
+                                               threads=max(int(threads), 1))
+    rest = np.flatnonzero(~use_pairs)
+    info["n_one_sided"] = int(rest.size)
+    ok_rest = np.zeros(0, dtype=bool)
+    if rest.size:
+        a_r, b_r, ok_rest = _quadratic_slopes(rest, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2)
+        a[rest] = a_r
+        b[rest] = b_r
+    normals = np.cross(a, b)
+    ln = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    good = use_pairs.copy()
+    good[rest] = ok_rest
+    good &= ln > 0
+    normals = normals / np.where(good, ln, np.nan)[:, None]
+    if refine != "none" and np.any(good):
+        if refine == "all" or viewpoints is None:
+            sel = good.copy()
+        else:
+            view = np.asarray(viewpoints, dtype=np.float64) - P
+            view = view / np.linalg.norm(view, axis=-1, keepdims=True)
+            cosi = np.abs(np.einsum("ij,ij->i", normals, np.broadcast_to(view, normals.shape)))
+            with np.errstate(invalid="ignore"):
+                sel = good & ((cosi < np.cos(refine_angle)) | ~use_pairs)
+        two = sel & use_pairs
+        normals[two] = nr_dense[two]
+        ridx = np.flatnonzero(sel & ~use_pairs)
+        if ridx.size:
+            normals[ridx] = _heightfield_refine(ridx, normals[ridx], a[ridx], lookup, X, Y, Z,
+                                                Xc, Yc, Zc, m, k, md2, stride)
+        info["n_refined"] = int(sel.sum())
+    bad = ~good | ~np.all(np.isfinite(normals), axis=1)
+    if np.any(bad) and laser_plane_normal is not None:
         e = np.asarray(laser_plane_normal, dtype=np.float64).reshape(3)
         e = e / np.linalg.norm(e)
         nf = np.cross(e, a[bad])

@@ -6,6 +6,7 @@ compensation → output clouds (metres) in the layout of the input profiles.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -150,6 +151,8 @@ class CalibrationSettings:
     sphere_center_mm: tuple = (0.0, 0.0, 0.0)
     emitter_z_mm: float = 80.0
     preset: str = "fast"
+    #: Kernel-2 search: 'auto' (the preset's default: halving), 'exhaustive', 'halving'
+    search: str = "auto"
     max_points: int = 250_000
     cv_folds: int = 3
     max_iterations: int = 5
@@ -166,6 +169,10 @@ class CalibrationSettings:
     #: an iteration must lower the sphere RMSE by this fraction for IABC to go on (the
     #: paper stops when the RMSE rises; gains after the first iteration are < 1 % here)
     min_improvement: float = 0.01
+    #: tabulate the error model on a 4-D grid after calibration (the fast compensation
+    #: path, :mod:`iabc_ros.modeltable`); None = the default grid
+    tabulate: bool = True
+    table_shape: tuple | None = None
 
     def validate(self) -> None:
         """Raise CalibrationError with a one-line reason for an impossible setting."""
@@ -176,6 +183,8 @@ class CalibrationSettings:
                 f"sphere radius {self.sphere_radius_mm / 1000:g} m is implausible: give metres, not millimetres")
         if self.preset not in ("fast", "paper"):
             raise CalibrationError(f"unknown preset {self.preset!r}: use fast or paper")
+        if self.search not in ("auto", "exhaustive", "halving"):
+            raise CalibrationError(f"unknown search {self.search!r}: use auto, exhaustive or halving")
         if self.max_points < 1000:
             raise CalibrationError(f"max_points must be at least 1000, got {self.max_points}")
         if self.cv_folds < 2:
@@ -226,7 +235,8 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
     settings.validate()
     cfg = IabcConfig(
         radius=float(settings.sphere_radius_mm), center=tuple(float(v) for v in settings.sphere_center_mm),
-        z_l=float(settings.emitter_z_mm), preset=settings.preset, max_points=int(settings.max_points),
+        z_l=float(settings.emitter_z_mm), preset=settings.preset, search=settings.search,
+        max_points=int(settings.max_points),
         cv_folds=int(settings.cv_folds), max_iterations=int(settings.max_iterations), seed=int(settings.seed),
         workers=int(settings.workers), residual=settings.residual, loss=settings.loss, method=settings.method,
         min_improvement=float(settings.min_improvement),
@@ -275,6 +285,9 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         )
     src = source or {}
     best = res.iterations[res.best_iteration]
+    table = None
+    if res.error_model is not None and settings.tabulate:
+        table = _tabulate(res, points, settings, progress)
     cal = calibfile.Calibration(
         hand_eye=res.hand_eye, traditional=res.traditional.hand_eye,
         sphere_radius=settings.sphere_radius_mm, sphere_center=np.asarray(settings.sphere_center_mm, float),
@@ -290,7 +303,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             axis_names=list(src.get("axis_names", ["x", "y", "z"])),
             n_profiles=int(points.scan.n_profiles), n_points=int(points.n_points),
             extra={"profiles_dropped_outside": points.n_outside, "profiles_dropped_gap": points.n_gap,
-                   "preset": settings.preset, "seed": settings.seed, "max_points": settings.max_points,
+                   "preset": settings.preset, "search": settings.search, "seed": settings.seed, "max_points": settings.max_points,
                    "cv_folds": settings.cv_folds, "stop_reason": res.stop_reason,
                    "time_offset": {"estimated": bool(res.time_offset_estimated),
                                    "requested": bool(settings.estimate_time_offset),
@@ -299,7 +312,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                                    "traditional_s": float(res.iterations[0].time_offset_s),
                                    "warning": res.time_offset_warning}},
         ),
-        error_model=model_info, model=res.error_model,
+        error_model=model_info, model=res.error_model, model_table=table,
     )
     summary = {
         "final": _he_summary(res.hand_eye, best.std_errors),
@@ -320,6 +333,34 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "time_offset_warning": res.time_offset_warning,
     }
     return CalibrationOutcome(cal, res, summary)
+
+
+def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=None,
+              max_check_points: int = 50_000):
+    """Tabulate the winner over its trained ranges and measure the table against the model on
+    the training features (the calibration points' Algorithm-1 features with the hand-eye the
+    winner was trained with, a seeded subsample)."""
+    from .features import sphere_features_targets
+    from .modeltable import DEFAULT_SHAPE, tabulate_model, tabulation_error
+
+    if progress is not None:
+        progress("tabulate", 1.0, "tabulating the error model")
+    t0 = time.perf_counter()
+    table = tabulate_model(res.error_model, np.asarray(res.feature_ranges, dtype=float),
+                           tuple(settings.table_shape or DEFAULT_SHAPE))
+    t_build = time.perf_counter() - t0
+    he_train = res.iterations[max(res.best_iteration - 1, 0)].hand_eye
+    n = points.n_points
+    rng = np.random.default_rng(settings.seed)
+    idx = np.sort(rng.choice(n, size=min(n, max_check_points), replace=False))
+    fs = sphere_features_targets(points.x_s[idx], points.z_s[idx], points.tool_position[idx],
+                                 he_train, radius=settings.sphere_radius_mm,
+                                 z_l=settings.emitter_z_mm,
+                                 center=np.asarray(settings.sphere_center_mm, dtype=float))
+    err = tabulation_error(table, res.error_model, fs.X[fs.valid])
+    err["build_s"] = float(t_build)
+    table.info["error"] = err
+    return table
 
 
 def _dask_automl(address: str):
@@ -358,16 +399,23 @@ def save_outcome(outcome: CalibrationOutcome, out_dir: str | Path, overwrite: bo
 
 # ----------------------------------------------------------------------------- compensation
 def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
-                           normals: str | None = None, use_error_model: bool = True) -> np.ndarray:
+                           normals: str | None = None, use_error_model: bool = True,
+                           exact_model: bool = False) -> np.ndarray:
     """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
 
     ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
     ``use_error_model=False`` keeps the final hand-eye but switches the model off.
+    The error model is the calibration's tabulated model (``calibration.model_table``, the
+    fast path) when there is one, unless ``exact_model`` asks for the model itself (a
+    directory written without a table always uses the model itself).
     """
     from .compensate import compensate_points
 
     he = calibration.hand_eye_for(traditional)
     model = None if (traditional or not use_error_model) else calibration.model
+    table = getattr(calibration, "model_table", None)
+    if model is not None and table is not None and not exact_model:
+        model = table
     info = calibration.error_model
     ranges = None
     policy, max_angle = "clip", None

@@ -96,10 +96,16 @@ def test_gaps_scan_ends_and_sparse_grid(monkeypatch):
     # first / last profile of every sweep (one-sided windows) stay accurate
     ends = np.isin(s.profile_index % 60, [0, 59])
     assert np.median(e[ends]) < 1.0
-    # the sparse (sorted-key) grid gives the same normals as the dense one
+    assert info["path"] == "dense"
+    # the gather path (float64 sums) is the same estimator as the dense float32 one ...
+    n_g, info_g = normals_organised(P, s.profile_index, s.pixel, V, dense=False, return_info=True)
+    assert info_g["path"] == "gather" and info_g["n_one_sided"] == info["n_one_sided"]
+    np.testing.assert_allclose(n_d, n_g, atol=2e-5)
+    # ... and the sparse (sorted-key) grid gives the same normals as the dense lookup
     monkeypatch.setattr(NM, "_DENSE_GRID_LIMIT", 0)
-    n_s = normals_organised(P, s.profile_index, s.pixel, V)
-    np.testing.assert_allclose(n_s, n_d, atol=1e-12)
+    n_s, info_s = normals_organised(P, s.profile_index, s.pixel, V, return_info=True)
+    assert info_s["path"] == "gather"
+    np.testing.assert_allclose(n_s, n_g, atol=1e-12)
 
 
 def test_sweep_jumps_are_not_neighbours():

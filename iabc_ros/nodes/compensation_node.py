@@ -96,6 +96,9 @@ PARAMS = [
     ParamSpec("traditional", False,
               "true: the iteration-0 (traditional) hand-eye without error model, like "
               "iabc compensate --traditional (overrides use_error_model)"),
+    ParamSpec("exact_model", False,
+              "true: predict with the error model itself instead of its tabulation "
+              "(error_table.npz, the fast default; see docs/PERFORMANCE.md)"),
     ParamSpec("normals", "",
               "normal estimation for the error model: organised | open3d; empty = the "
               "library default (organised)", "'' | organised | open3d"),
@@ -286,7 +289,8 @@ class CompensationNode(Node):
         from ..pipeline import compensate_cell_points
 
         return compensate_cell_points(points, act.calibration, traditional=act.traditional,
-                                      normals=act.normals, use_error_model=act.use_model)
+                                      normals=act.normals, use_error_model=act.use_model,
+                                      exact_model=bool(self.p.get("exact_model", False)))
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         new = {}
