@@ -20,9 +20,11 @@ Sections (each prints a header line "== <name> ==" and a few lines of figures):
                 candidates.
 3. compensate   Algorithm 2 end to end (pose interpolation, normals, features, prediction,
                 output clouds) on a verification scan with the model trained in section 2,
-                organised-grid normals vs the Open3D KD-tree normals (the paper's path):
-                points/s per stage and the verification deviation of the big sphere and
-                the pin gauge.
+                organised-grid normals vs the Open3D KD-tree normals (the paper's path),
+                each with the model itself ('exact') and, for the organised path, with the
+                tabulated model (``modeltable``, the default of iabc compensate / verify and
+                the node): points/s per stage, the verification deviation of the big sphere
+                and the pin gauge, ratios, and the table's error vs the model.
 4. memory       bytes per buffered point: the ``Scan`` (CSR) a capture turns into, the
                 synchronised ``CellPoints``, and the live capture ``ProfileStore``.
 
@@ -264,16 +266,25 @@ def section_compensate(a, cal, results: dict) -> None:
     info = cal.error_model
     ranges = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=float)
     rows = []
+    table = getattr(cal, "model_table", None)
+    if table is not None:
+        e = table.info.get("error") or {}
+        print(f"  model table {'x'.join(map(str, table.shape))} ({table.nbytes / 1e6:.0f} MB), built in "
+              f"{e.get('build_s', float('nan')):.1f} s; vs the model on {e.get('n', 0):,} training features: "
+              f"RMS {e.get('rms_mm', float('nan')) * 1e6:.0f} nm, p99 {e.get('p99_mm', float('nan')) * 1e6:.0f} nm, "
+              f"max {e.get('max_mm', float('nan')) * 1e6:.0f} nm")
+    variants = [("organised", "exact"), ("open3d", "exact")] + ([("organised", "table")] if table is not None else [])
     for scen in verification_scenarios(seed=5, names=list(specs), n_pixels=n_pixels):
         scan, enc, _ = scen.run()
-        for method in ("organised", "open3d"):
+        for method, pred in variants:
+            model = table if pred == "table" else cal.model
             with threadpool_limits(1):
                 t0 = time.perf_counter()
                 pts = synchronise(scan, enc)
                 t_pose = time.perf_counter() - t0
                 t1 = time.perf_counter()
                 res = compensate_points(pts.x_s, pts.z_s, pts.tool_position, pts.scan.profile_index(),
-                                        pts.scan.pixel, cal.hand_eye, cal.model, z_l=cal.emitter_z,
+                                        pts.scan.pixel, cal.hand_eye, model, z_l=cal.emitter_z,
                                         normals=method, feature_ranges=ranges, policy=info.policy or "clip",
                                         max_angle=info.max_angle)
                 t_comp = time.perf_counter() - t1
@@ -288,18 +299,25 @@ def section_compensate(a, cal, results: dict) -> None:
             t_feat = t_comp - sum(tm.values())  # rest of compensate_points (emitters, features, output P)
             stages = {"pose": t_pose, "forward": tm.get("forward_s", 0), "normals": tm.get("normals_s", 0),
                       "features+predict": tm.get("predict_s", 0), "other": t_feat, "output": t_out}
-            rows.append({"scan": scen.name, "normals": method, "n": n, "profiles": n_out, "total_s": total,
-                         "pts_per_s": n / total, "stages_s": stages, "deviation_mm": dev})
+            rows.append({"scan": scen.name, "normals": method, "model": pred, "n": n, "profiles": n_out,
+                         "total_s": total, "pts_per_s": n / total, "stages_s": stages, "deviation_mm": dev})
             st = "  ".join(f"{k} {v / total * 100:.0f}%" for k, v in stages.items())
-            print(f"  {scen.name:<15} {method:<9} N={n:>9,}  {n / total / 1e6:5.2f} M pts/s end to end "
-                  f"({total:.2f} s)  dev {dev * 1e3:+7.2f} um   [{st}]")
+            print(f"  {scen.name:<15} {method:<9} {pred:<5} N={n:>9,}  {n / total / 1e6:5.3f} M pts/s end to end "
+                  f"({total:.2f} s)  dev {dev * 1e3:+7.2f} um   [{st}]  [{load_str()}]", flush=True)
     for scen in specs:
-        o = next(r for r in rows if r["scan"] == scen and r["normals"] == "organised")
-        k = next(r for r in rows if r["scan"] == scen and r["normals"] == "open3d")
-        verdict = "no worse" if abs(o["deviation_mm"]) <= abs(k["deviation_mm"]) + 0.5e-3 else "WORSE"
-        print(f"  {scen}: organised |dev| {abs(o['deviation_mm']) * 1e3:.2f} um vs KD-tree "
-              f"{abs(k['deviation_mm']) * 1e3:.2f} um -> {verdict} (0.5 um tolerance); "
-              f"speed-up {o['pts_per_s'] / k['pts_per_s']:.1f}x")
+        def row(meth, pred):
+            return next((r for r in rows if r["scan"] == scen and r["normals"] == meth and r["model"] == pred), None)
+
+        k = row("open3d", "exact")
+        for meth, pred in variants:
+            o = row(meth, pred)
+            if o is k:
+                continue
+            verdict = "no worse" if abs(o["deviation_mm"]) <= abs(k["deviation_mm"]) + 0.5e-3 else "WORSE"
+            print(f"  {scen}: {meth}+{pred} |dev| {abs(o['deviation_mm']) * 1e3:.2f} um vs KD-tree+exact "
+                  f"{abs(k['deviation_mm']) * 1e3:.2f} um -> {verdict} (0.5 um tolerance); "
+                  f"speed ratio {o['pts_per_s'] / k['pts_per_s']:.1f}x")
+    print(f"  {machine_lines()[0]}")
     print("  paper: ~200 k points/s of added cost on one thread; target >= 1 M points/s per process")
     results["compensate"] = rows
 

@@ -39,7 +39,7 @@ __all__ = ["ModelTable", "tabulate_model", "tabulation_error", "DEFAULT_SHAPE", 
            "TableError"]
 
 #: grid points per feature (x_s, d_SZ, α, β); chosen by measurement (docs/PERFORMANCE.md)
-DEFAULT_SHAPE = (64, 32, 48, 48)
+DEFAULT_SHAPE = (64, 32, 24, 24)
 TABLE_SCHEMA = 1
 _CHUNK = 32768
 
