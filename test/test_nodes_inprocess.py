@@ -348,3 +348,83 @@ def test_concurrent_calls_data_and_jobs_never_corrupt_state(ros, tmp_path, sim_b
     print(f"\n{len(answers)} service calls, "
           f"{sum(1 for a in answers if a[0] == '_srv_calibrate' and a[1])} jobs started, "
           f"buffer {ps.n_profiles} profiles at the end")
+
+
+def test_compensation_reload_and_switch_under_load_keep_serving(ros, tmp_path, sim_bag):
+    """~/reload (the target switching between two calibrations and a broken one) and
+    ~/set_error_model from several threads while the stream flows through the worker:
+    a failing reload keeps the previous calibration, no error, and every received
+    profile is published or counted as a drop."""
+    from std_srvs.srv import SetBool
+
+    from iabc_ros.calibfile import Calibration, save_calibration
+    from iabc_ros.nodes.compensation_node import CompensationNode
+    from iabc_ros.simulate import default_hand_eye
+
+    he = default_hand_eye()
+    he2 = type(he)(he.translation + np.array([0.01, 0.0, 0.0]), he.angles.copy())
+    a = save_calibration(tmp_path / "a", Calibration(hand_eye=he, traditional=he,
+                                                     sphere_radius=9.9969))
+    b = save_calibration(tmp_path / "b", Calibration(hand_eye=he2, traditional=he2,
+                                                     sphere_radius=9.9969))
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "calibration.yaml").write_text((Path(a) / "calibration.yaml").read_text()[:200])
+    latest = tmp_path / "latest"
+    os.symlink(a, latest)
+    node = ros(CompensationNode, calibration=str(latest), flush_timeout=0.2)
+    msgs = raw_messages(sim_bag)
+    stop = threading.Event()
+    errors, answers = [], []
+
+    def feeder():
+        for _ in range(3):  # the bag three times (each a new scan: stamps jump back)
+            for m in msgs:
+                feed(node, [m])
+            time.sleep(0.5)
+
+    def switcher(seed):
+        rng = random.Random(seed)
+        while not stop.is_set():
+            try:
+                tmp = tmp_path / f".l{seed}"
+                os.symlink(rng.choice([a, b, broken]), tmp)
+                os.replace(tmp, latest)
+                r = trigger(node._srv_reload)
+                answers.append(("reload", r.success, r.message))
+                req = SetBool.Request(data=rng.random() < 0.5)
+                r = node._srv_set_error_model(req, SetBool.Response())
+                answers.append(("set_error_model", r.success, r.message))
+                assert node._active is not None
+                node.status()
+                time.sleep(rng.uniform(0, 0.03))
+            except Exception as exc:  # noqa: BLE001 - asserted below
+                errors.append(repr(exc))
+
+    threads = [threading.Thread(target=switcher, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    feeder()
+    stop.set()
+    for t in threads:
+        t.join(30)
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end:
+        st = node.status()
+        if st["backlog"] == 0 and st["pending_pose"] == 0 and st["waiting_context"] == 0:
+            break
+        time.sleep(0.2)
+    assert not errors, errors[:5]
+    assert not [x for x in answers if "internal error" in x[2]]
+    failed = [x for x in answers if x[0] == "reload" and not x[1]]
+    assert failed and all("keeping the previous calibration" in x[2] for x in failed)
+    assert any(x[0] == "reload" and x[1] for x in answers)
+    st = node.status()
+    assert st["errors"] == 0, st["last_error"]
+    n_prof = 3 * sum(1 for m in msgs if m[0] == "profile")
+    d = st["drops"]
+    dropped = sum(d[k] for k in ("outside", "gap", "late", "overload", "no_calibration"))
+    assert st["profiles_in"] == n_prof, st
+    assert st["published"] + dropped == n_prof, st
+    print(f"\n{len(answers)} calls ({len(failed)} failed reloads), {st['published']} clouds, "
+          f"drops {d}")

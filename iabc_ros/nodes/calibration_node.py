@@ -297,6 +297,10 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------------ spool
     @property
     def spool_path(self) -> Path:
+        """The spool in use (fixed at start-up), else where it would be."""
+        sp = getattr(getattr(self, "capture", None), "spool", None)
+        if sp is not None:
+            return sp.path
         d = self.p["spool_dir"] or str(self.output_dir / "spool")
         name = self.get_fully_qualified_name().strip("/").replace("/", "__") or NODE_NAME
         return Path(os.path.expanduser(d)) / f"{name}.spool"
