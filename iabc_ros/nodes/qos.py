@@ -125,11 +125,13 @@ class DirectReader:
     than a 1 kHz profiler plus a 1 kHz encoder. The input subscriptions are therefore in a
     callback group that the executor never runs; this thread waits on them alone and
     drains every message that is there (``take_message`` ≈ 0.1 ms), calling the callbacks
-    in arrival order per topic, one at a time.
+    in arrival order per topic, one at a time, the topics taken in turn ``batch`` messages
+    at a time (so that an overloaded topic cannot starve the other).
     """
 
-    def __init__(self, node: Any, wait_s: float = 0.05) -> None:
+    def __init__(self, node: Any, wait_s: float = 0.05, batch: int = 16) -> None:
         self.node = node
+        self.batch = max(int(batch), 1)  # messages of one topic before the next is served
         self.group = _never_group()
         self.wait_ns = int(wait_s * 1e9)
         self._subs: list["AdaptiveSubscription"] = []
@@ -171,15 +173,22 @@ class DirectReader:
                         ws.add_subscription(sub.handle)
                     ws.wait(self.wait_ns)
                     ready = set(ws.get_ready_entities("subscription"))
-                    for a, sub in subs:
-                        if sub.handle.pointer not in ready:
-                            continue
-                        while not self._stop.is_set():
-                            r = sub.handle.take_message(sub.msg_type, sub.raw)
-                            if r is None:
-                                break
-                            self.n_taken += 1
-                            a.deliver(r[0])
+                    # round robin in batches: a topic that never runs dry (an overloaded
+                    # profile stream) must not starve the other (the encoders), or every
+                    # profile waits for a pose until it is dropped as 'outside'
+                    todo = [(a, sub) for a, sub in subs if sub.handle.pointer in ready]
+                    while todo and not self._stop.is_set():
+                        more = []
+                        for a, sub in todo:
+                            for _ in range(self.batch):
+                                r = sub.handle.take_message(sub.msg_type, sub.raw)
+                                if r is None:
+                                    break
+                                self.n_taken += 1
+                                a.deliver(r[0])
+                            else:
+                                more.append((a, sub))
+                        todo = more
             except InvalidHandle:
                 continue  # a subscription was re-created (QoS switch) or the node is closing
             except Exception as exc:  # noqa: BLE001 - keep reading
