@@ -369,9 +369,10 @@ def _table_yaml(table: Any, sha: str) -> dict:
         "shape": [int(v) for v in table.shape],
         "targets": ["dz_s"] if table.ray else list(TARGET_NAMES),
         "interpolation": "multilinear, float32, clamped to the trained ranges",
-        "error_vs_model": {k: (float(v) / 1000.0 if k.endswith("_mm") else v)
+        # SI in the file: the in-memory *_mm keys are written as *_m, in metres
+        "error_vs_model": {(k[:-3] + "_m" if k.endswith("_mm") else k):
+                           (float(v) / 1000.0 if k.endswith("_mm") else v)
                            for k, v in err.items()} if err else None,
-        "error_units_note": "error_vs_model: *_mm keys are converted to metres (suffix kept)",
     }
 
 
@@ -723,7 +724,8 @@ def _load_table(d: Path, tinfo: Any) -> Any:
                                    f"calibration.yaml {shape}")
     err = tinfo.get("error_vs_model")
     if isinstance(err, dict):
-        table.info["error"] = {k: (float(v) * 1000.0 if k.endswith("_mm") and v is not None else v)
+        table.info["error"] = {(k[:-2] + "_mm" if k.endswith("_m") else k):
+                               (float(v) * 1000.0 if k.endswith("_m") and v is not None else v)
                                for k, v in err.items()}
     return table
 

@@ -165,7 +165,7 @@ def test_calibration_round_trip_with_table(saved_with_table):
     doc = yaml.safe_load((out / "calibration.yaml").read_text())
     t = doc["error_model"]["table"]
     assert t["file"] == TABLE_FILE and t["shape"] == [8, 4, 8, 8] and len(t["sha256"]) == 64
-    assert t["error_vs_model"]["rms_mm"] == pytest.approx(tab.info["error"]["rms_mm"] / 1000)
+    assert t["error_vs_model"]["rms_m"] == pytest.approx(tab.info["error"]["rms_mm"] / 1000)
     cal = load_calibration(out)
     assert cal.model_table is not None and cal.model_table.ray
     np.testing.assert_array_equal(cal.model_table.values, tab.values)
