@@ -16,8 +16,10 @@ Sections (each prints a header line "== <name> ==" and a few lines of figures):
                 criterion).
 2. iabc         the whole IABC (``pipeline.run_calibration``) at 250 k points, preset
                 'fast' ('paper' with --full): seconds per stage from the iteration records
-                and the resulting sphere RMSE; the paper reports ~1700 s for its 108
-                candidates.
+                and the resulting sphere RMSE; per Kernel-2 run the search rounds
+                (candidates x points, duplicates dropped, seconds) and the winner; the paper
+                reports ~1700 s for its 108 candidates. ``bench/automl_winner.py`` checks the
+                halving winner against an exhaustive run on the same iteration-1 data.
 3. compensate   Algorithm 2 end to end (pose interpolation, normals, features, prediction,
                 output clouds) on a verification scan with the model trained in section 2,
                 organised-grid normals vs the Open3D KD-tree normals (the paper's path),
@@ -224,6 +226,7 @@ def section_iabc(a, results: dict):
     pts = calibration_points((2, 2) if a.quick else None, seed=1)
     presets = ["fast"] + (["paper"] if a.full else [])
     cal_fast = None
+    rmse_by_preset: dict = {}
     for preset in presets:
         max_points = 20_000 if a.quick else 250_000
         s = CalibrationSettings(sphere_radius_mm=R, preset=preset, seed=1, max_points=max_points,
@@ -239,13 +242,28 @@ def section_iabc(a, results: dict):
             tt = ", ".join(f"{k[:-2]} {v:.1f}" for k, v in r.times.items() if k != "total_s")
             print(f"    it {r.iteration}: rmse {r.rmse * 1e3:6.2f} um  model {r.best_model or '-'}  "
                   f"[{tt}] s  total {r.times.get('total_s', float('nan')):.1f} s")
+        for i, am in enumerate(res.automl_results, start=1):
+            rr = "  ".join(f"{'r' + str(d['round']) if d['round'] != 'refit' else 'refit'}: "
+                           f"{d['n_candidates']} x {d['n_points']:,} pts"
+                           + (f" (-{d['n_duplicates']} dup)" if d.get("n_duplicates") else "")
+                           + f" {d['time_s']:.0f} s" for d in getattr(am, "rounds", []))
+            print(f"    Kernel 2 it {i} ({getattr(am, 'search', '?')}): {rr}; winner {am.best_name} "
+                  f"(cv {am.leaderboard[0]['mean_rmse'] * 1e3:.3f} um)")
         print(f"    RMSE traditional {res.rmse_traditional * 1e3:.2f} um -> IABC {res.rmse_final * 1e3:.2f} um "
               f"(ratio {res.rmse_final / res.rmse_traditional:.3f}); paper: ~1700 s for 108 candidates")
         results.setdefault("iabc", []).append({
             "preset": preset, "wall_s": wall, "rmse_trad_mm": res.rmse_traditional,
-            "rmse_final_mm": res.rmse_final, "iterations": [r.as_dict() for r in res.iterations]})
+            "rmse_final_mm": res.rmse_final, "iterations": [r.as_dict() for r in res.iterations],
+            "kernel2": [{"search": getattr(am, "search", None), "rounds": getattr(am, "rounds", None),
+                         "winner": am.best_name, "leaderboard": am.leaderboard}
+                        for am in res.automl_results]})
+        rmse_by_preset[preset] = res.rmse_final
         if preset == "fast":
             cal_fast = out.calibration
+    if "paper" in rmse_by_preset and "fast" in rmse_by_preset:
+        q = rmse_by_preset["fast"] / rmse_by_preset["paper"]
+        print(f"  fast / paper final RMSE: {q:.3f} (target: fast within 10 % of paper)")
+    print("  exhaustive-vs-halving winner of the paper grid: bench/automl_winner.py (30-60+ min)")
     return cal_fast
 
 

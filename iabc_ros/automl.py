@@ -17,6 +17,15 @@ Presets
            (:class:`RayConstrainedRegressor`) that beat the paper preset's best RMSE by
            10-35 % in 1/15-1/40 of its time (benchmark in :func:`fast_candidates`).
 
+Search
+------
+``search='exhaustive'`` cross-validates every candidate on all points (the paper's
+GridSearchCV); ``search='halving'`` is successive halving (:func:`run_automl`): all
+candidates on a small seeded subsample, functional duplicates dropped, the best third on a
+3x larger one, ..., the last few on all points with the exhaustive folds. ``'auto'`` (the
+default) = halving for the presets, exhaustive for candidate lists. Both are
+seeded and reproducible, and the leaderboard lists every candidate either way.
+
 Parallelism
 -----------
 ``n_jobs=1`` runs everything in this process, in order. ``n_jobs != 1`` fits the
@@ -32,6 +41,7 @@ cloudpickle, other backends may not).
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import math
@@ -71,6 +81,8 @@ __all__ = [
     "get_preset",
     "PRESETS",
     "make_folds",
+    "halving_schedule",
+    "SEARCH_MODES",
     "write_leaderboard_csv",
     "SKOPS_TRUSTED_TYPES",
 ]
@@ -414,6 +426,9 @@ class AutoMLResult:
         total_time_s: wall time of the whole run (incl. the refit).
         n_points, cv_folds, seed: what was run.
         warnings: {category: count} over all fits (suppressed, counted).
+        search: 'exhaustive' or 'halving' (the mode that ran).
+        rounds: per search round {round, n_points, n_candidates, time_s}, then the refit
+            ({round: 'refit', ...}); one round for the exhaustive search.
     """
 
     best_estimator: Any
@@ -424,6 +439,8 @@ class AutoMLResult:
     cv_folds: int = 3
     seed: int = 0
     warnings: dict = field(default_factory=dict)
+    search: str = "exhaustive"
+    rounds: list = field(default_factory=list)
 
     @property
     def best(self) -> dict:
@@ -436,7 +453,7 @@ class AutoMLResult:
 
 _CSV_COLUMNS = ("rank", "name", "family", "mean_rmse", "std_rmse", "fold_rmse",
                 "mean_regression_rmse", "fit_time_s", "score_time_s", "n_warnings", "note",
-                "params")
+                "params", "search_round", "n_points_scored")
 _LENGTH_COLUMNS = {"mean_rmse", "std_rmse", "fold_rmse", "mean_regression_rmse"}
 
 
@@ -543,12 +560,52 @@ def _check_inputs(X, Y) -> tuple[np.ndarray, np.ndarray]:
     return X, Y
 
 
+#: Search modes of :func:`run_automl`; 'auto' = the preset's default (``DEFAULT_SEARCH``).
+SEARCH_MODES = ("auto", "exhaustive", "halving")
+#: Default search per preset name ('exhaustive' for a list of candidates).
+DEFAULT_SEARCH = {"paper": "halving", "fast": "halving"}
+#: Default halving parameters (factor, min_points, final candidates) per preset name.
+#: (factor, min_points, final candidates, cross-validate a single finalist on all points)
+HALVING_DEFAULTS = {"paper": (3, 8000, 4, True), "fast": (27, 8000, 1, False)}
+#: ... for a list of candidates.
+HALVING_DEFAULT = (3, 8000, 4, True)
+
+
+def halving_schedule(n: int, n_candidates: int, factor: int = 3, min_points: int = 8000,
+                     final_candidates: int = 4) -> list[tuple[int, int]]:
+    """Rounds of the successive-halving search → [(points, candidates), ...].
+
+    The candidate count shrinks by ``factor`` per round (never below
+    ``final_candidates``) and the point count grows geometrically from
+    ``max(min_points, n / factor**R)`` to ``n`` in the last round (R = rounds − 1). A
+    single round (= the exhaustive search) when there are no more candidates than
+    ``final_candidates`` or too few points to subsample."""
+    if factor < 2:
+        raise ValueError("halving factor must be >= 2")
+    if final_candidates < 1:
+        raise ValueError("halving final_candidates must be >= 1")
+    if n_candidates <= final_candidates:
+        return [(n, n_candidates)]
+    R = max(1, math.ceil(math.log(n_candidates / final_candidates) / math.log(factor) - 1e-9))
+    ks = [n_candidates]
+    for _ in range(R):
+        ks.append(max(final_candidates, math.ceil(ks[-1] / factor)))
+    n0 = max(int(min_points), math.ceil(n / factor ** R))
+    if n0 >= n:
+        return [(n, n_candidates)]
+    ns = [int(round(n0 * (n / n0) ** (r / R))) for r in range(R)] + [n]
+    return list(zip(ns, ks))
+
+
 def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                preset: "str | Sequence[Candidate]" = "fast", cv_folds: int = 3, seed: int = 0,
                n_jobs: int = 1, progress: "Callable[[float, str], None] | None" = None,
                cancel: "threading.Event | None" = None, groups: "np.ndarray | None" = None,
                score_in_workers: bool = False, threads: "int | None" = None,
-               min_points: int = 30) -> AutoMLResult:
+               min_points: int = 30, search: str = "auto", halving_factor: "int | None" = None,
+               halving_min_points: "int | None" = None,
+               halving_final: "int | None" = None,
+               halving_final_cv: "bool | None" = None) -> AutoMLResult:
     """Run the Kernel-2 competition and refit the winner on all data.
 
     Args:
@@ -571,8 +628,36 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             On a busy shared machine 1 avoids OpenMP spin-wait oversubscription, which
             can make HistGradientBoosting fits 5-10x slower.
         min_points: fewer points than this is a CalibrationError.
+        search: 'exhaustive' (every candidate, k-fold CV on all points), 'halving'
+            (successive halving, below) or 'auto' (``DEFAULT_SEARCH`` of the preset:
+            halving for the 'paper' and 'fast' presets, exhaustive for a candidate list).
+        halving_factor, halving_min_points, halving_final: the halving schedule (None =
+            ``HALVING_DEFAULTS`` of the preset: 3 / 8000 / 4 for 'paper', 27 / 8000 / 1 for
+            'fast'; :func:`halving_schedule` gives the nested subsample sizes): every candidate is
+            cross-validated on a seeded subsample of ~max(``halving_min_points``,
+            N / factor^R) points; fold 1 of every candidate runs first, and a candidate
+            whose fold-1 validation predictions equal an earlier candidate's bit for bit is
+            a functional duplicate (the paper grid has many: a bias column that the scaler
+            zeroes or the trees ignore, interaction_only at degree 1, ElasticNet's alpha=1
+            shrinking every coefficient to 0) and is not fitted further. The best
+            max(``halving_final``, ceil(distinct / factor)) go on to the next, factor-times
+            larger nested subsample, ...; as soon as at most ``halving_final`` are left (or
+            when another subsampled round would cost more point-fits than cross-validating
+            the extra survivors on all points, i.e. (keep − final)·N < keep·n_next) they
+            are cross-validated on **all** points with exactly the folds of the
+            exhaustive search, so their leaderboard rows equal the exhaustive ones and the
+            winner is the exhaustive winner whenever it survives the earlier rounds (checked
+            by ``bench/automl_winner.py``). Ties are broken by grid order in every round, as
+            in the exhaustive leaderboard, so an earlier duplicate is the one kept.
+        halving_final_cv: with a single finalist, still cross-validate it on all points
+            (True) or refit it at once (False: its leaderboard scores stay those of its last
+            subsampled round, noted in the row; the choice is the same either way). None =
+            the preset's default (True for 'paper' and lists, False for 'fast').
     Returns:
-        AutoMLResult.
+        AutoMLResult (``search``, ``rounds``: per round points, candidates, seconds).
+        With halving the leaderboard holds every candidate: the finalists first (scored on
+        all points), then those eliminated in each earlier round, their scores from the
+        subsample of their last round (``n_points_scored``, ``search_round``, and a note).
     Raises:
         Cancelled, CalibrationError (too few points, every candidate failed), ValueError.
     """
@@ -582,50 +667,73 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
     n = X.shape[0]
     if n < max(min_points, 2 * cv_folds):
         raise CalibrationError(f"AutoML needs at least {max(min_points, 2 * cv_folds)} points, got {n}")
+    if search not in SEARCH_MODES:
+        raise ValueError(f"search must be one of {', '.join(SEARCH_MODES)}, got {search!r}")
+    if search == "auto":
+        search = DEFAULT_SEARCH.get(preset, "exhaustive") if isinstance(preset, str) else "exhaustive"
+    hd = HALVING_DEFAULTS.get(preset, HALVING_DEFAULT) if isinstance(preset, str) else HALVING_DEFAULT
+    halving_factor = hd[0] if halving_factor is None else int(halving_factor)
+    halving_min_points = hd[1] if halving_min_points is None else int(halving_min_points)
+    halving_final = hd[2] if halving_final is None else int(halving_final)
+    halving_final_cv = hd[3] if halving_final_cv is None else bool(halving_final_cv)
+    if search == "halving":
+        schedule = halving_schedule(n, len(cands), halving_factor, halving_min_points, halving_final)
+    else:
+        schedule = [(n, len(cands))]
     folds = make_folds(n, cv_folds, seed, groups)
-    tasks = [(ci, k) for ci in range(len(cands)) for k in range(cv_folds)]
-    total_steps = len(tasks) + 1
-    results: dict[tuple[int, int], dict] = {}
+    total_steps = sum(k for _, k in schedule) * cv_folds + 1
+    n_done = [0]
+    results: dict[tuple[int, int], dict] = {}   # results of each candidate's last round
+    warn_total: Counter = Counter()
+    rounds: list[dict] = []
+    perm = np.random.default_rng(seed).permutation(n) if len(schedule) > 1 else None
 
     def check_cancel():
         if cancel is not None and cancel.is_set():
             raise Cancelled("AutoML cancelled")
 
-    def finish(ci: int, k: int, res: dict) -> None:
-        val_idx = folds[k][1]
-        if res["pred"] is not None and res["error"] is None and res["score"] is None:
-            res["score"], res["score_time"], err = _score(scorer, val_idx, res["pred"])
-            if err:
-                res["error"] = err
-        if res["pred"] is not None:
-            r = Y[val_idx] - res["pred"]
-            res["reg_rmse"] = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
-        else:
-            res["reg_rmse"] = math.inf
-        if res["error"] is not None or res["score"] is None:
-            res["score"] = math.inf
-        res["pred"] = None  # free memory
-        results[(ci, k)] = res
-        if progress is not None:
-            msg = (f"{cands[ci].name} fold {k + 1}/{cv_folds}: "
-                   + (f"rmse {res['score'] * 1e3:.2f} um" if math.isfinite(res["score"])
-                      else f"failed ({res['error']})"))
-            progress(len(results) / total_steps, msg)
+    def run_tasks(r: int, tasks: list[tuple[int, int]], rfolds, n_r: int) -> None:
+        tag = f" [round {r}, {n_r} points]" if len(schedule) > 1 else ""
 
-    worker_scorer = scorer if score_in_workers else None
-    if n_jobs == 1:
-        for ci, k in tasks:
-            check_cancel()
-            tr, va = folds[k]
-            finish(ci, k, _fit_fold(cands[ci].make(), X, Y, tr, va, worker_scorer, threads))
-    else:
+        def finish(ci: int, k: int, res: dict) -> None:
+            val_idx = rfolds[k][1]
+            if res["pred"] is not None and res["error"] is None and res["score"] is None:
+                res["score"], res["score_time"], err = _score(scorer, val_idx, res["pred"])
+                if err:
+                    res["error"] = err
+            if res["pred"] is not None:
+                rr = Y[val_idx] - res["pred"]
+                res["reg_rmse"] = float(np.sqrt(np.mean(np.sum(rr * rr, axis=1))))
+                res["pred_hash"] = hashlib.blake2b(np.ascontiguousarray(res["pred"]).tobytes(),
+                                                   digest_size=16).hexdigest()
+            else:
+                res["reg_rmse"] = math.inf
+            if res["error"] is not None or res["score"] is None:
+                res["score"] = math.inf
+            res["pred"] = None  # free memory
+            results[(ci, k)] = res
+            warn_total.update(res["warnings"])
+            n_done[0] += 1
+            if progress is not None:
+                msg = (f"{cands[ci].name} fold {k + 1}/{cv_folds}{tag}: "
+                       + (f"rmse {res['score'] * 1e3:.2f} um" if math.isfinite(res["score"])
+                          else f"failed ({res['error']})"))
+                progress(min(n_done[0] / total_steps, 0.999), msg)
+
+        worker_scorer = scorer if score_in_workers else None
+        if n_jobs == 1:
+            for ci, k in tasks:
+                check_cancel()
+                tr, va = rfolds[k]
+                finish(ci, k, _fit_fold(cands[ci].make(), X, Y, tr, va, worker_scorer, threads))
+            return
         from joblib import Parallel, delayed
 
         check_cancel()
 
         def jobs():
-            return (delayed(_indexed)(ci, k, _fit_fold, cands[ci].make(), X, Y, folds[k][0],
-                                      folds[k][1], worker_scorer, threads) for ci, k in tasks)
+            return (delayed(_indexed)(ci, k, _fit_fold, cands[ci].make(), X, Y, rfolds[k][0],
+                                      rfolds[k][1], worker_scorer, threads) for ci, k in tasks)
 
         try:
             gen = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(jobs())
@@ -641,12 +749,92 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                     warnings.simplefilter("ignore")
                     gen.close()  # aborts the tasks still queued / running when we leave early
 
-    leaderboard = _build_leaderboard(cands, results, cv_folds)
-    all_warn: Counter = Counter()
-    for res in results.values():
-        all_warn.update(res["warnings"])
+    alive = list(range(len(cands)))
+    eliminated: list[list[dict]] = []   # rows of the candidates dropped after each round
+    r = 0
+    while True:
+        n_r = schedule[r][0] if len(alive) > halving_final else n
+        final = n_r >= n
+        rn = len(rounds) + 1    # rounds are numbered as run (a skipped schedule entry is not)
+        t_r = time.perf_counter()
+        if final:
+            rfolds = folds
+        else:
+            sub = np.sort(perm[:n_r]).astype(np.int64)
+            local = make_folds(n_r, cv_folds, seed, None if groups is None else np.asarray(groups)[sub])
+            rfolds = [(sub[tr], sub[va]) for tr, va in local]
+        dups: dict[int, int] = {}
+        if final:
+            run_tasks(rn, [(ci, k) for ci in alive for k in range(cv_folds)], rfolds, n_r)
+        else:
+            # fold 1 of every candidate first: bitwise-identical validation predictions mark a
+            # functional duplicate of an earlier candidate (e.g. a bias column that the
+            # scaler zeroes or the trees ignore), which is not fitted further
+            run_tasks(rn, [(ci, 0) for ci in alive], rfolds, n_r)
+            first: dict[str, int] = {}
+            for ci in alive:
+                h = results[(ci, 0)].get("pred_hash")
+                if h is None or not math.isfinite(results[(ci, 0)]["score"]):
+                    continue
+                if h in first:
+                    dups[ci] = first[h]
+                else:
+                    first[h] = ci
+            run_tasks(rn, [(ci, k) for ci in alive if ci not in dups for k in range(1, cv_folds)],
+                      rfolds, n_r)
+        distinct = [ci for ci in alive if ci not in dups]
+        rows = _build_leaderboard(cands, results, cv_folds, distinct)
+        for row in rows:
+            row["search_round"] = rn
+            row["n_points_scored"] = int(n_r)
+        by_name = {row["name"]: row for row in rows}
+        dup_rows = []
+        for ci, rep in dups.items():
+            row = json.loads(json.dumps(by_name[cands[rep].name]))
+            row.update(name=cands[ci].name, family=cands[ci].family, params=_jsonable(cands[ci].params),
+                       fit_time_s=float(results[(ci, 0)]["fit_time"]),
+                       note=(f"halving: duplicate of {cands[rep].name} (bitwise-identical validation "
+                             f"predictions on fold 1 of round {rn}, {n_r} points); not fitted further, "
+                             f"scores are those of {cands[rep].name}"))
+            dup_rows.append(row)
+        rounds.append({"round": rn, "n_points": int(n_r), "n_candidates": len(alive),
+                       "n_duplicates": len(dups), "time_s": time.perf_counter() - t_r})
+        if final:
+            final_rows = rows
+            break
+        keep = max(halving_final, math.ceil(len(distinct) / halving_factor))
+        r_next = min(r + 1, len(schedule) - 1)
+        n_next = schedule[r_next][0]
+        if n_next < n and (keep - halving_final) * n < keep * n_next:
+            # one more subsampled round would cost more than cross-validating the few extra
+            # candidates on all points: go to the final round with all `keep` of them
+            r_next = len(schedule) - 1
+        survivors = rows[:keep]
+        out = rows[keep:]
+        single = (not halving_final_cv and len(survivors) == 1
+                  and math.isfinite(survivors[0]["mean_rmse"]))
+        for row in out:
+            row["note"] = (f"halving: eliminated after round {rn} (scored on {n_r} points)"
+                           + ("; " + row["note"] if row["note"] else ""))
+        index = {c.name: i for i, c in enumerate(cands)}
+        gone = out + dup_rows
+        gone.sort(key=lambda row: (row["mean_rmse"], row["std_rmse"], index[row["name"]]))
+        eliminated.append(gone)
+        if single:
+            survivors[0]["note"] = (f"halving: single finalist, refit on all points without a "
+                                    f"full-data CV (scores from round {rn}, {n_r} points)"
+                                    + ("; " + survivors[0]["note"] if survivors[0]["note"] else ""))
+            final_rows = survivors
+            break
+        alive = sorted(index[row["name"]] for row in survivors)
+        r = r_next
+    leaderboard = final_rows + [row for rows_r in reversed(eliminated) for row in rows_r]
+    for i, row in enumerate(leaderboard):
+        row["rank"] = i + 1
+    all_warn: Counter = Counter(warn_total)
 
     # refit the winner on all data (next best if the refit itself fails)
+    t_refit = time.perf_counter()
     best_est, best_name = None, None
     for row in leaderboard:
         if not math.isfinite(row["mean_rmse"]):
@@ -675,9 +863,12 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             r["rank"] = j + 1
     if progress is not None:
         progress(1.0, f"refit {best_name} on {n} points")
+    rounds.append({"round": "refit", "n_points": int(n), "n_candidates": 1,
+                   "time_s": time.perf_counter() - t_refit})
     return AutoMLResult(best_estimator=best_est, best_name=best_name, leaderboard=leaderboard,
                         total_time_s=time.perf_counter() - t_start, n_points=n,
-                        cv_folds=cv_folds, seed=seed, warnings=dict(all_warn))
+                        cv_folds=cv_folds, seed=seed, warnings=dict(all_warn), search=search,
+                        rounds=rounds)
 
 
 def _limits(threads):
@@ -694,9 +885,11 @@ def _indexed(ci, k, fn, *args):
     return ci, k, fn(*args)
 
 
-def _build_leaderboard(cands: list[Candidate], results: dict, cv_folds: int) -> list[dict]:
+def _build_leaderboard(cands: list[Candidate], results: dict, cv_folds: int,
+                       which: "Sequence[int] | None" = None) -> list[dict]:
     rows = []
-    for ci, c in enumerate(cands):
+    for ci in (range(len(cands)) if which is None else which):
+        c = cands[ci]
         rs = [results[(ci, k)] for k in range(cv_folds)]
         fold = [float(r["score"]) for r in rs]
         reg = [float(r["reg_rmse"]) for r in rs]

@@ -71,6 +71,8 @@ class IabcConfig:
         center: sphere centre in W, mm (only t − c is observable; default the origin).
         z_l: z of the virtual emission point in S, mm.
         preset: Kernel-2 preset, 'fast' or 'paper'.
+        search: Kernel-2 search, 'auto' (the preset's default: halving for both presets),
+            'exhaustive' or 'halving' (``automl.run_automl``).
         max_points: subsample budget (seeded), the paper's 250 k.
         cv_folds: k of the k-fold CV in Kernel 2.
         max_iterations: IABC iterations after iteration 0.
@@ -93,6 +95,7 @@ class IabcConfig:
     center: tuple = (0.0, 0.0, 0.0)
     z_l: float = 80.0
     preset: str = "fast"
+    search: str = "auto"
     max_points: int = 250_000
     cv_folds: int = 3
     max_iterations: int = 5
@@ -369,8 +372,10 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
             report("automl", it_frac(_k, 0.05 + 0.85 * float(fraction)), f"iteration {_k}: {message}")
 
         t0 = time.perf_counter()
+        # 'auto' is not passed on, so any Kernel-2 callable of the contract above works
+        search_kw = {} if cfg.search == "auto" else {"search": cfg.search}
         res = automl(Xv, Yv, scorer, preset=cfg.preset, cv_folds=cfg.cv_folds, seed=cfg.seed,
-                     n_jobs=cfg.workers, progress=automl_progress, cancel=cancel)
+                     n_jobs=cfg.workers, progress=automl_progress, cancel=cancel, **search_kw)
         times["automl_s"] = time.perf_counter() - t0
         if not _valid_model(res):
             raise CalibrationError(f"IABC: Kernel 2 returned no usable estimator in iteration {k}")

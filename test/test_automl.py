@@ -405,3 +405,113 @@ def test_paper_preset_runs_end_to_end(scan):
     assert not [r["note"] for r in lb if "Error" in r["note"]]
     assert lb[0]["family"] == "hgbm"
     assert lb[0]["mean_rmse"] < scorer(np.arange(3000), np.zeros((3000, 2))) / 5
+
+
+# ---------------------------------------------------------------------------------------
+# successive halving
+def _nine_candidates():
+    def ray_poly(d):
+        return RayConstrainedRegressor(Pipeline([("poly", PolynomialFeatures(d)),
+                                                 ("reg", LinearRegression())]))
+
+    def ray_hgbm(it, leaves):
+        return RayConstrainedRegressor(HistGradientBoostingRegressor(
+            max_iter=it, max_leaf_nodes=leaves, early_stopping=False, random_state=1))
+
+    out = [Candidate(f"ray_poly{d}", "linear_ray", (lambda d=d: ray_poly(d)), {"degree": d}) for d in (1, 2, 3)]
+    out += [Candidate(f"ray_hgbm{it}_{lv}", "hgbm_ray", (lambda it=it, lv=lv: ray_hgbm(it, lv)),
+                      {"max_iter": it, "leaves": lv}) for it in (5, 20, 40) for lv in (7, 31)]
+    return out
+
+
+def test_halving_schedule():
+    assert automl.halving_schedule(247_000, 108) == [(9149, 108), (27446, 36), (82336, 12), (247000, 4)]
+    assert automl.halving_schedule(5000, 108) == [(5000, 108)]       # too few points: one round
+    assert automl.halving_schedule(247_000, 3) == [(247_000, 3)]     # few candidates: one round
+    s = automl.halving_schedule(8000, 9, factor=3, min_points=1000, final_candidates=2)
+    assert s == [(1000, 9), (2828, 3), (8000, 2)]
+    with pytest.raises(ValueError):
+        automl.halving_schedule(1000, 9, factor=1)
+
+
+def test_halving_finalists_equal_the_exhaustive_rows_and_winner(scan):
+    X, Y = scan["X"], scan["Y"]
+    scorer = SphereScorer(scan["P"], scan["C"])
+    cands = _nine_candidates()
+    kw = dict(preset=cands, seed=3, halving_min_points=1000, halving_final=2)
+    ex = run_automl(X, Y, scorer, search="exhaustive", **kw)
+    calls = []
+    hv = run_automl(X, Y, scorer, search="halving", progress=lambda f, m: calls.append((f, m)), **kw)
+    assert ex.search == "exhaustive" and hv.search == "halving"
+    # 9 -> 3 survivors; a round on 2828 points (3 x 2828) would cost more than the one extra
+    # finalist on all points ((3 - 2) x 8000): straight to the final round with 3
+    assert [r["n_points"] for r in hv.rounds[:-1]] == [1000, 8000] and hv.rounds[-1]["round"] == "refit"
+    assert hv.best_name == ex.best_name
+    assert sorted(r["name"] for r in hv.leaderboard) == sorted(c.name for c in cands)
+    assert [r["rank"] for r in hv.leaderboard] == list(range(1, 10))
+    ex_rows = {r["name"]: r for r in ex.leaderboard}
+    finalists = [r for r in hv.leaderboard if r["search_round"] == 2]
+    assert len(finalists) == 3 and hv.leaderboard[:3] == finalists
+    for r in finalists:   # scored on all points with the exhaustive folds: identical
+        assert r["fold_rmse"] == ex_rows[r["name"]]["fold_rmse"] and r["n_points_scored"] == 8000
+    out = [r for r in hv.leaderboard if r["search_round"] < 2]
+    assert all("halving: eliminated after round" in r["note"] for r in out)
+    assert [r["search_round"] for r in out] == sorted((r["search_round"] for r in out), reverse=True)
+    assert len(calls) == (9 + 3) * 3 + 1 and calls[-1][0] == 1.0
+    assert [(r["n_candidates"], r["n_duplicates"]) for r in hv.rounds[:-1]] == [(9, 0), (3, 0)]
+    assert all(b[0] >= a[0] for a, b in zip(calls, calls[1:]))
+    np.testing.assert_allclose(hv.best_estimator.predict(X[:50]), ex.best_estimator.predict(X[:50]))
+    # seeded: the same leaderboard again, and with workers
+    again = run_automl(X, Y, scorer, search="halving", **kw)
+    assert _key(again) == _key(hv)
+    par = run_automl(X, Y, scorer, search="halving", n_jobs=2, threads=1, **kw)
+    assert _key(par) == _key(hv)
+
+
+def test_search_option_and_defaults(scan):
+    X, Y = scan["X"][:3000], scan["Y"][:3000]
+    scorer = SphereScorer(scan["P"][:3000], scan["C"][:3000])
+    with pytest.raises(ValueError, match="search must be"):
+        run_automl(X, Y, scorer, preset=_cheap_preset(), search="grid")
+    assert automl.DEFAULT_SEARCH == {"paper": "halving", "fast": "halving"}
+    r = run_automl(X, Y, scorer, preset=_cheap_preset())        # a list: exhaustive
+    assert r.search == "exhaustive" and len(r.rounds) == 2
+    assert all(row["search_round"] == 1 and row["n_points_scored"] == 3000 for row in r.leaderboard)
+
+
+def test_halving_drops_functional_duplicates(scan):
+    """A candidate whose validation predictions equal an earlier one's bit for bit is a
+    duplicate: not fitted beyond fold 1, listed with its twin's scores and a note."""
+    X, Y = scan["X"], scan["Y"]
+    scorer = SphereScorer(scan["P"], scan["C"])
+    cands = _nine_candidates()
+    twin = Candidate("ray_hgbm40_31_twin", "hgbm_ray", cands[-1].make, {"twin": True})
+    cands = cands[:5] + [twin] + cands[5:]     # the twin comes BEFORE its original: it is kept
+    hv = run_automl(X, Y, scorer, preset=cands, search="halving", seed=3, halving_min_points=1000,
+                    halving_final=2)
+    assert hv.rounds[0]["n_duplicates"] == 1
+    row = next(r for r in hv.leaderboard if r["name"] == "ray_hgbm40_31")
+    assert "duplicate of ray_hgbm40_31_twin" in row["note"] and row["search_round"] == 1
+    twin_row = next(r for r in hv.leaderboard if r["name"] == "ray_hgbm40_31_twin")
+    assert "duplicate" not in twin_row["note"]
+    assert len(hv.leaderboard) == 10 and [r["rank"] for r in hv.leaderboard] == list(range(1, 11))
+    ex = run_automl(X, Y, scorer, preset=cands, search="exhaustive", seed=3)
+    assert hv.best_name == ex.best_name
+
+
+def test_halving_single_finalist_without_full_cv(scan):
+    X, Y = scan["X"], scan["Y"]
+    scorer = SphereScorer(scan["P"], scan["C"])
+    cands = _nine_candidates()
+    kw = dict(preset=cands, search="halving", seed=3, halving_min_points=1000, halving_final=1)
+    cv = run_automl(X, Y, scorer, halving_final_cv=True, **kw)
+    quick = run_automl(X, Y, scorer, halving_final_cv=False, **kw)
+    assert quick.best_name == quick.leaderboard[0]["name"]
+    assert "single finalist" in quick.leaderboard[0]["note"]
+    assert quick.leaderboard[0]["n_points_scored"] < 8000
+    assert all(r["n_points"] < 8000 for r in quick.rounds[:-1]) and quick.rounds[-1]["round"] == "refit"
+    assert cv.rounds[-2]["n_points"] == 8000 and cv.rounds[-2]["n_candidates"] == 1
+    assert quick.best_name == cv.best_name     # the same choice, one full-data CV less
+    assert sorted(r["name"] for r in quick.leaderboard) == sorted(c.name for c in cands)
+    # the fast preset's default: one finalist, refit at once
+    assert automl.HALVING_DEFAULTS["fast"][2:] == (1, False)
