@@ -569,11 +569,27 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     inv_p = 1.0 / np.where(use_pairs, det_p, 1.0)
     a = ((pvv * pU - puv * pV) * inv_p).T
     b = ((puu * pV - puv * pU) * inv_p).T
+    normals, good = _slopes_to_normals(a, b, use_pairs, info, lookup, X, Y, Z, Xc, Yc, Zc,
+                                       m, k, md2)
+    if refine != "none" and np.any(good):
+        sel = _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle)
+        ridx = np.flatnonzero(sel)
+        if ridx.size:
+            normals[ridx] = _heightfield_refine(ridx, normals[ridx], a[ridx], lookup, X, Y, Z,
+                                                Xc, Yc, Zc, m, k, md2, max(int(refine_stride), 1))
+        info["n_refined"] = int(ridx.size)
+    normals = _fallback_and_orient(normals, ~good, a, P, viewpoints, laser_plane_normal, info)
+    return (normals, info) if return_info else normals
+
+
+def _slopes_to_normals(a, b, use_pairs, info, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2):
+    """Slopes (N, 3) a (along the profile), b (across) → unit normals and the 'good' mask;
+    one-sided windows (``~use_pairs``) get their slopes from a quadratic patch, which
+    removes the curvature bias (a, b are updated in place)."""
     rest = np.flatnonzero(~use_pairs)
     info["n_one_sided"] = int(rest.size)
     ok_rest = np.zeros(0, dtype=bool)
     if rest.size:
-        # one-sided windows: a quadratic patch removes the curvature bias of the slopes
         a_r, b_r, ok_rest = _quadratic_slopes(rest, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2)
         a[rest] = a_r
         b[rest] = b_r
@@ -582,24 +598,25 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     good = use_pairs.copy()
     good[rest] = ok_rest
     good &= ln > 0
-    normals = normals / np.where(good, ln, np.nan)[:, None]
-    if refine != "none" and np.any(good):
-        if refine == "all" or viewpoints is None:
-            sel = good.copy()
-        else:
-            view = np.asarray(viewpoints, dtype=np.float64) - P
-            view = view / np.linalg.norm(view, axis=-1, keepdims=True)
-            cosi = np.abs(np.einsum("ij,ij->i", normals, np.broadcast_to(view, normals.shape)))
-            with np.errstate(invalid="ignore"):
-                sel = good & ((cosi < np.cos(refine_angle)) | ~use_pairs)
-        ridx = np.flatnonzero(sel)
-        if ridx.size:
-            normals[ridx] = _heightfield_refine(ridx, normals[ridx], a[ridx], lookup, X, Y, Z,
-                                                Xc, Yc, Zc, m, k, md2, max(int(refine_stride), 1))
-        info["n_refined"] = int(ridx.size)
-    bad = ~good
+    return normals / np.where(good, ln, np.nan)[:, None], good
+
+
+def _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle):
+    """Which normals the height-field refinement revisits: all good ones ('all', or no
+    viewpoints), else those seen more obliquely than ``refine_angle`` or one-sided."""
+    if refine == "all" or viewpoints is None:
+        return good.copy()
+    view = np.asarray(viewpoints, dtype=np.float64) - P
+    view = view / np.linalg.norm(view, axis=-1, keepdims=True)
+    cosi = np.abs(np.einsum("ij,ij->i", normals, np.broadcast_to(view, normals.shape)))
+    with np.errstate(invalid="ignore"):
+        return good & ((cosi < np.cos(refine_angle)) | ~use_pairs)
+
+
+def _fallback_and_orient(normals, bad, a, P, viewpoints, laser_plane_normal, info):
+    """No tangent across profiles (``bad``): the normal in the laser plane, perpendicular
+    to the profile; then orient towards the viewpoints and count what stays NaN."""
     if np.any(bad) and laser_plane_normal is not None:
-        # no tangent across profiles: in the laser plane, perpendicular to the profile
         e = np.asarray(laser_plane_normal, dtype=np.float64).reshape(3)
         e = e / np.linalg.norm(e)
         nf = np.cross(e, a[bad])
@@ -610,7 +627,7 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     if viewpoints is not None:
         normals = orient_towards(normals, P, viewpoints)
     info["n_nan"] = int(np.sum(~np.all(np.isfinite(normals), axis=1)))
-    return (normals, info) if return_info else normals
+    return normals
 
 
 def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2,
@@ -620,28 +637,10 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
     stride = max(int(refine_stride), 1)
     a, b, use_pairs, nr_dense = _normals_dense(P, prof, pix, m, k, md2, refine != "none", stride,
                                                threads=max(int(threads), 1))
-    rest = np.flatnonzero(~use_pairs)
-    info["n_one_sided"] = int(rest.size)
-    ok_rest = np.zeros(0, dtype=bool)
-    if rest.size:
-        a_r, b_r, ok_rest = _quadratic_slopes(rest, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2)
-        a[rest] = a_r
-        b[rest] = b_r
-    normals = np.cross(a, b)
-    ln = np.sqrt(np.einsum("ij,ij->i", normals, normals))
-    good = use_pairs.copy()
-    good[rest] = ok_rest
-    good &= ln > 0
-    normals = normals / np.where(good, ln, np.nan)[:, None]
+    normals, good = _slopes_to_normals(a, b, use_pairs, info, lookup, X, Y, Z, Xc, Yc, Zc,
+                                       m, k, md2)
     if refine != "none" and np.any(good):
-        if refine == "all" or viewpoints is None:
-            sel = good.copy()
-        else:
-            view = np.asarray(viewpoints, dtype=np.float64) - P
-            view = view / np.linalg.norm(view, axis=-1, keepdims=True)
-            cosi = np.abs(np.einsum("ij,ij->i", normals, np.broadcast_to(view, normals.shape)))
-            with np.errstate(invalid="ignore"):
-                sel = good & ((cosi < np.cos(refine_angle)) | ~use_pairs)
+        sel = _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle)
         two = sel & use_pairs
         normals[two] = nr_dense[two]
         ridx = np.flatnonzero(sel & ~use_pairs)
@@ -650,17 +649,7 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
                                                 Xc, Yc, Zc, m, k, md2, stride)
         info["n_refined"] = int(sel.sum())
     bad = ~good | ~np.all(np.isfinite(normals), axis=1)
-    if np.any(bad) and laser_plane_normal is not None:
-        e = np.asarray(laser_plane_normal, dtype=np.float64).reshape(3)
-        e = e / np.linalg.norm(e)
-        nf = np.cross(e, a[bad])
-        lf = np.linalg.norm(nf, axis=1)
-        nf = nf / np.where(lf > 0, lf, np.nan)[:, None]
-        normals[bad] = nf
-        info["n_fallback"] = int(np.sum(np.all(np.isfinite(nf), axis=1)))
-    if viewpoints is not None:
-        normals = orient_towards(normals, P, viewpoints)
-    info["n_nan"] = int(np.sum(~np.all(np.isfinite(normals), axis=1)))
+    normals = _fallback_and_orient(normals, bad, a, P, viewpoints, laser_plane_normal, info)
     return (normals, info) if return_info else normals
 
 
