@@ -241,6 +241,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-drop-fraction", type=float, default=0.005)
     ap.add_argument("--no-listener", action="store_true",
                     help="no end-to-end latency (one process fewer on the cores)")
+    ap.add_argument("--qos-depth", type=int, default=None,
+                    help="the node's input queue depth (default: the node's, 10000)")
+    ap.add_argument("--max-backlog", type=int, default=None,
+                    help="the node's max_backlog_profiles (default: the node's, 5000)")
+    ap.add_argument("--max-pending", type=int, default=None,
+                    help="the node's max_pending_profiles (default: the node's, 20000)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--node-log", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -260,8 +266,16 @@ def main(argv: list[str] | None = None) -> int:
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m",
                                            "iabc_ros.nodes.compensation_node"]
     cmd += ["--ros-args", "-p", f"calibration:={cal}", "-p", "flush_timeout:=0.5"]
+    if a.qos_depth:
+        cmd += ["-p", f"qos_depth:={a.qos_depth}"]
+    if a.max_backlog:
+        cmd += ["-p", f"max_backlog_profiles:={a.max_backlog}"]
+    if a.max_pending:
+        cmd += ["-p", f"max_pending_profiles:={a.max_pending}"]
     result: dict = {"machine": machine(), "pixels": a.pixels, "rate_hz": a.rate,
-                    "duration_s": a.duration, "warmup_s": warmup, "calibration": str(cal)}
+                    "duration_s": a.duration, "warmup_s": warmup, "calibration": str(cal),
+                    "qos_depth": a.qos_depth, "max_backlog": a.max_backlog,
+                    "max_pending": a.max_pending}
     log = open(a.node_log or tmp / "node.log", "w")
     node_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
     lis_json = tmp / "listener.json"
@@ -352,7 +366,9 @@ def _summarise(statuses, rss, result, warmup, a) -> dict:
     out: dict = {"profiles_in": last["profiles_in"], "published": last["published"],
                  "drops": last["drops"], "rejected": last["rejected"],
                  "errors": last["errors"], "latency_node": last["latency"],
-                 "mode": last.get("mode")}
+                 "mode": last.get("mode"), "stream": last.get("stream"),
+                 "pending_pose_max": max(s.get("pending_pose", 0) for s in statuses),
+                 "backlog_max": max(s.get("backlog", 0) for s in statuses)}
     # the node's p95 over time (each a window of the last 2000 clouds)
     p95 = [s["latency"].get("p95_ms") for s in statuses if s["latency"].get("p95_ms")]
     out["latency_node_p95_worst_ms"] = max(p95) if p95 else None

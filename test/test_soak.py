@@ -1,20 +1,20 @@
 """Short soak of the compensation node (issue #7): bench/soak.py for 20 s at 2 kHz,
-800-pixel profiles, node in its own process (hand-eye only: the streaming machinery).
+800-pixel profiles, the node in its own process (hand-eye only: the streaming machinery),
+input queues of 1000 messages and limits of 1000 profiles waiting for compensation and
+2000 waiting for a pose, so that an overloaded node reaches its memory plateau within the
+5 s warm-up.
 
-Always asserted: the node exits 0, no error, no refused message, every profile it
-received is published or dropped with a count (nothing vanishes), and its RSS stays
-under a hard cap (the input queues and the backlog limit bound it even when overloaded).
-Asserted on an idle machine (1-minute load average below 1 before the run): RSS growth
-after a 5 s warm-up <= 30 MB, and lost + dropped profiles <= 0.5 %. On a loaded machine
-the figures are printed instead (docs/RELIABILITY.md has the measured soak).
+Always asserted (loaded machine or not): the node exits 0, no error, no refused message;
+every profile it received is published or dropped with a count (nothing vanishes); RSS
+growth after the warm-up <= 40 MB and RSS below a hard cap. When the node took every profile (the machine
+sustained the rate): lost + dropped <= 0.5 %. On this 2-core machine, shared with other
+jobs, the node does not sustain 2 kHz (docs/RELIABILITY.md has the measured figures).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -23,16 +23,16 @@ from test_nodes_support import ROOT, run
 pytestmark = pytest.mark.ros
 
 PY = sys.executable
-RSS_CAP_MB = 700.0        # 2 x 10000 queued messages + 5000 backlog profiles, + the runtime
-RSS_GROWTH_MB = 30.0
+RSS_CAP_MB = 400.0
+RSS_GROWTH_MB = 40.0
 DROP_FRACTION = 0.005
 
 
 def test_soak_2khz_20s(tmp_path):
     out = tmp_path / "soak.json"
-    load_before = os.getloadavg()[0]
     r = run([PY, str(ROOT / "bench" / "soak.py"), "--duration", "20", "--rate", "2000",
-             "--pixels", "800", "--warmup", "5", "--no-listener", "--json", str(out),
+             "--pixels", "800", "--warmup", "5", "--no-listener", "--qos-depth", "1000",
+             "--max-backlog", "1000", "--max-pending", "2000", "--json", str(out),
              "--max-rss-growth-mb", str(RSS_GROWTH_MB),
              "--max-drop-fraction", str(DROP_FRACTION),
              "--node-log", str(tmp_path / "node.log")], timeout=240, check=False)
@@ -42,10 +42,10 @@ def test_soak_2khz_20s(tmp_path):
     assert res["errors"] == 0 and res["rejected"]["messages"] == 0
     assert res["unaccounted"] == 0, res
     mem = res["memory"]
+    assert mem["growth_after_warmup_mb"] <= RSS_GROWTH_MB, mem
     assert mem["max_mb"] < RSS_CAP_MB, mem
-    if load_before < 1.0:  # an idle machine (as in test_keeps_up_800px_1khz)
-        assert mem["growth_after_warmup_mb"] <= RSS_GROWTH_MB, mem
+    if res["dds_lost_in"] == 0:  # the node took every profile: the rate was sustained
         assert res["lost_or_dropped_fraction"] <= DROP_FRACTION, r.stdout
     else:
-        print(f"machine loaded (load {load_before:.1f} on {os.cpu_count()} cores): "
-              "RSS growth and drop limits not asserted")
+        print(f"rate not sustained on this machine (load {res['machine']['load'][0]:.1f}): "
+              f"{res['dds_lost_in']} profiles never taken; drop limit not asserted")

@@ -112,6 +112,11 @@ PARAMS = [
     ParamSpec("max_backlog_profiles", 5000,
               "profiles waiting for compensation beyond which the oldest are not published "
               "(counted as overload drops)", ">= 1"),
+    ParamSpec("max_pending_profiles", 20_000,
+              "profiles waiting for an encoder sample newer than their stamp beyond which "
+              "the oldest are decided without one (dropped and counted as outside / gap): "
+              "bounds the memory when the encoder stream stalls or lags", ">= 1",
+              read_only=True),
     ParamSpec("max_latency", 2.0,
               "seconds: a profile whose cloud would be published later than this after it "
               "arrived is not computed (overload drop; it still serves as a neighbour); "
@@ -128,7 +133,7 @@ PARAMS = [
 
 _CHOICES = {"normals": ("", "organised", "open3d"), "qos_reliability": RELIABILITY_CHOICES}
 _INTS = {"context_profiles": -1, "max_block_profiles": 1, "max_backlog_profiles": 1,
-         "qos_depth": 10, "output_depth": 1}
+         "qos_depth": 10, "output_depth": 1, "max_pending_profiles": 1}
 
 
 def validate_parameter(name: str, value: Any) -> str | None:
@@ -202,6 +207,7 @@ class CompensationNode(Node):
             time_offset_s=0.0, max_gap_s=self.p["max_encoder_gap"],
             flush_timeout_s=self.p["flush_timeout"], max_block=self.p["max_block_profiles"],
             max_backlog=self.p["max_backlog_profiles"],
+            max_pending=self.p["max_pending_profiles"],
             max_latency_s=self.p["max_latency"] or None)
         self._counts = {"rejected_messages": 0, "rejected_units": 0, "encoder_axis_errors": 0,
                         "no_calibration": 0, "published": 0, "publish_errors": 0}
