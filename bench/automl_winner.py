@@ -9,7 +9,8 @@ iteration (simulated calibration scan seed 1, 250 k points, seed 1, 3-fold CV, o
 features/targets from the traditional hand-eye, scored by the compensated sphere RMSE.
 Runs the competition once with the given ``search`` mode and writes the leaderboard, the
 winner and the wall time as JSON. ``--compare`` prints whether two runs chose the same winner.
-The exhaustive run of all 108 candidates takes 30-60 min on a busy 2-core machine: run it
+The exhaustive run of all 108 candidates took 3304 s (55 min, niced, load 3-10) on the 2-core
+bench machine (the halving run: 540 s, same winner): run it
 with ``nice`` in the background.
 """
 from __future__ import annotations
