@@ -237,7 +237,7 @@ def test_failing_and_cancelled_jobs_leave_the_previous_calibration(captured, mon
         assert st["output_dir"] is None
         r = trigger(node._srv_calibrate)  # a new job can start right away
         assert r.success, r.message
-        assert trigger(node._srv_cancel).success
+        trigger(node._srv_cancel)  # (the fake may have failed already: then nothing runs)
         wait_job(node)
     # finally one that succeeds: latest switches, the spool is emptied, memory keeps it
     monkeypatch.undo()
