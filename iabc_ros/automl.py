@@ -13,9 +13,11 @@ Presets
 ``paper``  the 108 candidates of the IABC paper / reference notebook (see
            :func:`paper_candidates` for how the count is reached and where the published
            notebook and the paper text disagree).
-``fast``   three ray-constrained HistGradientBoosting variants
-           (:class:`RayConstrainedRegressor`) that beat the paper preset's best RMSE by
-           10-35 % in 1/15-1/40 of its time (benchmark in :func:`fast_candidates`).
+``fast``   two ray-constrained polynomial-trend + boosted-residual models
+           (:class:`~iabc_ros.estimators.TrendBoostRegressor` in
+           :class:`RayConstrainedRegressor`): the trend extrapolates smoothly off the
+           sphere's part of the feature space, the trees take the local rest (benchmark
+           and the reason in :func:`fast_candidates`).
 
 Search
 ------
@@ -101,6 +103,7 @@ RANDOM_STATE = 1
 #: exactly this allow-list and refuses a model file that contains anything else.
 SKOPS_TRUSTED_TYPES: tuple[str, ...] = (
     "iabc_ros.automl.RayConstrainedRegressor",
+    "iabc_ros.estimators.TrendBoostRegressor",
     "sklearn._loss.link.IdentityLink",
     "sklearn._loss.link.Interval",
     "sklearn._loss.loss.HalfSquaredError",
@@ -300,59 +303,59 @@ def paper_candidates() -> list[Candidate]:
     return [Candidate(c.name, c.family, c.make, {**c.params, "paper_id": i}) for i, c in enumerate(out)]
 
 
-def _make_fast_hgbm_ray(degree: int, max_iter: int, max_leaf_nodes: int, learning_rate: float,
-                        l2_regularization: float):
-    hgbm = HistGradientBoostingRegressor(
-        max_iter=max_iter, max_leaf_nodes=max_leaf_nodes, learning_rate=learning_rate,
-        l2_regularization=l2_regularization, early_stopping=True, validation_fraction=0.1,
-        n_iter_no_change=10, random_state=RANDOM_STATE)
-    est = hgbm if degree == 1 else Pipeline([("poly", _poly(degree, False, False)), ("reg", hgbm)])
-    return RayConstrainedRegressor(est)
+def _make_fast_trend_ray(degree: int, max_iter: int, max_leaf_nodes: int, learning_rate: float,
+                         l2_regularization: float):
+    from .estimators import TrendBoostRegressor
+
+    return RayConstrainedRegressor(TrendBoostRegressor(
+        degree=degree, max_iter=max_iter, max_leaf_nodes=max_leaf_nodes,
+        learning_rate=learning_rate, l2_regularization=l2_regularization,
+        random_state=RANDOM_STATE))
 
 
 def fast_candidates() -> list[Candidate]:
-    """The ``fast`` preset: three ray-constrained HistGradientBoosting variants.
+    """The ``fast`` preset: ray-constrained polynomial trend + boosted residual trees.
 
-    All fit dz_s only (dx_s from the ray constraint, which is exact for Algorithm 1's
-    targets), on a standardized target (so early stopping's tolerance is unit-free) with
-    early stopping on a 10 % hold-out. Why they beat the paper grid: the paper's HGBM
-    fits both targets (2x the work), keeps sklearn's defaults (100 iterations, 31 leaves)
-    and stops early on the raw target in mm, where the loss is ~1e-4 mm^2.
+    Each candidate is a :class:`~iabc_ros.estimators.TrendBoostRegressor` (ridge on the
+    degree-d polynomial of the standardised features, then HistGradientBoosting with early
+    stopping on the residual) inside :class:`RayConstrainedRegressor` (dz_s only, dx_s from
+    the ray, exact for Algorithm 1's targets; the target standardised).
 
-    Benchmark (sphere scans from the project's own test generator, 3-fold CV, scored by
-    the known-radius sphere fit of the compensated validation fold; 2-core shared machine,
-    1 OpenMP thread, serial):
+    Why a trend first (issue #3; module docstring of ``iabc_ros.estimators``): the sphere
+    cannot separate a rotation of the sensor about its X axis from a β·depth term of the
+    field, so the model must carry part of the hand-eye's error, and it must carry it
+    *smoothly* off the sphere's thin part of the feature space. Measured on the project's
+    simulator (fast preset alone, same calibration scan; deviation of the held-out step
+    gauge tilted 0.13 rad out of the laser plane, traditional −5.15 µm):
 
-    ===========================  =========  ========  ==============  ================
-    field, points                 no comp.   fast      paper           time fast/paper
-    ===========================  =========  ========  ==============  ================
-    DefaultField, 30 k             14.9 um   1.11 um   1.25 um (108)   13 s / 513 s
-    LJ-V7060 table, 30 k           10.0 um   1.36 um   1.91 um (108)   18 s / 280 s
-    DefaultField, 250 k            15.0 um   1.01 um   1.22 um (*)     61 s / --
-    LJ-V7060 table, 250 k          10.3 um   1.18 um   1.84 um (*)     61 s / --
-    ===========================  =========  ========  ==============  ================
+    ==============================  ================  ==========================
+    error model                      sphere RMSE       step gauge pos2 deviation
+    ==============================  ================  ==========================
+    pure HGBM (previous fast)        2.644 um          −1.93 um (|ratio| 0.376)
+    HGBM 1000 it / 63 leaves resid.  2.611 um          +2.88 um (overfits)
+    trend-4 + HGBM 300 / 31 (this)   2.670 um          +0.19 um (0.04)
+    trend-5 alone                    2.766 um          −0.02 um
+    ==============================  ================  ==========================
 
-    The LJ-V7060 rows use a real sensor's field table as the simulated error (a local
-    benchmark only; the table is not part of the project). (*) best of the paper's HGBM
-    degree-2/3 candidates (incl. its winner, Id 107), which
-    were the top 12 of all 108 at 30 k on both fields. At 250 k the fast preset takes
-    ~52-58 CPU-s (~30 s wall on two idle cores, ~60 s with one thread on a busy machine).
+    With a real LJ-V7060 error table as the simulated field (a local experiment; the table
+    is not part of the project) trend-4 + trees gave 2.84 um against 2.88 um for pure
+    HGBM, while the trend alone underfit (5.6 um): the trees are needed for a real sensor,
+    the trend for extrapolation. The higher-capacity residual trees win the sphere CV and
+    lose on other surfaces, so they are not offered. The degree-2 candidate with small
+    trees is the fallback for small or noisy scans.
     """
     grid = [
-        # (degree, max_iter, max_leaf_nodes, learning_rate, l2); 250 k points: ~2-5 s per
-        # fold each on 2 idle cores
-        (1, 1000, 63, 0.2, 0.1),  # raw features, high capacity, early stopping
-        (2, 300, 63, 0.2, 0.1),   # degree-2 polynomial features (the paper's winning recipe)
-        (1, 300, 31, 0.1, 0.1),   # small and smooth: the fallback for small or noisy data
+        # (trend degree, max_iter, max_leaf_nodes, learning_rate, l2)
+        (4, 300, 31, 0.1, 0.1),   # the default winner on a full scan
+        (2, 100, 15, 0.1, 1.0),   # small and smooth: the fallback for small or noisy data
     ]
     out = []
     for d, it, leaves, lr, l2 in grid:
-        out.append(Candidate(f"hgbm_ray_d{d}_it{it}_leaves{leaves}_lr{lr:g}", "hgbm_ray",
-                             partial(_make_fast_hgbm_ray, d, it, leaves, lr, l2),
-                             {"degree": d, "interaction_only": False, "include_bias": False,
-                              "max_iter": it, "max_leaf_nodes": leaves, "learning_rate": lr,
-                              "l2_regularization": l2, "early_stopping": True,
-                              "ray_constrained": True}))
+        out.append(Candidate(f"trend{d}_hgbm_ray_it{it}_leaves{leaves}_lr{lr:g}", "trend_hgbm_ray",
+                             partial(_make_fast_trend_ray, d, it, leaves, lr, l2),
+                             {"trend_degree": d, "max_iter": it, "max_leaf_nodes": leaves,
+                              "learning_rate": lr, "l2_regularization": l2,
+                              "early_stopping": True, "ray_constrained": True}))
     return out
 
 
