@@ -257,14 +257,40 @@ def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
     [r0, r1) — the same estimator as the gather path, on shifted views of the dense grid
     in float32 (no gathers). Returns float32 arrays of shape (rows, cols): a (3), b (3),
     use_pairs, and the refined normal (3) + its validity (or None without refine)."""
-    f32 = np.float32
     rs, re_ = m + r0, m + r1
     C = [np.ascontiguousarray(G[i, rs:re_, k:k + n_cols]) for i in range(3)]
-    shp = C[0].shape
-    md2f = f32(min(md2, 1e10))
 
     def view(i, dp, dc):
         return G[i, rs + dp:re_ + dp, k + dc:k + dc + n_cols]
+
+    return _window_kernel(view, C, m, k, md2, refine, stride, L)
+
+
+def _cells_kernel(Gf, fi, cols, m, k, md2, refine, stride, L, ab=None):
+    """:func:`_window_kernel` on the cells ``fi`` (flat indices into the padded grid
+    ``Gf`` (3, rows * cols)): the window offsets are gathers instead of shifted views.
+    With ``ab`` the cells must have complete windows (refit only, no gate test)."""
+    C = [Gf[i].take(fi) for i in range(3)]
+
+    def view(i, dp, dc):
+        return Gf[i].take(fi + (dp * cols + dc))
+
+    return _window_kernel(view, C, m, k, md2, refine, stride, L, ab)
+
+
+def _window_kernel(view, C, m, k, md2, refine, stride, L, ab=None):
+    """The per-offset window sums of the dense path: ``view(i, dp, dc)`` gives coordinate i
+    of the neighbour at (dp, dc) of every cell of ``C`` (3 float32 arrays). Mirrored-pair
+    slopes (or the given ``ab`` = (a, b), lists of 3 float32 arrays) and, with ``refine``,
+    the height-field refit. Returns a (3), b (3), use_pairs, refined normals (shape + (3,),
+    float64, NaN where not refined) + their validity (or None, None)."""
+    f32 = np.float32
+    shp = C[0].shape
+    md2f = f32(min(md2, 1e10))
+    if ab is not None:
+        a, b = ab
+        use = np.ones(shp, bool)
+        return _window_refit(view, C, a, b, use, m, k, md2f, stride, L, complete=True)
 
     puu = np.zeros(shp, f32)
     pvv = np.zeros(shp, f32)
@@ -306,6 +332,14 @@ def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
     b = [(puu * pV[i] - puv * pU[i]) * inv for i in range(3)]
     if not refine:
         return a, b, use, None, None
+    return _window_refit(view, C, a, b, use, m, k, md2f, stride, L)
+
+
+def _window_refit(view, C, a, b, use, m, k, md2f, stride, L, complete=False):
+    """Height-field refit of :func:`_window_kernel` (float32 sums, float64 6 x 6 solves);
+    ``complete``: every neighbour is known to exist within the gate (no per-offset test)."""
+    f32 = np.float32
+    shp = C[0].shape
     # first normal n0 = a x b (unit), frame t1 = unit(a − (a·n0) n0) = unit(a), t2 = n0 x t1
     n0 = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -332,12 +366,15 @@ def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
                 continue
             for i in range(3):
                 np.subtract(view(i, dp, dc), C[i], out=d[i])
-            d2 = d[0] * d[0]
-            d2 += d[1] * d[1]
-            d2 += d[2] * d[2]
-            w = (d2 <= md2f).astype(f32)
-            for i in range(3):
-                d[i] *= w
+            if complete:
+                w = f32(1.0)
+            else:
+                d2 = d[0] * d[0]
+                d2 += d[1] * d[1]
+                d2 += d[2] * d[2]
+                w = (d2 <= md2f).astype(f32)
+                for i in range(3):
+                    d[i] *= w
             u = d[0] * A_[0]
             u += d[1] * A_[1]
             u += d[2] * A_[2]
@@ -380,7 +417,7 @@ def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
         nr /= np.linalg.norm(nr, axis=1)[:, None]
     few = ~(flat["1"] >= 8) | ~np.all(np.isfinite(nr), axis=1)
     nr[few] = nn[few]
-    out = np.full((shp[0] * shp[1], 3), np.nan)
+    out = np.full((int(np.prod(shp)), 3), np.nan)
     out[sel] = nr
     return a, b, use, out.reshape(shp + (3,)), ok0
 
@@ -419,6 +456,135 @@ def _normals_dense(P, prof, pix, m, k, md2, refine, stride, threads=1):
     a = np.stack([A[i, r, c] for i in range(3)], axis=1).astype(np.float64)
     b = np.stack([B[i, r, c] for i in range(3)], axis=1).astype(np.float64)
     return a, b, U[r, c], (NR[r, c] if refine else None)
+
+
+#: incidence (rad) of the grid normal above which ``refine='all'`` refits a point with a
+#: complete window (incomplete windows are always refitted). 0 = every point (the
+#: estimator as before). Profiled on the 800-px verification scans: below 0.8 rad the refit
+#: moves the normal by a median 0.002-0.01° (1/30 of the normals' noise), above it by
+#: 0.03-0.2°; 0.8 would refit 24-35 % of the points (compensation ≈ 1.7x faster in CPU
+#: time) — but on a noise-free 4.5 mm cylinder the median error rises from 0.0003° to
+#: 0.06° (0.6 rad: 0.033°), a systematic bias, so the default keeps the full refit.
+_REFINE_ALL_ANGLE = 0.0
+#: cells per chunk of the gathered (refit) cells
+_CELLS_CHUNK = 8192
+
+
+def _slide_max(x: np.ndarray, n: int, axis: int) -> np.ndarray:
+    """Maximum over every run of ``n`` consecutive entries along ``axis`` (length − n + 1),
+    by doubling (log2 n passes)."""
+    def sl(a, s, e):
+        idx = [slice(None)] * a.ndim
+        idx[axis] = slice(s, e)
+        return a[tuple(idx)]
+
+    if n <= 1:
+        return x
+    cur, w = x, 1
+    while 2 * w <= n:
+        ln = cur.shape[axis]
+        cur = np.maximum(sl(cur, 0, ln - w), sl(cur, w, ln))
+        w *= 2
+    if w < n:
+        ln = cur.shape[axis]
+        cur = np.maximum(sl(cur, 0, ln - (n - w)), sl(cur, n - w, ln))
+    return cur
+
+
+def _complete_windows(G, r, c, n_rows, n_cols, m, k, max_distance):
+    """Points whose whole ±k × ±m window exists and lies within ``max_distance`` of them —
+    there every mirrored pair counts and the pair sums are linear filters of the grid.
+    Conservative test along grid paths: ``k·max|pixel step| + m·max|profile step|`` over
+    the window (triangle inequality; a step to an empty cell is ≈ 1e6)."""
+    dh = G[:, m:m + n_rows, 1:] - G[:, m:m + n_rows, :-1]                # (3, n_rows, Cp-1)
+    sh = dh[0] * dh[0]
+    sh += dh[1] * dh[1]
+    sh += dh[2] * dh[2]
+    hmax = _slide_max(sh, 2 * k, 1)                                       # (n_rows, n_cols)
+    dv = G[:, 1:, :] - G[:, :-1, :]                                       # (3, Rp-1, Cp)
+    sv = dv[0] * dv[0]
+    sv += dv[1] * dv[1]
+    sv += dv[2] * dv[2]
+    vmax = _slide_max(_slide_max(sv, 2 * m, 0), 2 * k + 1, 1)           # (n_rows, n_cols)
+    bound = 0.999 * min(float(max_distance), 1e5)
+    hm = np.sqrt(hmax[r, c].astype(np.float64))
+    vm = np.sqrt(vmax[r, c].astype(np.float64))
+    return k * hm + m * vm <= bound
+
+
+def _pair_slopes_filter(G, r, c, n_rows, n_cols, m, k):
+    """Mirrored-pair slopes of complete windows as separable linear filters of the grid:
+    ``Σ_pairs dc ΔP = Σ_window dc P``, ``Σ_pairs dc² = (2m+1) Σ dc²``, ``Σ_pairs dc dp = 0``.
+    Returns a, b (N, 3) float64 (meaningful where the window is complete)."""
+    rows = slice(m, m + n_rows)
+    Bm = G[:, 0:n_rows].astype(np.float64)                 # box over the 2m+1 profiles
+    for dp in range(1, 2 * m + 1):
+        Bm += G[:, dp:dp + n_rows]
+    pU = np.zeros((3, n_rows, n_cols))
+    for dc in range(1, k + 1):
+        pU += dc * (Bm[:, :, k + dc:k + dc + n_cols] - Bm[:, :, k - dc:k - dc + n_cols])
+    Bk = G[:, :, 0:n_cols].astype(np.float64)              # box over the 2k+1 pixels
+    for dc in range(1, 2 * k + 1):
+        Bk += G[:, :, dc:dc + n_cols]
+    pV = np.zeros((3, n_rows, n_cols))
+    for dp in range(1, m + 1):
+        pV += dp * (Bk[:, m + dp:m + dp + n_rows] - Bk[:, m - dp:m - dp + n_rows])
+    s_k = k * (k + 1) * (2 * k + 1) / 6.0
+    s_m = m * (m + 1) * (2 * m + 1) / 6.0
+    puu = (2 * m + 1) * s_k
+    pvv = (2 * k + 1) * s_m
+    del rows
+    return (pU[:, r, c] / puu).T, (pV[:, r, c] / pvv).T
+
+
+def _normals_dense_selective(P, prof, pix, m, k, md2, refine, stride, view_dir, cos_thr):
+    """Dense path with the refit only where it matters: complete windows get their slopes
+    from linear filters and are refitted only if ``|n0 · view_dir| < cos_thr``; incomplete
+    windows (gaps, the gate, the scan / profile ends) get the per-offset pair sums and the
+    refit on gathered cells. Returns a, b, use_pairs, refined normals (NaN where not
+    refined) or None, and the complete-window mask."""
+    G, r, c, n_rows, n_cols = _dense_grid(P, prof, pix, m, k)
+    n = P.shape[0]
+    L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    md = np.sqrt(md2) if np.isfinite(md2) else np.inf
+    if m > 0:
+        full = _complete_windows(G, r, c, n_rows, n_cols, m, k, md)
+    else:
+        full = np.zeros(n, bool)
+    a = np.empty((n, 3))
+    b = np.empty((n, 3))
+    use = np.zeros(n, bool)
+    if np.any(full):
+        af, bf = _pair_slopes_filter(G, r, c, n_rows, n_cols, m, k)
+        a[full], b[full] = af[full], bf[full]
+        use[full] = True
+        del af, bf
+    nr = np.full((n, 3), np.nan) if refine else None
+    cols = G.shape[2]
+    Gf = G.reshape(3, -1)
+    fpos = (r + m) * cols + (c + k)
+    part = np.flatnonzero(~full)
+    for s0 in range(0, part.size, _CELLS_CHUNK):
+        ii = part[s0:s0 + _CELLS_CHUNK]
+        aa, bb, uu, rr, _ = _cells_kernel(Gf, fpos[ii], cols, m, k, md2, refine, stride, L)
+        a[ii] = np.stack(aa, axis=1)
+        b[ii] = np.stack(bb, axis=1)
+        use[ii] = uu
+        if refine:
+            nr[ii] = rr
+    if refine and np.any(full):
+        fi = np.flatnonzero(full)
+        n0 = np.cross(a[fi], b[fi])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cosi = np.abs(np.einsum("ij,ij->i", n0, view_dir[fi])) / np.linalg.norm(n0, axis=1)
+        fi = fi[~(cosi >= cos_thr)]
+        f32 = np.float32
+        for s0 in range(0, fi.size, _CELLS_CHUNK):
+            ii = fi[s0:s0 + _CELLS_CHUNK]
+            ab = ([a[ii, j].astype(f32) for j in range(3)], [b[ii, j].astype(f32) for j in range(3)])
+            _, _, _, rr, _ = _cells_kernel(Gf, fpos[ii], cols, m, k, md2, True, stride, L, ab)
+            nr[ii] = rr
+    return a, b, use, nr, full
 
 
 @single_thread_blas
@@ -473,7 +639,12 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
             shifted views, chunk by chunk (default; no per-offset gathers, ~10x faster);
             False, or a grid larger than ``_DENSE_GRID_LIMIT`` cells, uses the gather path
             (float64 pair sums). Both are the same estimator; the dense one computes the
-            refit of every two-sided point (``'steep'`` is then not faster).
+            refit of every two-sided point without ``viewpoints``. With ``viewpoints`` (the
+            compensation) complete windows (every neighbour present and within
+            ``max_distance``) get their pair sums from separable linear filters and are
+            refitted on gathered cells only where selected (``'steep'``: incidence >
+            ``refine_angle``; ``'all'``: > ``_REFINE_ALL_ANGLE``, 0 = all), incomplete ones
+            get the per-offset sums; ``'steep'`` is then ≈ 1.3x faster than ``'all'`` (CPU).
         threads: row chunks of the dense path run in this many threads (NumPy releases the
             GIL); 1 = this thread only.
     Returns:
@@ -635,13 +806,28 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
                            return_info, threads):
     """The rest of :func:`normals_organised` on the dense path (same steps and fallbacks)."""
     stride = max(int(refine_stride), 1)
-    a, b, use_pairs, nr_dense = _normals_dense(P, prof, pix, m, k, md2, refine != "none", stride,
-                                               threads=max(int(threads), 1))
+    if viewpoints is not None and refine != "none":
+        # selective refit (the incidence is known): see _REFINE_ALL_ANGLE
+        view = np.asarray(viewpoints, dtype=np.float64) - P
+        view = view / np.linalg.norm(view, axis=-1, keepdims=True)
+        view = np.broadcast_to(view, P.shape)
+        ang = _REFINE_ALL_ANGLE if refine == "all" else float(refine_angle)
+        cos_thr = np.cos(ang) if ang > 0 else np.inf
+        a, b, use_pairs, nr_dense, full = _normals_dense_selective(
+            P, prof, pix, m, k, md2, True, stride, view, cos_thr)
+    else:
+        a, b, use_pairs, nr_dense = _normals_dense(P, prof, pix, m, k, md2, refine != "none",
+                                                   stride, threads=max(int(threads), 1))
+        full = None
     normals, good = _slopes_to_normals(a, b, use_pairs, info, lookup, X, Y, Z, Xc, Yc, Zc,
                                        m, k, md2)
     if refine != "none" and np.any(good):
-        sel = _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle)
-        two = sel & use_pairs
+        if full is not None and refine == "all":
+            sel = good & (np.isfinite(nr_dense[:, 0]) | ~use_pairs)
+        else:
+            sel = _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle)
+        two = sel & use_pairs & np.isfinite(nr_dense[:, 0])
+        sel &= ~use_pairs | two
         normals[two] = nr_dense[two]
         ridx = np.flatnonzero(sel & ~use_pairs)
         if ridx.size:
