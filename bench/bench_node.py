@@ -74,6 +74,17 @@ def hand_eye_only_calibration(out: Path) -> Path:
     return save_calibration(out, Calibration(hand_eye=he, traditional=he, sphere_radius=9.9969))
 
 
+def wait_matched(pub_profiles, pub_encoders, timeout: float = 30.0) -> bool:
+    """Until both publishers have a subscriber (then 1 s more for discovery to settle)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pub_profiles.get_subscription_count() and pub_encoders.get_subscription_count():
+            time.sleep(1.0)
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def synthetic_profile(k: int, pixels: int) -> tuple[np.ndarray, np.ndarray]:
     """(x_s, z_s) metres of profile k: a gently curved surface, every 10th pixel NaN."""
     x = np.linspace(-7.5e-3, 7.5e-3, pixels)
@@ -108,13 +119,7 @@ class Publisher:
             self.payloads.append(xyz.tobytes())
 
     def wait_matched(self, timeout: float = 30.0) -> bool:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.pub_p.get_subscription_count() and self.pub_e.get_subscription_count():
-                time.sleep(1.0)
-                return True
-            time.sleep(0.05)
-        return False
+        return wait_matched(self.pub_p, self.pub_e, timeout)
 
     def run(self, rate: float, duration: float, stop: threading.Event) -> dict:
         from iabc_ros.pointcloud import ns_to_stamp

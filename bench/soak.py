@@ -50,7 +50,8 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from bench_node import hand_eye_only_calibration, machine, synthetic_profile  # noqa: E402
+from bench_node import (hand_eye_only_calibration, machine, synthetic_profile,  # noqa: E402
+                        wait_matched)
 
 
 def rss_mb(pid: int) -> tuple[float, float]:
@@ -174,13 +175,7 @@ class Publisher:
         self.pixels = pixels
 
     def wait_matched(self, timeout: float = 30.0) -> bool:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.pub_p.get_subscription_count() and self.pub_e.get_subscription_count():
-                time.sleep(1.0)
-                return True
-            time.sleep(0.05)
-        return False
+        return wait_matched(self.pub_p, self.pub_e, timeout)
 
     def run(self, rate: float, duration: float, stop: threading.Event) -> dict:
         period = 1.0 / rate

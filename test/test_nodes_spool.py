@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 
 from test_nodes_support import (  # noqa: F401 - procs is a fixture
+    ONE_THREAD,
+    RADIUS,
+    SOLVE,
     Watch,
     call,
     echo_once,
@@ -24,10 +27,6 @@ from test_nodes_support import (  # noqa: F401 - procs is a fixture
 )
 
 pytestmark = pytest.mark.ros
-
-RADIUS = 0.0099969
-ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-SOLVE = dict(preset="fast", max_points=3000, max_iterations=1, cv_folds=2, seed=0)
 
 
 @pytest.fixture(scope="module")

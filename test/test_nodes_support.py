@@ -23,6 +23,12 @@ ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 PY = sys.executable
 
+#: What the node tests calibrate with: the bundled sphere's radius (m), one BLAS/OpenMP
+#: thread per process, and a small, fast solve (node parameters / their CLI spelling).
+RADIUS = 0.0099969
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+SOLVE = dict(preset="fast", max_points=3000, max_iterations=1, cv_folds=2, seed=0)
+
 
 def node_exe(name: str) -> list[str]:
     """The console script if installed next to the interpreter, else ``python -m``."""
