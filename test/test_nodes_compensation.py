@@ -94,8 +94,12 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
 
     cal = shared_calibration(tmp_path_factory)
     has_model = load_calibration(cal, load_model=False).has_error_model
+    # flush_timeout 5 s: `iabc play --fast` ends the record abruptly, and on a busy machine
+    # the last encoder messages can sit in the DDS queue for longer than the default 0.5 s,
+    # which ends the stream early and drops the scan's last profiles as 'outside' (seen once
+    # in CI: 58 of 549). Equality with the offline pipeline is what this test is about.
     node = procs(node_exe("compensation_node") + ros_params(
-        calibration=str(cal), max_latency=0.0), "compensation_node",
+        calibration=str(cal), max_latency=0.0, flush_timeout=5.0), "compensation_node",
         env={"OMP_NUM_THREADS": "1"})
     node.wait_for("ready:")
     status = Watch(procs, "/iabc_compensation/status")
