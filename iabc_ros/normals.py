@@ -91,6 +91,29 @@ def _grid_lookup(prof: np.ndarray, pix: np.ndarray, m: int, k: int):
     return lookup
 
 
+#: Moment names of the 6x6 normal matrix of the quadratic height fit (row by row).
+_MOMENT_ROWS = (("1", "u", "v", "uu", "uv", "vv"),
+                ("u", "uu", "uv", "uuu", "uuv", "uvv"),
+                ("v", "uv", "vv", "uuv", "uvv", "vvv"),
+                ("uu", "uuu", "uuv", "uuuu", "uuuv", "uuvv"),
+                ("uv", "uuv", "uvv", "uuuv", "uuvv", "uvvv"),
+                ("vv", "uvv", "vvv", "uuvv", "uvvv", "vvvv"))
+
+
+def _add_moments(S: dict, u, v, h, w) -> None:
+    """Add one neighbour's terms to the moment sums of a weighted quadratic height fit
+    h ~ c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2 (u, v, h already weighted by w)."""
+    uu, uv, vv = u * u, u * v, v * v
+    S["1"] += w
+    S["u"] += u; S["v"] += v
+    S["uu"] += uu; S["uv"] += uv; S["vv"] += vv
+    S["uuu"] += uu * u; S["uuv"] += uu * v; S["uvv"] += uv * v; S["vvv"] += vv * v
+    S["uuuu"] += uu * uu; S["uuuv"] += uu * uv; S["uuvv"] += uu * vv
+    S["uvvv"] += uv * vv; S["vvvv"] += vv * vv
+    S["h"] += h; S["uh"] += u * h; S["vh"] += v * h
+    S["uuh"] += uu * h; S["uvh"] += uv * h; S["vvh"] += vv * h
+
+
 def _quadratic_slopes(idx, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, chunk=20000):
     """Slopes ∂P/∂u, ∂P/∂v at the point of a quadratic patch
     ``P(u, v) = c0 + a u + b v + c_uu u² + c_vv v² + c_uv u v`` fitted over the window of the
@@ -178,22 +201,9 @@ def _heightfield_refine(idx, n0, t0, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, str
             u = (d0 * a0 + d1 * a1 + d2 * a2) * w
             v = (d0 * b0 + d1 * b1 + d2 * b2) * w
             h = (d0 * c0_ + d1 * c1_ + d2 * c2_) * w
-            uu, uv, vv = u * u, u * v, v * v
-            S["1"] += w
-            S["u"] += u; S["v"] += v
-            S["uu"] += uu; S["uv"] += uv; S["vv"] += vv
-            S["uuu"] += uu * u; S["uuv"] += uu * v; S["uvv"] += uv * v; S["vvv"] += vv * v
-            S["uuuu"] += uu * uu; S["uuuv"] += uu * uv; S["uuvv"] += uu * vv
-            S["uvvv"] += uv * vv; S["vvvv"] += vv * vv
-            S["h"] += h; S["uh"] += u * h; S["vh"] += v * h
-            S["uuh"] += uu * h; S["uvh"] += uv * h; S["vvh"] += vv * h
+            _add_moments(S, u, v, h, w)
     G = np.empty((ns, 6, 6))
-    rows = [["1", "u", "v", "uu", "uv", "vv"],
-            ["u", "uu", "uv", "uuu", "uuv", "uvv"],
-            ["v", "uv", "vv", "uuv", "uvv", "vvv"],
-            ["uu", "uuu", "uuv", "uuuu", "uuuv", "uuvv"],
-            ["uv", "uuv", "uvv", "uuuv", "uuvv", "uvvv"],
-            ["vv", "uvv", "vvv", "uuvv", "uvvv", "vvvv"]]
+    rows = _MOMENT_ROWS
     for i in range(6):
         for jj in range(6):
             G[:, i, jj] = S[rows[i][jj]]
@@ -384,23 +394,10 @@ def _window_refit(view, C, a, b, use, m, k, md2f, stride, L, complete=False):
             h = d[0] * N_[0]
             h += d[1] * N_[1]
             h += d[2] * N_[2]
-            uu, uv, vv = u * u, u * v, v * v
-            S["1"] += w
-            S["u"] += u; S["v"] += v
-            S["uu"] += uu; S["uv"] += uv; S["vv"] += vv
-            S["uuu"] += uu * u; S["uuv"] += uu * v; S["uvv"] += uv * v; S["vvv"] += vv * v
-            S["uuuu"] += uu * uu; S["uuuv"] += uu * uv; S["uuvv"] += uu * vv
-            S["uvvv"] += uv * vv; S["vvvv"] += vv * vv
-            S["h"] += h; S["uh"] += u * h; S["vh"] += v * h
-            S["uuh"] += uu * h; S["uvh"] += uv * h; S["vvh"] += vv * h
+            _add_moments(S, u, v, h, w)
     sel = ok0.ravel()
     nsel = int(sel.sum())
-    rows = [["1", "u", "v", "uu", "uv", "vv"],
-            ["u", "uu", "uv", "uuu", "uuv", "uvv"],
-            ["v", "uv", "vv", "uuv", "uvv", "vvv"],
-            ["uu", "uuu", "uuv", "uuuu", "uuuv", "uuvv"],
-            ["uv", "uuv", "uvv", "uuuv", "uuvv", "uvvv"],
-            ["vv", "uvv", "vvv", "uuvv", "uvvv", "vvvv"]]
+    rows = _MOMENT_ROWS
     Gm = np.empty((nsel, 6, 6))
     flat = {nm: S[nm].ravel()[sel].astype(np.float64) for nm in names}
     for i in range(6):
