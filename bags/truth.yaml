@@ -73,7 +73,7 @@ scenarios:
     nominal: {radius_m: 0.0099969}
   path:
     name: calibration
-    duration_s: 32.7529755625504
+    duration_s: 16.4764877812752
     n_sweeps: 25
     n_segments: 101
     kind: calibration
@@ -84,21 +84,21 @@ scenarios:
     arc_radius_m: 0.0125
     crown_depths_m: [0.007, -0.006]
     record_half_width_m: 0.0085
-    speed_m_s: 0.02
+    speed_m_s: 0.04
     unidirectional: false
     sweep_direction: [0.0, 1.0, 0.0]
     laser_line_direction: [1.0, 0.0, 0.0]
-  counts: {profiles: 4672, rays: 598016, hits: 314531, in_range: 281519, dropped_incidence: 34362, spikes: 25,
-    spikes_out_of_range: 0, points: 247032}
+  counts: {profiles: 2336, rays: 299008, hits: 157227, in_range: 140755, dropped_incidence: 17090, spikes: 7,
+    spikes_out_of_range: 0, points: 123599}
   start_ns: 1700000000199640125
   feature_ranges:
-    x_s_m: [-0.00824985005053418, 0.00824860216117125]
-    dsz_m: [0.0727897539943186, 0.0879996648111752]
-    alpha_rad: [-1.30261618700724, 1.30148391838596]
-    beta_rad: [-1.31381476833035, 1.29282550771734]
+    x_s_m: [-0.00824747048591969, 0.00824764418284127]
+    dsz_m: [0.0727897633711163, 0.0879995537376571]
+    alpha_rad: [-1.28936379744861, 1.28267386305909]
+    beta_rad: [-1.31007273906445, 1.28377868037368]
   bag: calibration
   storage: sqlite3
-  bag_bytes: 10507349
+  bag_bytes: 5272660
 - scenario: big_sphere_pos1
   description: big sphere r=12.7075 mm, turntable position 1
   seed: 2023001

@@ -48,10 +48,13 @@ depth layers put the sphere's crown at z_s from ``crown_depths[0]`` to ``crown_d
 (default +7.0 … -6.0 mm): the paper's 30 mm Z extent includes heights where the sphere is
 outside the 16 mm measuring range, which give no points here. Serpentine order, or
 ``unidirectional=True`` (every sweep in the same direction, returning lifted in between).
-The defaults (``calibration_path``, :func:`calibration_scenario`) are the bundled bag's:
-5 × 5 arcs over 26 mm, recording only while the laser plane is within 8.5 mm of the sphere
-centre, with 128 pixels, 200 Hz profiles, 500 Hz encoders (≈ 247 k valid points, ≈ 10.5 MB
-of sqlite3). The paper's path is ``n_x=10, n_z=10, x_span=30, record_half_width=None``.
+The defaults (``calibration_path``, :func:`calibration_scenario`): 5 × 5 arcs over 26 mm,
+recording only while the laser plane is within 8.5 mm of the sphere centre, with 128
+pixels, 200 Hz profiles, 500 Hz encoders, 20 mm/s (≈ 247 k valid points, ≈ 10.5 MB of
+sqlite3). The bundled bag (:func:`bundled_scenarios`) drives the same 25 arcs at
+``BUNDLED_CALIBRATION_SPEED`` = 40 mm/s, a profile every 0.2 mm (≈ 124 k valid points,
+≈ 5.3 MB, under the repository's 8 MiB per-file limit). The paper's path is
+``n_x=10, n_z=10, x_span=30, record_half_width=None``.
 
 Verification (:func:`verification_scenarios`): an "integrated artifact" plate on a
 turntable at W (60, 40, -30) mm carrying a big sphere (r 12.7075 mm), a 50 mm pin gauge
@@ -113,6 +116,7 @@ __all__ = [
     "add_simulate_arguments",
     "run_simulate",
     "CALIBRATION_SPHERE_RADIUS",
+    "BUNDLED_CALIBRATION_SPEED",
     "BIG_SPHERE_RADIUS",
     "PIN_GAUGE_DIAMETER",
     "STEP_HEIGHT",
@@ -1096,9 +1100,21 @@ def verification_scenarios(seed: int = 0, *, hand_eye: HandEye | None = None,
     return out
 
 
+#: sweep speed (mm/s) of the bundled calibration scan: the default 5 × 5 arcs at twice the
+#: default speed, a profile every 0.2 mm at 200 Hz (every offset and depth layer kept, the
+#: feature coverage unchanged, half the profiles: bags/calibration ≈ 5.3 MB of sqlite3)
+BUNDLED_CALIBRATION_SPEED = 40.0
+
+
 def bundled_scenarios(seed: int = 0, **kw) -> list[Scenario]:
-    """What ``scripts/make_bags.py`` writes into bags/: calibration + six verification scans."""
-    return [calibration_scenario(seed, **kw)] + verification_scenarios(seed, **kw)
+    """What ``scripts/make_bags.py`` writes into bags/: calibration + six verification scans.
+
+    The calibration scan is :func:`calibration_scenario` at ``BUNDLED_CALIBRATION_SPEED``
+    (unless ``kw`` sets ``speed``, which then applies to every scan); the verification
+    scans sweep at the default 20 mm/s.
+    """
+    return ([calibration_scenario(seed, **{"speed": BUNDLED_CALIBRATION_SPEED, **kw})]
+            + verification_scenarios(seed, **kw))
 
 
 # =========================================================================== truth files
