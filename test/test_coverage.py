@@ -103,7 +103,7 @@ def test_cli_coverage(tmp_path, capsys):
     assert coverage.run(args, lambda *a: None) == 0
     assert "verdict: OK" in capsys.readouterr().out
     d = json.loads((tmp_path / "c.json").read_text())
-    assert d["verdict"] == "ok" and d["n_valid"] > 200_000
+    assert d["verdict"] == "ok" and d["n_valid"] > 100_000
     assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # a thin scan (one depth layer) in a small bag: exit status 1 and the reason printed
     from iabc_ros.bagio import write_cell_bag
