@@ -352,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
 def _dropped(st: dict) -> int:
     d = st["drops"]
     return int(sum(v for k, v in d.items() if isinstance(v, (int, float))
-                   and k in ("overload", "outside", "gap", "late", "no_calibration")))
+                   and k in ("overload", "outside", "gap", "late", "stale",
+                             "no_calibration")))
 
 
 def _summarise(statuses, rss, result, warmup, a) -> dict:

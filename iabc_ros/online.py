@@ -711,13 +711,20 @@ class StreamCompensator:
       offset exists: kept with the interpolated position, or dropped (``outside`` before
       the first encoder sample; ``gap`` across a gap longer than ``max_gap_s``);
     * when nothing (neither profile nor encoder sample) has arrived for
-      ``flush_timeout_s`` (wall clock) — the end of the stream — the profiles not yet
-      decided are decided against the track as it is (the last profiles are ``outside``
-      unless exactly on the last sample), and the kept profiles still waiting for their
-      following context are compensated with the context that exists (the end of a scan
-      is treated as the offline scan's end);
+      ``flush_timeout_s`` (wall clock), the profiles the encoder track already covers
+      (stamp + offset up to its last sample) are decided against it; if no profile is
+      left waiting, the kept profiles still waiting for their following context are
+      compensated with the context that exists (the end of a scan is treated as the
+      offline scan's end). Profiles *after* the last encoder sample are **not** decided
+      by the quiet: encoder messages can arrive late (queued in DDS for seconds on a busy
+      machine), so they stay pending, and the window waits with them, until encoder
+      samples covering them arrive, until the input has been quiet for
+      ``encoder_wait_s`` (0 = never), or until an explicit end — :meth:`process` with
+      ``flush=True`` (the node's ``~/flush``). Only then are the remaining ones
+      ``outside_after``, as offline;
     * if more than ``max_pending`` profiles wait for a pose (the encoder stream stalled
-      while profiles keep coming), the oldest are decided against the track as it is.
+      or lags while profiles keep coming), the oldest are decided against the track as it
+      is (``outside_after`` / ``gap`` if it does not cover them: counted, bounded memory).
 
     Profiles arriving with a stamp older than one already decided are ``late`` (dropped).
     A jump back in time by more than ``time_jump_s`` (a bag played again, ``--loop``)
@@ -729,6 +736,12 @@ class StreamCompensator:
     computed (``overload``, no cloud) but stays in the window as a neighbour of the others,
     so the clouds that are published are still the offline ones. Blocks are sized from
     the measured compute rate to take about ``target_block_s`` each.
+    Age: with ``max_age_s`` > 0 and a ``stamp_clock`` (the node's ROS clock, ns; it follows
+    ``use_sim_time``), a profile whose header stamp is older than ``stamp_clock() −
+    max_age_s`` when its turn comes is not computed either (``stale``; it stays a
+    neighbour). A clock reading of 0 or None (sim time before the first /clock) disables
+    the check for that call; a stamp in the future (a clock that jumped back) is never
+    stale.
     """
 
     def __init__(self, compensate: Callable[[Any], np.ndarray] | None, *,
@@ -736,7 +749,8 @@ class StreamCompensator:
                  max_gap_s: float = 0.02, flush_timeout_s: float = 0.5,
                  max_block: int = 256, max_backlog: int = 5000, max_pending: int = 20000,
                  max_latency_s: float | None = None, target_block_s: float = 0.05,
-                 time_jump_s: float = 1.0,
+                 time_jump_s: float = 1.0, encoder_wait_s: float = 0.0,
+                 max_age_s: float = 0.0, stamp_clock: Callable[[], int | None] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.compensate = compensate
         self.context = max(int(context_profiles), 0)
@@ -750,6 +764,9 @@ class StreamCompensator:
         self.target_block_s = float(target_block_s)
         self._pts_per_s: float | None = None
         self.time_jump_s = float(time_jump_s)
+        self.encoder_wait_s = float(encoder_wait_s)
+        self.max_age_s = float(max_age_s)
+        self.stamp_clock = stamp_clock
         self.clock = clock
         self._in_prof: deque[_Prof] = deque()
         self._in_enc: deque[tuple[int, np.ndarray]] = deque()
@@ -776,7 +793,8 @@ class StreamCompensator:
         self._quiet_since: float | None = None  # first process() that found no new input
         self._had_input = False
         self.counts = {"profiles_in": 0, "profiles_out": 0, "outside": 0, "gap": 0,
-                       "late": 0, "overload": 0, "time_jumps": 0, "encoder_in": 0,
+                       "late": 0, "overload": 0, "stale": 0, "time_jumps": 0,
+                       "encoder_in": 0,
                        "outside_before": 0, "outside_after": 0, "outside_no_track": 0,
                        "forced": 0,
                        "encoder_rejected": 0,
@@ -902,10 +920,13 @@ class StreamCompensator:
         self._n_done_in_kept = 0
         return out
 
-    def _decide(self, force: bool, limit: int | None = None) -> list[CompensatedProfile]:
+    def _decide(self, force: bool, limit: int | None = None,
+                covered: bool = False) -> list[CompensatedProfile]:
         """Give the pending profiles a pose (or drop them) where their epoch's track allows
-        it (``force``: against the track as it is; ``limit``: at most that many). Returns
-        clouds of a previous scan finished because a new scan's profiles became kept."""
+        it (``force``: against the track as it is; ``limit``: at most that many;
+        ``covered``: also those exactly on the track's last sample — the stream is quiet).
+        Returns clouds of a previous scan finished because a new scan's profiles became
+        kept."""
         out: list[CompensatedProfile] = []
         budget = None if limit is None else int(limit)
         while self._pending and (budget is None or budget > 0):
@@ -922,7 +943,7 @@ class StreamCompensator:
                     break
                 track, run_force = _Track(), True
             n = run if budget is None else min(run, budget)
-            n_done = self._decide_run(track, e, n, run_force, out)
+            n_done = self._decide_run(track, e, n, run_force, out, covered)
             if budget is not None:
                 budget -= n_done
             if n_done < run:
@@ -939,8 +960,10 @@ class StreamCompensator:
             self._last_decided = p.stamp_ns
 
     def _decide_run(self, track: "_Track", epoch: int, n: int, force: bool,
-                    out: list[CompensatedProfile]) -> int:
-        """Decide up to ``n`` leading pending profiles (one epoch) against ``track``."""
+                    out: list[CompensatedProfile], covered: bool = False) -> int:
+        """Decide up to ``n`` leading pending profiles (one epoch) against ``track``
+        (``covered``: those up to its last sample included; otherwise a strictly later
+        sample must exist, so that the interpolation is the offline one)."""
         if track.t0 is None:
             if not force:
                 return 0
@@ -958,7 +981,9 @@ class StreamCompensator:
             n_dec = n
         else:
             # decidable: a strictly later encoder sample exists (tp sorted within an epoch)
-            n_dec = int(np.searchsorted(tp, te[-1], side="left"))
+            # (covered, on a quiet stream: also exactly on the last sample, interpolated as
+            # the end of the record; a later sample would give the same pose to an ulp)
+            n_dec = int(np.searchsorted(tp, te[-1], side="right" if covered else "left"))
         if n_dec == 0:
             return 0
         tpd = tp[:n_dec]
@@ -998,11 +1023,24 @@ class StreamCompensator:
 
         Overload policy: profiles beyond ``max_backlog`` waiting, or received more than
         ``max_latency_s`` ago, are not computed (counted as ``overload``) but stay in the
-        window as neighbours. The block size follows the measured compute rate so that a
-        block takes about ``target_block_s``."""
+        window as neighbours; so do those stamped more than ``max_age_s`` before
+        ``stamp_clock()`` (counted as ``stale``, first: one counter per profile). The block
+        size follows the measured compute rate so that a block takes about
+        ``target_block_s``."""
         n = len(self._kept)
         end = n if flush else n - self.context
         start = self._n_done_in_kept
+        if self.max_age_s > 0 and self.stamp_clock is not None and start < end:
+            now_ns = self.stamp_clock()
+            if now_ns:  # 0 / None: no clock yet (sim time before the first /clock)
+                too_old_ns = int(now_ns) - int(self.max_age_s * 1e9)
+                # one epoch in the window, in stamp order: the stale ones lead
+                k = start
+                while k < end and self._kept[k].stamp_ns < too_old_ns:
+                    if not self._kept[k].skip:
+                        self._kept[k].skip = True
+                        self.counts["stale"] += 1
+                    k += 1
         n_skip = max(end - start - self.max_backlog, 0)
         if self.max_latency_s is not None:
             too_old = self.clock() - self.max_latency_s
@@ -1096,11 +1134,23 @@ class StreamCompensator:
         self.counts["profiles_out"] += len(out)
         return out
 
+    def _window_waits(self) -> bool:
+        """Whether a pending profile may still join the window (same epoch as its last
+        kept profile): then the end of the window waits for it as its right context."""
+        if not self._pending:
+            return False
+        if not self._kept:
+            return True
+        return self._pending[0].epoch <= self._kept[-1].epoch
+
     def process(self, flush: bool | None = None) -> list[CompensatedProfile]:
         """Drain the input, decide poses, compensate what is ready; returns the clouds.
 
         Args:
-            flush: force the end-of-stream decisions now (None: by the idle timeouts).
+            flush: the explicit end of the stream (the end of an offline bag, the node's
+                ``~/flush``): every pending profile is decided against the encoder track as
+                it is (those after its last sample are ``outside_after``) and the window is
+                finished. None / False: the idle rules of the class docstring.
         """
         out = self._drain()
         now = self.clock()
@@ -1114,17 +1164,24 @@ class StreamCompensator:
             self._quiet_since = now
         with self._in_lock:
             last_in = max(self._last_enc_time, self._last_prof_time)
-        idle = (self._quiet_since is not None
-                and now - self._quiet_since > self.flush_timeout_s
-                and now - last_in > self.flush_timeout_s)
-        if (flush or idle) and self._pending:
-            self.counts["forced"] += 1
-        out.extend(self._decide(force=bool(flush) or idle))
+        quiet = 0.0 if self._quiet_since is None else min(now - self._quiet_since,
+                                                          now - last_in)
+        idle = quiet > self.flush_timeout_s
+        # profiles after the last encoder sample wait for it (late encoder messages) until
+        # an explicit flush, or encoder_wait of quiet (0: never)
+        give_up = self.encoder_wait_s > 0 and quiet > max(self.encoder_wait_s,
+                                                          self.flush_timeout_s)
+        force = bool(flush) or give_up
+        n_pending = len(self._pending)
+        out.extend(self._decide(force=force, covered=idle))
+        if (force or idle) and len(self._pending) < n_pending:
+            self.counts["forced"] += 1  # decisions the end of the stream made
         if len(self._pending) > self.max_pending:
-            # the encoder stream stalled while profiles keep coming: decide the oldest
+            # the encoder stream stalled or lags while profiles keep coming: decide the
+            # oldest against the track as it is (counted), so memory stays bounded
             out.extend(self._decide(force=True, limit=len(self._pending) - self.max_pending))
         while True:
-            blk = self._block(flush=bool(flush) or (idle and not self._pending))
+            blk = self._block(flush=force or (idle and not self._window_waits()))
             if blk is None:
                 break
             a, b = blk

@@ -94,12 +94,12 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
 
     cal = shared_calibration(tmp_path_factory)
     has_model = load_calibration(cal, load_model=False).has_error_model
-    # flush_timeout 5 s: `iabc play --fast` ends the record abruptly, and on a busy machine
-    # the last encoder messages can sit in the DDS queue for longer than the default 0.5 s,
-    # which ends the stream early and drops the scan's last profiles as 'outside' (seen once
-    # in CI: 58 of 549). Equality with the offline pipeline is what this test is about.
+    # the default flush_timeout (0.5 s): `iabc play --fast` ends the record abruptly, and on a
+    # busy machine the last encoder messages can sit in the DDS queue for longer than that
+    # (seen once in CI: 58 of 549 profiles then dropped as 'outside'); the profiles after
+    # the last encoder sample now wait for it instead of being dropped by the quiet
     node = procs(node_exe("compensation_node") + ros_params(
-        calibration=str(cal), max_latency=0.0, flush_timeout=5.0), "compensation_node",
+        calibration=str(cal), max_latency=0.0), "compensation_node",
         env={"OMP_NUM_THREADS": "1"})
     node.wait_for("ready:")
     status = Watch(procs, "/iabc_compensation/status")
@@ -130,7 +130,7 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
 
     st = status.wait(lambda s: s["published"] == len(ref), timeout=30, what="published all")
     assert st["mode"].startswith("iabc" if has_model else "hand-eye")
-    assert st["drops"] == {"outside": 0, "gap": 0, "late": 0, "overload": 0,
+    assert st["drops"] == {"outside": 0, "gap": 0, "late": 0, "overload": 0, "stale": 0,
                            "no_calibration": 0}
     assert st["rejected"]["messages"] == 0 and st["errors"] == 0
     print(f"\n{len(live)} clouds, model {'on' if has_model else 'absent'}: {n_bad} of {n} "

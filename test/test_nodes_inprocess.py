@@ -423,8 +423,65 @@ def test_compensation_reload_and_switch_under_load_keep_serving(ros, tmp_path, s
     assert st["errors"] == 0, st["last_error"]
     n_prof = 3 * sum(1 for m in msgs if m[0] == "profile")
     d = st["drops"]
-    dropped = sum(d[k] for k in ("outside", "gap", "late", "overload", "no_calibration"))
+    dropped = sum(d[k] for k in ("outside", "gap", "late", "overload", "stale",
+                                 "no_calibration"))
     assert st["profiles_in"] == n_prof, st
     assert st["published"] + dropped == n_prof, st
     print(f"\n{len(answers)} calls ({len(failed)} failed reloads), {st['published']} clouds, "
           f"drops {d}")
+
+
+def test_compensation_late_encoders_wait_flush_and_max_age(ros, sim_bag, tmp_path):
+    """The compensation node's worker: encoder messages arriving after a quiet longer than
+    flush_timeout drop nothing (the profiles after the last sample wait for them); ~/flush
+    ends the stream (the rest counted); max_age with the wall clock and a bag stamped in
+    the past drops every profile as stale, counted (which is why it is off by default)."""
+    from iabc_ros.bagio import read_cell_bag
+    from iabc_ros.calibfile import Calibration, save_calibration
+    from iabc_ros.nodes.compensation_node import CompensationNode
+    from iabc_ros.pipeline import synchronise
+    from iabc_ros.simulate import default_hand_eye
+
+    he = default_hand_eye()
+    cal = save_calibration(tmp_path / "cal", Calibration(hand_eye=he, traditional=he,
+                                                         sphere_radius=9.9969))
+    scan, enc, _ = read_cell_bag(sim_bag)
+    n_kept = synchronise(scan, enc).scan.n_profiles
+    msgs = raw_messages(sim_bag)
+    n_prof = sum(1 for m in msgs if m[0] == "profile")
+    enc_k = [k for k, m in enumerate(msgs) if m[0] == "encoder"]
+    cut = enc_k[int(0.7 * len(enc_k))]
+    late = [m for k, m in enumerate(msgs) if m[0] == "encoder" and k >= cut]
+
+    def accounted(st):
+        return st["published"] + sum(st["drops"].values()) + st["backlog"]
+
+    def settle(node, cond, timeout=30.0):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            st = node.status()
+            if cond(st):
+                return st
+            time.sleep(0.05)
+        raise AssertionError(node.status())
+
+    node = ros(CompensationNode, calibration=str(cal), flush_timeout=0.2, encoder_wait=0.0,
+               max_latency=0.0)
+    feed(node, [m for k, m in enumerate(msgs) if m[0] == "profile" or k < cut])
+    time.sleep(1.5)  # quiet for 7 x flush_timeout
+    st = node.status()
+    assert st["profiles_in"] == n_prof and st["stream"]["outside_after"] == 0
+    assert st["pending_pose"] > 50 and accounted(st) == n_prof
+    feed(node, late)
+    r = trigger(node._srv_flush)  # the worker drains the input first
+    assert r.success and "end of stream" in r.message, r.message
+    st = node.status()
+    assert st["published"] == n_kept and st["backlog"] == 0, st
+    assert st["drops"]["gap"] == 0 and st["drops"]["stale"] == 0 and accounted(st) == n_prof
+
+    old = ros(CompensationNode, calibration=str(cal), max_age=1.0, max_latency=0.0)
+    feed(old, msgs)
+    time.sleep(0.3)
+    assert trigger(old._srv_flush).success
+    st = settle(old, lambda s: s["backlog"] == 0)
+    assert st["published"] == 0 and st["drops"]["stale"] == n_kept and accounted(st) == n_prof

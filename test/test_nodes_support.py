@@ -277,6 +277,9 @@ def test_parameter_validation_rejects_bad_values():
     assert vcomp("profile_time_offset", float("nan")) is None
     assert vcomp("profile_time_offset", 20.0)
     assert vcomp("workpiece_frame", "") and vcomp("max_block_profiles", 0)
+    assert vcomp("max_age", -1.0) and vcomp("max_age", 0.0) is None
+    assert vcomp("encoder_wait", float("inf")) and vcomp("encoder_wait", 0.0) is None
+    assert vcomp("qos_depth", 5) and vcomp("qos_depth", 1000) is None
 
 
 def test_tools_parser_and_handlers():

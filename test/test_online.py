@@ -224,12 +224,14 @@ def offline_reference(path, compensate, offset_s=0.0, gap_s=0.02):
 
 def finish(comp, clock):
     """The end of a stream: quiet for longer than the flush timeout, as the worker sees it
-    (one look that finds nothing, then another after the timeout)."""
+    (one look that finds nothing, then another after the timeout), then the explicit end
+    (the profiles after the last encoder sample wait for one until then)."""
     outs = comp.process()
     clock.t += 10.0
     outs += comp.process()
     clock.t += 10.0
-    return outs + comp.process()
+    outs += comp.process()
+    return outs + comp.process(flush=True)
 
 
 def run_stream(msgs, comp, clock, every=7, delay_profiles=0, delay_encoders=0):
@@ -429,3 +431,168 @@ def test_stats():
     lat.add(0.003)
     s = lat.summary()
     assert s["n"] == 2 and s["mean_ms"] == 2.0 and s["max_ms"] == 3.0
+
+
+def test_late_encoders_after_a_quiet_longer_than_flush_timeout_drop_nothing(sim_bag):
+    """The CI failure of `iabc play --fast`: every profile has arrived, the last encoder
+    messages are still queued in DDS for longer than the flush timeout. The profiles after
+    the last encoder sample wait (nothing decided as outside, the window waits with them);
+    when the late samples arrive the result is the offline one, every cloud, no drop."""
+    pts, ref = offline_reference(sim_bag, fake_compensate)
+    msgs = bag_messages(sim_bag)
+    enc_idx = [k for k, (kind, _) in enumerate(msgs) if kind == "encoder"]
+    cut = enc_idx[int(0.7 * len(enc_idx))]  # the last 30 % of the encoder samples are late
+    late = [m for k, m in enumerate(msgs) if m[0] == "encoder" and k >= cut]
+    clock = FakeClock()
+    comp = StreamCompensator(fake_compensate, clock=clock, flush_timeout_s=0.5)
+    outs = []
+    for k, (kind, m) in enumerate(msgs):
+        if kind == "profile":
+            comp.push_profile(m)
+        elif k < cut:
+            comp.push_encoder(m.stamp_ns, m.position[:3])
+        if k % 7 == 0:
+            outs += comp.process()
+    outs += comp.process()
+    n_before_quiet = len(outs)
+    for _ in range(5):  # quiet for 5 s, far longer than the flush timeout
+        clock.t += 1.0
+        outs += comp.process()
+    st = comp.status()
+    assert st["outside_after"] == 0 and st["gap"] == 0 and st["late"] == 0
+    assert st["pending_pose"] > 50  # they wait for their encoder samples ...
+    assert len(outs) == n_before_quiet  # ... and so do their neighbours (no early end)
+    for m in late:
+        comp.push_encoder(m[1].stamp_ns, m[1].position[:3])
+    outs += finish(comp, clock)
+    assert len(outs) == len(ref) == pts.scan.n_profiles
+    for o, (stamp, h, w, xyz) in zip(outs, ref):
+        assert (o.stamp_ns, o.height, o.width) == (stamp, h, w)
+        assert_float32_equal(o.xyz, xyz)
+    st = comp.status()
+    assert st["outside"] == pts.n_outside and st["gap"] == pts.n_gap == 0
+    assert st["outside_after"] == 0 and comp.backlog == 0
+    assert st["profiles_in"] == st["profiles_out"] + st["outside"]
+
+
+def _prof1(t):
+    return ParsedProfile(np.zeros(1), np.zeros(1), np.zeros(1, np.int32), 1, 1, t, "lds")
+
+
+def _accounted(comp):
+    c = comp.status()
+    dropped = sum(c[k] for k in ("outside", "gap", "late", "overload", "stale"))
+    return c["profiles_out"] + dropped + comp.backlog
+
+
+def test_profiles_after_the_last_encoder_sample_wait_bounded_and_counted():
+    """Profiles after the last encoder sample stay pending through the quiet, at most
+    ``max_pending`` (the oldest beyond it are decided as they are: counted outside_after),
+    and are counted outside_after only at the explicit end (or after encoder_wait)."""
+    clock = FakeClock()
+    comp = StreamCompensator(lambda p: np.zeros((p.n_points, 3)), clock=clock,
+                             context_profiles=1, max_pending=5)
+    for k in range(4):
+        comp.push_encoder(k * 1000, (0.0, 0.0, 0.0))
+    for k in range(1, 21):  # 1000 .. 20000: 1000 and 2000 decidable, 3000 on the last sample
+        comp.push_profile(_prof1(k * 1000))
+    outs = comp.process()
+    st = comp.status()
+    # 20 in: 2 decided (1 out, 1 waits for its right neighbour), 18 pending -> 13 beyond the
+    # bound decided against the track as it is: 3000 kept (on the last sample), 12 outside
+    assert st["pending_pose"] == 5 and st["outside_after"] == 12 and st["outside"] == 12
+    assert [o.stamp_ns for o in outs] == [1000, 2000]
+    assert _accounted(comp) == st["profiles_in"] == 20
+    for _ in range(4):  # quiet: they keep waiting, the bound holds
+        clock.t += 10.0
+        outs += comp.process()
+    st = comp.status()
+    assert st["pending_pose"] == 5 and st["outside_after"] == 12 and _accounted(comp) == 20
+    assert [o.stamp_ns for o in outs] == [1000, 2000]  # 3000 waits for its neighbour
+    # an encoder sample arrives late: the profiles it covers are kept
+    comp.push_encoder(17_500, (0.0, 0.0, 0.0))
+    outs += comp.process()
+    assert comp.status()["outside_after"] == 12
+    outs += comp.process(flush=True)  # the explicit end: the rest is outside_after
+    st = comp.status()
+    assert [o.stamp_ns for o in outs] == [1000, 2000, 3000, 16000, 17000]
+    assert st["outside_after"] == 15 and st["pending_pose"] == 0 and comp.backlog == 0
+    assert _accounted(comp) == 20
+
+
+def test_encoder_wait_ends_the_scan_without_a_flush():
+    """encoder_wait_s > 0: after that much quiet the profiles after the last encoder sample
+    are outside_after and the scan's last clouds come out (the node's default is 10 s);
+    profiles without any encoder sample wait too, and count as outside_no_track."""
+    clock = FakeClock()
+    comp = StreamCompensator(lambda p: np.zeros((p.n_points, 3)), clock=clock,
+                             context_profiles=2, flush_timeout_s=0.5, encoder_wait_s=5.0)
+    for k in range(1, 6):
+        comp.push_profile(_prof1(k * 1000))
+    outs = comp.process()
+    clock.t += 2.0
+    outs += comp.process()
+    clock.t += 2.0
+    outs += comp.process()
+    assert not outs and comp.status()["pending_pose"] == 5  # no encoder yet: waiting
+    for k in range(4):
+        comp.push_encoder(k * 1000, (0.0, 0.0, 0.0))   # covers 1000 .. 3000
+    outs += comp.process()
+    for _ in range(3):
+        clock.t += 2.0
+        outs += comp.process()
+    # 4 s of quiet < 5 s: 1000 .. 3000 decided (the track covers them), 4000 and 5000
+    # still wait, and so do 2000 and 3000, whose right neighbours they may become
+    assert [o.stamp_ns for o in outs] == [1000] and comp.status()["outside_after"] == 0
+    clock.t += 2.0
+    outs += comp.process()
+    st = comp.status()
+    assert [o.stamp_ns for o in outs] == [1000, 2000, 3000]
+    assert st["outside_after"] == 2 and comp.backlog == 0 and _accounted(comp) == 5
+
+    comp = StreamCompensator(lambda p: np.zeros((p.n_points, 3)), clock=clock,
+                             encoder_wait_s=5.0)
+    comp.push_profile(_prof1(1000))
+    outs = comp.process()
+    for _ in range(2):
+        clock.t += 3.0
+        outs += comp.process()
+    assert comp.status()["pending_pose"] == 1  # quiet seen for 3 s
+    clock.t += 3.0
+    outs += comp.process()
+    assert comp.status()["outside_no_track"] == 1 and _accounted(comp) == 1
+
+
+def test_max_age_drops_stale_profiles_by_stamp():
+    """max_age_s: a profile stamped more than max_age before the node clock when its turn
+    comes is not computed (stale), stays a neighbour; no clock (0) = no check; a stamp
+    from the future (the clock jumped back) is never stale."""
+    clock = FakeClock()
+    now_ns = [10_000_000_000]  # the node clock: 10 s
+    seen = []
+
+    def comp_fn(p):
+        seen.append(list(p.scan.stamp_ns))
+        return np.zeros((p.n_points, 3))
+
+    s = 1_000_000_000
+    comp = StreamCompensator(comp_fn, clock=clock, context_profiles=1, max_age_s=2.0,
+                             max_gap_s=2.0, stamp_clock=lambda: now_ns[0])
+    for k in range(13):
+        comp.push_encoder(k * s // 2 + 5 * s, (0.0, 0.0, 0.0))  # 5 s .. 11 s
+    for k in range(6, 12):
+        comp.push_profile(_prof1(k * s))  # 6 .. 11 s: 6 and 7 are older than 10 - 2 s
+    outs = comp.process()
+    assert comp.counts["stale"] == 2 and comp.counts["overload"] == 0
+    # 11 s (on the last sample) waits for a later one, 10 s for 11 s as its neighbour
+    assert [o.stamp_ns // s for o in outs] == [8, 9]
+    assert seen[0][0] == 7 * s  # the stale 7 s profile is the left neighbour of 8 s
+    now_ns[0] = 0  # sim time before the first /clock: no check
+    comp.push_encoder(12 * s, (0.0, 0.0, 0.0))
+    comp.push_profile(_prof1(int(11.5 * s)))
+    outs = comp.process()
+    assert [o.stamp_ns for o in outs] == [10 * s, 11 * s] and comp.counts["stale"] == 2
+    now_ns[0] = 1 * s  # the clock jumped back: stamps from the future are not stale
+    outs = comp.process(flush=True)
+    assert [o.stamp_ns for o in outs] == [int(11.5 * s)] and comp.counts["stale"] == 2
+    assert _accounted(comp) == comp.counts["profiles_in"] == 7

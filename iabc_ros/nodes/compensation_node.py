@@ -11,17 +11,23 @@ pose once an encoder sample newer than its stamp (+ ``profile_time_offset``) has
 Algorithm 2's normals need the neighbouring profiles, so a profile is published once
 ``context_profiles`` (default: the organised normals' ±half window, 2) later profiles have
 their pose too. Latency = that many profile periods + about one encoder period + the
-compute time of a block. The end of a scan (no profile for ``flush_timeout`` seconds) is
-flushed with the neighbours that exist, like the end of an offline scan.
+compute time of a block. The end of a scan (no input for ``flush_timeout`` seconds, and
+no profile left waiting for an encoder sample) is flushed with the neighbours that exist,
+like the end of an offline scan. Profiles newer than the last encoder sample are not
+dropped by the quiet (encoder messages can sit in DDS queues for seconds): they wait for
+the encoder samples, for ``encoder_wait`` seconds of quiet, or for ``~/flush``.
 
 Services: ``~/reload`` (std_srvs/Trigger: load the calibration directory again, fully,
-then swap one reference — every cloud is computed with one calibration), and
+then swap one reference — every cloud is computed with one calibration), ``~/flush``
+(std_srvs/Trigger: the end of the stream now — the profiles waiting for a pose are decided
+against the encoder samples received, those after the last one counted as ``outside``, and
+the clouds still waiting for neighbours are published), and
 ``~/set_error_model`` (std_srvs/SetBool: false = hand-eye only — the final hand-eye
 without the error model; true = the full IABC calibration). The parameter
 ``traditional:=true`` gives the iteration-0 hand-eye without model instead, i.e. exactly
 ``iabc compensate --traditional``.
 Status on ``~/status`` (std_msgs/String JSON) and ``/diagnostics``: input / output rates,
-latency, drops (outside the encoder record, encoder gaps, late, overload, no
+latency, drops (outside the encoder record, encoder gaps, late, overload, stale, no
 calibration), rejected messages (malformed PointCloud2, refused encoder samples).
 """
 
@@ -106,8 +112,14 @@ PARAMS = [
               "neighbouring profiles on each side needed by the normals; -1 = the organised "
               "normals' half window (2)", ">= -1", read_only=True),
     ParamSpec("flush_timeout", 0.5,
-              "seconds without profiles (or encoders) after which the waiting profiles are "
-              "finished like the end of a scan", "> 0"),
+              "seconds without profiles or encoders after which the profiles the encoder "
+              "samples cover are decided and, if none waits for a later encoder sample, "
+              "the scan is finished like the end of an offline scan", "> 0"),
+    ParamSpec("encoder_wait", 10.0,
+              "seconds without input after which profiles newer than the last encoder "
+              "sample stop waiting for it (dropped and counted as outside, like offline) and "
+              "the scan is finished; 0 = wait until encoder samples come, ~/flush, a new "
+              "scan or max_pending_profiles", ">= 0"),
     ParamSpec("max_block_profiles", 200, "profiles compensated together at most", ">= 1"),
     ParamSpec("max_backlog_profiles", 5000,
               "profiles waiting for compensation beyond which the oldest are not published "
@@ -121,11 +133,19 @@ PARAMS = [
               "seconds: a profile whose cloud would be published later than this after it "
               "arrived is not computed (overload drop; it still serves as a neighbour); "
               "0 = no limit (e.g. to play a bag faster than real time)", ">= 0"),
+    ParamSpec("max_age", 0.0,
+              "seconds: a profile whose header stamp is older than the node clock minus "
+              "this when its turn comes is not computed (stale drop; it still serves as a "
+              "neighbour). Needs stamps on the node's clock: synchronised clocks live, "
+              "use_sim_time:=true with a bag played with --clock. 0 (default) = off", ">= 0"),
     ParamSpec("qos_reliability", "auto",
               "input QoS: auto (RELIABLE, BEST_EFFORT while a best-effort publisher is on "
               "the topic), reliable, best_effort", "auto | reliable | best_effort",
               read_only=True),
-    ParamSpec("qos_depth", 10_000, "input queue depth (messages)", ">= 10", read_only=True),
+    ParamSpec("qos_depth", 10_000,
+              "input queue depth of both topics (messages); 1000 gives a much lower latency "
+              "under overload but loses encoder samples when a bag is played with iabc play "
+              "--fast (docs/RELIABILITY.md)", ">= 10", read_only=True),
     ParamSpec("output_depth", 1000, "output queue depth (messages)", ">= 1", read_only=True),
     ParamSpec("status_rate", 1.0, "~/status and /diagnostics rate (Hz)", "> 0",
               read_only=True),
@@ -156,9 +176,9 @@ def validate_parameter(name: str, value: Any) -> str | None:
             return "profile_time_offset must be a number of seconds (or NaN)"
         if not math.isnan(v) and (not math.isfinite(v) or abs(v) > 10.0):
             return f"profile_time_offset must be NaN or within ±10 s, got {value!r}"
-    elif name == "max_latency":
+    elif name in ("max_latency", "max_age", "encoder_wait"):
         if not is_finite(value) or value < 0:
-            return f"max_latency must be >= 0 s (0 = no limit), got {value!r}"
+            return f"{name} must be >= 0 s (0 = off), got {value!r}"
     elif name in ("max_encoder_gap", "flush_timeout", "status_rate"):
         if not is_finite(value) or not value > 0:
             return f"{name} must be > 0, got {value!r}"
@@ -208,7 +228,9 @@ class CompensationNode(Node):
             flush_timeout_s=self.p["flush_timeout"], max_block=self.p["max_block_profiles"],
             max_backlog=self.p["max_backlog_profiles"],
             max_pending=self.p["max_pending_profiles"],
-            max_latency_s=self.p["max_latency"] or None)
+            max_latency_s=self.p["max_latency"] or None,
+            encoder_wait_s=self.p["encoder_wait"], max_age_s=self.p["max_age"],
+            stamp_clock=self._now_ns)
         self._counts = {"rejected_messages": 0, "rejected_units": 0, "encoder_axis_errors": 0,
                         "no_calibration": 0, "published": 0, "publish_errors": 0}
         self._last_reject: str | None = None
@@ -218,6 +240,10 @@ class CompensationNode(Node):
         self._closing = False
         self._stop = threading.Event()
         self._wake = threading.Event()
+        self._flush_cv = threading.Condition()
+        self._flush_asked = 0   # ~/flush calls so far
+        self._flush_done = 0    # ... served by the worker
+        self._flush_result = ""
 
         if self.p["calibration"]:
             try:
@@ -255,6 +281,8 @@ class CompensationNode(Node):
         self.create_service(Trigger, "~/reload", self._srv_reload,
                             callback_group=self._srv_group)
         self.create_service(SetBool, "~/set_error_model", self._srv_set_error_model,
+                            callback_group=self._srv_group)
+        self.create_service(Trigger, "~/flush", self._srv_flush,
                             callback_group=self._srv_group)
         self.create_timer(1.0 / float(self.p["status_rate"]), self.publish_status,
                           callback_group=self._timer_group)
@@ -334,6 +362,10 @@ class CompensationNode(Node):
                 self.comp.max_backlog = int(new["max_backlog_profiles"])
             if "max_latency" in new:
                 self.comp.max_latency_s = float(new["max_latency"]) or None
+            if "max_age" in new:
+                self.comp.max_age_s = float(new["max_age"])
+            if "encoder_wait" in new:
+                self.comp.encoder_wait_s = float(new["encoder_wait"])
             if act is not None and any(k in new for k in ("use_error_model", "normals",
                                                           "traditional")):
                 act = _Active(act.calibration, bool(self.p["use_error_model"]),
@@ -344,7 +376,25 @@ class CompensationNode(Node):
                 self._activate(act)
         return SetParametersResult(successful=True)
 
+    def _now_ns(self) -> int:
+        """The node clock (ROS time: follows use_sim_time), ns; 0 = no time yet."""
+        return int(self.get_clock().now().nanoseconds)
+
     # ------------------------------------------------------------------ services
+    @safe_service
+    def _srv_flush(self, request: Any, response: Any) -> Any:
+        with self._flush_cv:
+            self._flush_asked += 1
+            ticket = self._flush_asked
+            self._wake.set()
+            done = self._flush_cv.wait_for(lambda: self._flush_done >= ticket
+                                           or self._stop.is_set(), timeout=30.0)
+            result = self._flush_result
+        response.success = bool(done) and self._flush_done >= ticket
+        response.message = result if response.success else "flush not done (node stopping " \
+            "or the worker busy for 30 s)"
+        return response
+
     @safe_service
     def _srv_reload(self, request: Any, response: Any) -> Any:
         path = self.p["calibration"]
@@ -437,31 +487,46 @@ class CompensationNode(Node):
         while not self._stop.is_set():
             self._wake.wait(0.05)
             self._wake.clear()
+            with self._flush_cv:
+                ticket = self._flush_asked
+            flush = ticket > self._flush_done
+            before = dict(self.comp.counts)
+            pending = self.comp.status()["pending_pose"] if flush else 0
             try:
-                outs = self.comp.process()
+                outs = self.comp.process(flush=flush)
             except Exception as exc:  # noqa: BLE001 - keep streaming
                 self.comp.counts["errors"] += 1
                 self.comp.last_error = f"{type(exc).__name__}: {exc}"
                 self.get_logger().error(f"compensation error: {exc}",
                                         throttle_duration_sec=5.0)
+                outs = []
+            if outs and not self._closing:
+                self._publish(outs)
+            if flush:  # answered once its clouds are published
+                c = self.comp.counts
+                msg = (f"end of stream: {len(outs)} clouds finished; {pending} profiles were "
+                       f"waiting for a pose, {c['outside'] - before['outside']} dropped as "
+                       f"outside the encoder record, {c['gap'] - before['gap']} as gap")
+                with self._flush_cv:
+                    self._flush_result = msg
+                    self._flush_done = ticket
+                    self._flush_cv.notify_all()
+
+    def _publish(self, outs: list) -> None:
+        frame = self.p["workpiece_frame"]
+        for o in outs:
+            try:
+                self._pub_points.publish(encode_xyz_cloud(o.stamp_ns, frame, o.height,
+                                                          o.width, o.xyz))
+            except Exception as exc:  # noqa: BLE001
+                self._counts["publish_errors"] += 1
+                if self._closing:
+                    return
+                self.get_logger().error(f"publish failed: {exc}", throttle_duration_sec=5.0)
                 continue
-            if not outs or self._closing:
-                continue
-            frame = self.p["workpiece_frame"]
-            for o in outs:
-                try:
-                    self._pub_points.publish(encode_xyz_cloud(o.stamp_ns, frame, o.height,
-                                                              o.width, o.xyz))
-                except Exception as exc:  # noqa: BLE001
-                    self._counts["publish_errors"] += 1
-                    if self._closing:
-                        return
-                    self.get_logger().error(f"publish failed: {exc}",
-                                            throttle_duration_sec=5.0)
-                    continue
-                self._counts["published"] += 1
-                self._latency.add(time.monotonic() - o.recv_time)
-            self._rate_out.add(len(outs))
+            self._counts["published"] += 1
+            self._latency.add(time.monotonic() - o.recv_time)
+        self._rate_out.add(len(outs))
 
     # ------------------------------------------------------------------ status
     @safe_callback
@@ -496,7 +561,7 @@ class CompensationNode(Node):
             "pending_pose": cs["pending_pose"],
             "waiting_context": cs["waiting_context"],
             "drops": {"outside": cs["outside"], "gap": cs["gap"], "late": cs["late"],
-                      "overload": cs["overload"],
+                      "overload": cs["overload"], "stale": cs["stale"],
                       "no_calibration": self._counts["no_calibration"]},
             "rejected": {"messages": self._counts["rejected_messages"],
                          "units": self._counts["rejected_units"],
@@ -524,7 +589,7 @@ class CompensationNode(Node):
                             f"{st['latency']['p95_ms']} ms")
         if not st["calibration_loaded"]:
             level, msg = "error", f"no calibration loaded: {st['calibration_error'] or 'not set'}"
-        elif st["drops"]["overload"] or st["errors"]:
+        elif st["drops"]["overload"] or st["drops"]["stale"] or st["errors"]:
             level, msg = "warn", f"overload / errors: {st['last_error']}"
         elif st["rejected"]["messages"] or st["rejected"]["units"]:
             level, msg = "warn", f"malformed messages refused: {st['last_error']}"
@@ -546,6 +611,8 @@ class CompensationNode(Node):
     def close(self) -> None:
         self._stop.set()
         self._wake.set()
+        with self._flush_cv:
+            self._flush_cv.notify_all()
         self._worker.join(timeout=10.0)
         self._reader.stop()
         self._closing = True
