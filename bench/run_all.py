@@ -247,7 +247,8 @@ def section_iabc(a, results: dict):
                            f"{d['n_candidates']} x {d['n_points']:,} pts"
                            + (f" (-{d['n_duplicates']} dup)" if d.get("n_duplicates") else "")
                            + f" {d['time_s']:.0f} s" for d in getattr(am, "rounds", []))
-            print(f"    Kernel 2 it {i} ({getattr(am, 'search', '?')}): {rr}; winner {am.best_name} "
+            what = res.iterations[i].kernel2 if i < len(res.iterations) else ""
+            print(f"    Kernel 2 it {i} ({getattr(am, 'search', '?')}; {what}): {rr}; winner {am.best_name} "
                   f"(cv {am.leaderboard[0]['mean_rmse'] * 1e3:.3f} um)")
         print(f"    RMSE traditional {res.rmse_traditional * 1e3:.2f} um -> IABC {res.rmse_final * 1e3:.2f} um "
               f"(ratio {res.rmse_final / res.rmse_traditional:.3f}); paper: ~1700 s for 108 candidates")

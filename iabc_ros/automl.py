@@ -87,6 +87,10 @@ __all__ = [
     "SEARCH_MODES",
     "write_leaderboard_csv",
     "SKOPS_TRUSTED_TYPES",
+    "finalists",
+    "refit_carried",
+    "LATER_CANDIDATES_MODES",
+    "LATER_CANDIDATES_DEFAULT",
 ]
 
 #: Feature columns of X, in order, with their library units.
@@ -178,12 +182,17 @@ class Candidate:
     ``make`` is called once per fold and once for the refit; the estimator it returns is
     what gets sent to a worker (the factory itself never is, so a lambda is fine).
     ``params`` (JSON-able) is what the leaderboard shows.
+    ``same_as``: the name of an EARLIER candidate of the same list that this one equals by
+    construction (bit-identical predictions on any data, e.g. PolynomialFeatures of degree 1
+    with and without ``interaction_only``). The halving search does not fit it at all (it
+    is listed as a duplicate with its twin's scores); the exhaustive search ignores it.
     """
 
     name: str
     family: str
     make: Callable[[], Any]
     params: dict = field(default_factory=dict)
+    same_as: "str | None" = None
 
 
 def _poly(degree: int, interaction_only: bool, include_bias: bool) -> PolynomialFeatures:
@@ -270,6 +279,7 @@ def paper_candidates() -> list[Candidate]:
     # l2 0.1, the paper's winner.
     polys = [(d, io, b) for d in (1, 2, 3) for b in (True, False) for io in (True, False)]
     out: list[Candidate] = []
+    twins: dict[str, str] = {}   # structural duplicates (Candidate.same_as), see below
 
     def poly_params(d, io, b):
         return {"degree": d, "interaction_only": io, "include_bias": b}
@@ -277,16 +287,28 @@ def paper_candidates() -> list[Candidate]:
     def poly_tag(d, io, b):
         return f"d{d}_io{_fmt(io)}_b{_fmt(b)}"
 
+    # Structural duplicates, declared so that the halving search does not fit them at all
+    # (the exhaustive search still does, as GridSearchCV): (1) degree 1 with
+    # interaction_only=False produces exactly the columns of interaction_only=True (there
+    # are no powers to drop), in every family; (2) HistGradientBoosting ignores a constant
+    # column (one bin, never a split candidate; the other columns keep their order, bins
+    # and tie-breaking), so include_bias does not change its trees. Both were found as
+    # bitwise duplicates on fold 1 in every measured run and give identical fold scores in
+    # the exhaustive run (docs/PERFORMANCE.md); the fold-1 check still runs for the rest.
     for d, io, b in polys:
         for fi in (True, False):
             out.append(Candidate(f"linear_{poly_tag(d, io, b)}_fi{_fmt(fi)}", "linear",
                                  partial(_make_linear, d, io, b, fi),
                                  {**poly_params(d, io, b), "fit_intercept": fi}))
+            if d == 1 and not io:
+                twins[out[-1].name] = f"linear_{poly_tag(d, True, b)}_fi{_fmt(fi)}"
     for d, io, b in polys:
         for l1 in (0.1, 0.5, 0.8):
             out.append(Candidate(f"elasticnet_{poly_tag(d, io, b)}_l1r{_fmt(l1)}", "elasticnet",
                                  partial(_make_elasticnet, d, io, b, l1),
                                  {**poly_params(d, io, b), "l1_ratio": l1}))
+            if d == 1 and not io:
+                twins[out[-1].name] = f"elasticnet_{poly_tag(d, True, b)}_l1r{_fmt(l1)}"
     for C in (0.1, 1.0):
         for eps in (0.01, 0.1):
             out.append(Candidate(f"svr_C{_fmt(C)}_eps{_fmt(eps)}", "svr",
@@ -300,7 +322,11 @@ def paper_candidates() -> list[Candidate]:
             out.append(Candidate(f"hgbm_{poly_tag(d, io, b)}_l2_{_fmt(l2)}", "hgbm",
                                  partial(_make_hgbm, d, io, b, l2),
                                  {**poly_params(d, io, b), "l2_regularization": l2}))
-    return [Candidate(c.name, c.family, c.make, {**c.params, "paper_id": i}) for i, c in enumerate(out)]
+            io_twin = True if d == 1 else io      # the first of the group in grid order
+            if (io_twin, True) != (io, b):
+                twins[out[-1].name] = f"hgbm_{poly_tag(d, io_twin, True)}_l2_{_fmt(l2)}"
+    return [Candidate(c.name, c.family, c.make, {**c.params, "paper_id": i}, same_as=twins.get(c.name))
+            for i, c in enumerate(out)]
 
 
 def _make_fast_trend_ray(degree: int, max_iter: int, max_leaf_nodes: int, learning_rate: float,
@@ -432,6 +458,10 @@ class AutoMLResult:
         search: 'exhaustive' or 'halving' (the mode that ran).
         rounds: per search round {round, n_points, n_candidates, time_s}, then the refit
             ({round: 'refit', ...}); one round for the exhaustive search.
+        finalists: names of the candidates that reached the last round, best first (every
+            candidate for the exhaustive search; the single finalist of a halving search
+            that refits it at once). What IABC carries into its later iterations
+            (``iabc.IabcConfig.later_candidates``).
     """
 
     best_estimator: Any
@@ -444,6 +474,7 @@ class AutoMLResult:
     warnings: dict = field(default_factory=dict)
     search: str = "exhaustive"
     rounds: list = field(default_factory=list)
+    finalists: list = field(default_factory=list)
 
     @property
     def best(self) -> dict:
@@ -642,7 +673,9 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             whose fold-1 validation predictions equal an earlier candidate's bit for bit is
             a functional duplicate (the paper grid has many: a bias column that the scaler
             zeroes or the trees ignore, interaction_only at degree 1, ElasticNet's alpha=1
-            shrinking every coefficient to 0) and is not fitted further. The best
+            shrinking every coefficient to 0) and is not fitted further; a candidate
+            declared ``same_as`` an earlier one (:class:`Candidate`; 31 of the paper grid)
+            is not fitted at all. The best
             max(``halving_final``, ceil(distinct / factor)) go on to the next, factor-times
             larger nested subsample, ...; as soon as at most ``halving_final`` are left (or
             when another subsampled round would cost more point-fits than cross-validating
@@ -753,6 +786,7 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                     gen.close()  # aborts the tasks still queued / running when we leave early
 
     alive = list(range(len(cands)))
+    index = {c.name: i for i, c in enumerate(cands)}
     eliminated: list[list[dict]] = []   # rows of the candidates dropped after each round
     r = 0
     while True:
@@ -767,15 +801,23 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             local = make_folds(n_r, cv_folds, seed, None if groups is None else np.asarray(groups)[sub])
             rfolds = [(sub[tr], sub[va]) for tr, va in local]
         dups: dict[int, int] = {}
+        declared: dict[int, int] = {}   # structural duplicates (Candidate.same_as): not fitted
         if final:
             run_tasks(rn, [(ci, k) for ci in alive for k in range(cv_folds)], rfolds, n_r)
         else:
+            alive_set = set(alive)
+            for ci in alive:
+                tw = index.get(cands[ci].same_as) if cands[ci].same_as else None
+                if tw is not None and tw < ci and tw in alive_set and not cands[tw].same_as:
+                    declared[ci] = tw
             # fold 1 of every candidate first: bitwise-identical validation predictions mark a
             # functional duplicate of an earlier candidate (e.g. a bias column that the
-            # scaler zeroes or the trees ignore), which is not fitted further
-            run_tasks(rn, [(ci, 0) for ci in alive], rfolds, n_r)
+            # scaler zeroes), which is not fitted further
+            run_tasks(rn, [(ci, 0) for ci in alive if ci not in declared], rfolds, n_r)
             first: dict[str, int] = {}
             for ci in alive:
+                if ci in declared:
+                    continue
                 h = results[(ci, 0)].get("pred_hash")
                 if h is None or not math.isfinite(results[(ci, 0)]["score"]):
                     continue
@@ -783,6 +825,8 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                     dups[ci] = first[h]
                 else:
                     first[h] = ci
+            for ci, tw in declared.items():
+                dups[ci] = dups.get(tw, tw)     # the twin's representative
             run_tasks(rn, [(ci, k) for ci in alive if ci not in dups for k in range(1, cv_folds)],
                       rfolds, n_r)
         distinct = [ci for ci in alive if ci not in dups]
@@ -794,10 +838,17 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         dup_rows = []
         for ci, rep in dups.items():
             row = json.loads(json.dumps(by_name[cands[rep].name]))
+            if ci in declared:
+                why = (f"structural duplicate of {cands[ci].same_as}, declared by the candidate list); "
+                       f"not fitted in round {rn}")
+                fit_t = 0.0
+            else:
+                why = (f"bitwise-identical validation predictions on fold 1 of round {rn}, {n_r} "
+                       f"points); not fitted further")
+                fit_t = float(results[(ci, 0)]["fit_time"])
             row.update(name=cands[ci].name, family=cands[ci].family, params=_jsonable(cands[ci].params),
-                       fit_time_s=float(results[(ci, 0)]["fit_time"]),
-                       note=(f"halving: duplicate of {cands[rep].name} (bitwise-identical validation "
-                             f"predictions on fold 1 of round {rn}, {n_r} points); not fitted further, "
+                       fit_time_s=fit_t, score_time_s=0.0 if ci in declared else row["score_time_s"],
+                       note=(f"halving: duplicate of {cands[rep].name} ({why}, "
                              f"scores are those of {cands[rep].name}"))
             dup_rows.append(row)
         rounds.append({"round": rn, "n_points": int(n_r), "n_candidates": len(alive),
@@ -819,7 +870,6 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         for row in out:
             row["note"] = (f"halving: eliminated after round {rn} (scored on {n_r} points)"
                            + ("; " + row["note"] if row["note"] else ""))
-        index = {c.name: i for i, c in enumerate(cands)}
         gone = out + dup_rows
         gone.sort(key=lambda row: (row["mean_rmse"], row["std_rmse"], index[row["name"]]))
         eliminated.append(gone)
@@ -831,6 +881,7 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             break
         alive = sorted(index[row["name"]] for row in survivors)
         r = r_next
+    finalist_names = [row["name"] for row in final_rows if math.isfinite(row["mean_rmse"])]
     leaderboard = final_rows + [row for rows_r in reversed(eliminated) for row in rows_r]
     for i, row in enumerate(leaderboard):
         row["rank"] = i + 1
@@ -871,7 +922,7 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
     return AutoMLResult(best_estimator=best_est, best_name=best_name, leaderboard=leaderboard,
                         total_time_s=time.perf_counter() - t_start, n_points=n,
                         cv_folds=cv_folds, seed=seed, warnings=dict(all_warn), search=search,
-                        rounds=rounds)
+                        rounds=rounds, finalists=finalist_names)
 
 
 def _limits(threads):
@@ -931,3 +982,70 @@ def _build_leaderboard(cands: list[Candidate], results: dict, cv_folds: int,
 def _jsonable(obj):
     """Params -> plain JSON types (raises TypeError for anything else)."""
     return json.loads(json.dumps(obj, default=lambda o: o.item() if hasattr(o, "item") else repr(o)))
+
+
+# --------------------------------------------------------------------------------------
+# Carrying finalists into the later IABC iterations
+# --------------------------------------------------------------------------------------
+#: Kernel-2 candidates of IABC iterations >= 2 (``iabc.IabcConfig.later_candidates``):
+#: 'all' = the whole preset again, 'finalists' = only the previous iteration's finalists,
+#: 'auto' = ``LATER_CANDIDATES_DEFAULT`` of the preset.
+LATER_CANDIDATES_MODES = ("auto", "all", "finalists")
+#: ... per preset name ('all' for a candidate list). 'paper': its 108-candidate halving
+#: search costs ~300-400 s per iteration on 2 cores and its later iterations only confirm
+#: (or swap near-ties among) the finalists of iteration 1, whose features move by
+#: micrometres; 'fast' has two candidates and refits its single finalist at once anyway.
+LATER_CANDIDATES_DEFAULT = {"paper": "finalists", "fast": "all"}
+
+
+def finalists(result, max_n: "int | None" = None) -> list[str]:
+    """Names of a Kernel-2 result's finalists, best first (at most ``max_n``).
+
+    ``result.finalists`` when the result has it (:class:`AutoMLResult`); otherwise (any
+    Kernel-2 callable of the IABC contract) every leaderboard row with a finite score."""
+    names = list(getattr(result, "finalists", None) or [])
+    if not names:
+        names = [r["name"] for r in (getattr(result, "leaderboard", None) or [])
+                 if math.isfinite(float(r.get("mean_rmse", math.inf)))]
+    if max_n is not None:
+        if int(max_n) < 1:
+            raise ValueError(f"max_n must be >= 1, got {max_n!r}")
+        names = names[:int(max_n)]
+    return names
+
+
+def refit_carried(X, Y, candidate: Candidate, row: "dict | None" = None, *,
+                  threads: "int | None" = None, cancel: "threading.Event | None" = None,
+                  note: str = "") -> AutoMLResult:
+    """A competition of one: refit ``candidate`` on all (X, Y) without cross-validation.
+
+    What an IABC iteration that carries a single finalist runs (there is nothing to
+    choose, so a CV would only re-measure a score nobody uses). The leaderboard row is a
+    copy of ``row`` (the candidate's row of the previous iteration, scores included) with
+    ``note`` prepended; ``search`` = 'carried'."""
+    t0 = time.perf_counter()
+    X, Y = _check_inputs(X, Y)
+    if cancel is not None and cancel.is_set():
+        raise Cancelled("AutoML cancelled")
+    est = candidate.make()
+    with warnings.catch_warnings(record=True) as rec, _limits(threads):
+        warnings.simplefilter("always")
+        try:
+            est.fit(X, Y)
+        except Exception as e:  # noqa: BLE001
+            raise CalibrationError(f"refit of the carried candidate {candidate.name} failed: "
+                                   f"{type(e).__name__}: {e}".splitlines()[0][:300]) from None
+    warn = dict(Counter(r.category.__name__ for r in rec))
+    base = json.loads(json.dumps(row, default=float)) if row is not None else {
+        "name": candidate.name, "family": candidate.family, "params": _jsonable(candidate.params),
+        "mean_rmse": math.nan, "std_rmse": math.nan, "fold_rmse": [], "mean_regression_rmse": math.nan,
+        "fold_regression_rmse": [], "fit_time_s": 0.0, "score_time_s": 0.0, "n_warnings": 0,
+        "warnings": {}, "note": ""}
+    base.update(rank=1, name=candidate.name, family=candidate.family,
+                note=note + ("; " + base["note"] if base.get("note") else ""))
+    t = time.perf_counter() - t0
+    return AutoMLResult(best_estimator=est, best_name=candidate.name, leaderboard=[base],
+                        total_time_s=t, n_points=X.shape[0], warnings=warn, search="carried",
+                        rounds=[{"round": "refit", "n_points": int(X.shape[0]), "n_candidates": 1,
+                                 "time_s": t}],
+                        finalists=[candidate.name])

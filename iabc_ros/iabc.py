@@ -5,7 +5,10 @@ standard errors and RMSE are recorded. Then, for k = 1, 2, …:
 
 1. features and targets (Algorithm 1) from the hand-eye of iteration k−1 on the RAW points;
 2. Kernel 2 (``run_automl``) on (X, Y) of the valid points, every candidate scored by the
-   compensated sphere-fit RMSE of its validation folds (the scorer built here);
+   compensated sphere-fit RMSE of its validation folds (the scorer built here). With
+   ``IabcConfig.later_candidates = 'finalists'`` (the 'paper' preset's default) only
+   iteration 1 searches the whole preset; iteration k >= 2 cross-validates the finalists of
+   iteration k−1 (``preset=`` a list of candidates) on all points, or refits a single one;
 3. the best estimator compensates every point;
 4. Kernel 1 again on the compensated points, started from the hand-eye of k−1;
 5. RMSE_k = known-radius sphere-fit RMSE of the compensated points with the new hand-eye.
@@ -89,6 +92,16 @@ class IabcConfig:
         time_offset_rounds: fixed-point rounds (re-interpolation + re-solve) per Kernel-1 solve.
         velocity_half_window_s: half window of the central difference when the velocity is
             derived from ``positions_at`` (callables without a ``velocity_at`` method).
+        later_candidates: Kernel-2 candidates of iterations >= 2: 'all' (the whole preset
+            again, with ``search``), 'finalists' (only the previous iteration's finalists —
+            the candidates of its last search round, best first, at most ``max_carried`` —
+            cross-validated on all points with the exhaustive folds; a single one is refit
+            without CV) or 'auto' (``automl.LATER_CANDIDATES_DEFAULT``: 'finalists' for
+            'paper', 'all' for 'fast'). Between iterations the features move by
+            micrometres, so the later searches of the whole grid only re-rank the same
+            finalists; the leaderboard of the best iteration keeps every candidate (the
+            carried rows first, then the others with their earlier scores and a note).
+        max_carried: at most this many finalists are carried (None = all of them).
     """
 
     radius: float
@@ -110,6 +123,8 @@ class IabcConfig:
     time_offset_s: float = 0.0
     time_offset_rounds: int = 3
     velocity_half_window_s: float = 0.002
+    later_candidates: str = "auto"
+    max_carried: int | None = None
 
 
 @dataclass
@@ -129,6 +144,7 @@ class IterationRecord:
     reason: str = ""
     time_offset_s: float = 0.0          # δ used by this iteration's Kernel 1, s
     time_offset_std_s: float | None = None  # its std error (None = not estimated)
+    kernel2: str = ""                   # what Kernel 2 ran ('' for iteration 0)
 
     def as_dict(self) -> dict:
         return {
@@ -146,6 +162,7 @@ class IterationRecord:
             "reason": self.reason,
             "time_offset_s": float(self.time_offset_s),
             "time_offset_std_s": None if self.time_offset_std_s is None else float(self.time_offset_std_s),
+            "kernel2": self.kernel2,
         }
 
 
@@ -275,6 +292,7 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
     cfg = config
     if automl is None:
         from .automl import run_automl as automl  # Kernel 2 (imported lazily)
+    later = _later_candidates_mode(cfg)
     max_it = max(int(cfg.max_iterations), 0)
     state = {"frac": 0.0}
 
@@ -346,6 +364,10 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
     best = {"k": 0, "rmse": rmse0, "he": k1_0.hand_eye, "k1": k1_0, "model": None,
             "ranges": None, "leaderboard": [], "name": None, "dt": dt_prev}
     automl_results = []
+    full_lb: list[dict] = []   # leaderboard of the last iteration that ran the whole preset
+    full_k = 0
+    carried: list = []         # Candidates carried into the next iteration ([] = whole preset)
+    carried_rows: dict = {}
     he_prev = k1_0.hand_eye
     stop_reason = "max_iterations reached" if max_it else "max_iterations = 0"
     for k in range(1, max_it + 1):
@@ -372,16 +394,37 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
             report("automl", it_frac(_k, 0.05 + 0.85 * float(fraction)), f"iteration {_k}: {message}")
 
         t0 = time.perf_counter()
-        # 'auto' is not passed on, so any Kernel-2 callable of the contract above works
-        search_kw = {} if cfg.search == "auto" else {"search": cfg.search}
-        res = automl(Xv, Yv, scorer, preset=cfg.preset, cv_folds=cfg.cv_folds, seed=cfg.seed,
-                     n_jobs=cfg.workers, progress=automl_progress, cancel=cancel, **search_kw)
+        if not carried:
+            # 'auto' is not passed on, so any Kernel-2 callable of the contract above works
+            search_kw = {} if cfg.search == "auto" else {"search": cfg.search}
+            res = automl(Xv, Yv, scorer, preset=cfg.preset, cv_folds=cfg.cv_folds, seed=cfg.seed,
+                         n_jobs=cfg.workers, progress=automl_progress, cancel=cancel, **search_kw)
+            kernel2 = f"whole preset ({_n_candidates(cfg.preset, res)} candidates)"
+        elif len(carried) == 1:
+            from .automl import refit_carried
+
+            c = carried[0]
+            res = refit_carried(Xv, Yv, c, carried_rows.get(c.name), cancel=cancel,
+                                note=(f"carried from iteration {k - 1} (its only finalist): refit on "
+                                      f"the iteration-{k} data without CV, scores of iteration {k - 1}"))
+            kernel2 = f"carried finalist of iteration {k - 1}, refit without CV"
+        else:
+            # a list of candidates: run_automl cross-validates all of them on all points
+            # with the exhaustive folds (= the final round of a halving search)
+            res = automl(Xv, Yv, scorer, preset=list(carried), cv_folds=cfg.cv_folds, seed=cfg.seed,
+                         n_jobs=cfg.workers, progress=automl_progress, cancel=cancel)
+            kernel2 = f"{len(carried)} carried finalists of iteration {k - 1}"
         times["automl_s"] = time.perf_counter() - t0
         if not _valid_model(res):
             raise CalibrationError(f"IABC: Kernel 2 returned no usable estimator in iteration {k}")
         automl_results.append(res)
         model = res.best_estimator
         lb = list(getattr(res, "leaderboard", []) or [])
+        if not carried:
+            full_lb, full_k = lb, k
+        else:
+            lb = _merge_leaderboards(lb, full_lb, k, full_k)
+        carried, carried_rows = _carry(later, cfg, res, lb)
         name = getattr(res, "best_name", None) or (lb[0].get("name") if lb else type(model).__name__)
         cv_rmse = lb[0].get("mean_rmse") if lb else None
 
@@ -411,7 +454,8 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         records.append(IterationRecord(k, rmse, k1.rmse, k1.hand_eye, k1.std_errors, best_model=name,
                                        cv_rmse=cv_rmse, n_train=int(valid.size), times=times,
                                        ill_conditioned=k1.ill_conditioned, reason=k1.reason,
-                                       time_offset_s=dt_k, time_offset_std_s=_dt_std(k1)))
+                                       time_offset_s=dt_k, time_offset_std_s=_dt_std(k1),
+                                       kernel2=kernel2))
         dt_msg = (f", time offset {dt_k * 1e3:+.4f} ms" if dt_solver is not None else "")
         report("kernel1", it_frac(k, 1.0), f"iteration {k}: RMSE {rmse * 1e3:.2f} um ({name}){dt_msg}")
         if rmse < best["rmse"] * (1.0 - cfg.min_improvement):
@@ -433,6 +477,63 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         time_s=time.perf_counter() - t_start, automl_results=automl_results,
         time_offset_s=float(best["dt"]), time_offset_std_s=_dt_std(best["k1"]),
         time_offset_estimated=dt_solver is not None, time_offset_warning=dt_warning)
+
+
+def _later_candidates_mode(cfg: IabcConfig) -> str:
+    from .automl import LATER_CANDIDATES_DEFAULT, LATER_CANDIDATES_MODES
+
+    mode = cfg.later_candidates
+    if mode not in LATER_CANDIDATES_MODES:
+        raise CalibrationError(f"IABC: later_candidates must be one of {', '.join(LATER_CANDIDATES_MODES)}, "
+                               f"got {mode!r}")
+    if cfg.max_carried is not None and int(cfg.max_carried) < 1:
+        raise CalibrationError(f"IABC: max_carried must be >= 1 (or None), got {cfg.max_carried!r}")
+    if mode == "auto":
+        mode = LATER_CANDIDATES_DEFAULT.get(cfg.preset, "all") if isinstance(cfg.preset, str) else "all"
+    return mode
+
+
+def _n_candidates(preset, res) -> int:
+    if not isinstance(preset, str):
+        return len(list(preset))
+    return len(getattr(res, "leaderboard", None) or []) or 0
+
+
+def _carry(mode: str, cfg: IabcConfig, res, lb: list[dict]) -> tuple[list, dict]:
+    """The candidates the next iteration competes with ([] = the whole preset) and their rows.
+
+    Only candidates of the preset can be carried: a Kernel-2 callable whose names are not
+    the preset's (a stand-in) gets the whole preset again."""
+    if mode != "finalists":
+        return [], {}
+    from .automl import finalists, get_preset
+
+    names = finalists(res, cfg.max_carried)
+    try:
+        by_name = {c.name: c for c in get_preset(cfg.preset)}
+    except (TypeError, ValueError):
+        return [], {}
+    if not names or any(n not in by_name for n in names):
+        return [], {}
+    rows = {r["name"]: r for r in lb if r.get("name") in names}
+    return [by_name[n] for n in names], rows
+
+
+def _merge_leaderboards(carried_lb: list[dict], full_lb: list[dict], k: int, full_k: int) -> list[dict]:
+    """The carried candidates' rows of iteration k first, then every other candidate of the
+    last whole-preset leaderboard (iteration ``full_k``) with its scores and a note."""
+    have = {r.get("name") for r in carried_lb}
+    out = [dict(r) for r in carried_lb]
+    for r in full_lb:
+        if r.get("name") in have:
+            continue
+        row = dict(r)
+        note = f"not re-run in iteration {k}: scores of iteration {full_k}"
+        row["note"] = note + ("; " + row["note"] if row.get("note") else "")
+        out.append(row)
+    for i, r in enumerate(out):
+        r["rank"] = i + 1
+    return out
 
 
 def _dt_std(k1: Kernel1Result) -> float | None:

@@ -153,6 +153,11 @@ class CalibrationSettings:
     preset: str = "fast"
     #: Kernel-2 search: 'auto' (the preset's default: halving), 'exhaustive', 'halving'
     search: str = "auto"
+    #: Kernel-2 candidates of IABC iterations >= 2: 'auto' (the preset's default: 'finalists'
+    #: for paper, 'all' for fast), 'all', 'finalists' (``iabc.IabcConfig.later_candidates``)
+    later_candidates: str = "auto"
+    #: at most this many finalists carried into the later iterations (None = all)
+    max_carried: int | None = None
     max_points: int = 250_000
     cv_folds: int = 3
     max_iterations: int = 5
@@ -185,6 +190,10 @@ class CalibrationSettings:
             raise CalibrationError(f"unknown preset {self.preset!r}: use fast or paper")
         if self.search not in ("auto", "exhaustive", "halving"):
             raise CalibrationError(f"unknown search {self.search!r}: use auto, exhaustive or halving")
+        if self.later_candidates not in ("auto", "all", "finalists"):
+            raise CalibrationError(f"unknown later_candidates {self.later_candidates!r}: use auto, all or finalists")
+        if self.max_carried is not None and self.max_carried < 1:
+            raise CalibrationError(f"max_carried must be at least 1, got {self.max_carried}")
         if self.max_points < 1000:
             raise CalibrationError(f"max_points must be at least 1000, got {self.max_points}")
         if self.cv_folds < 2:
@@ -241,6 +250,8 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         workers=int(settings.workers), residual=settings.residual, loss=settings.loss, method=settings.method,
         min_improvement=float(settings.min_improvement),
         estimate_time_offset=bool(settings.estimate_time_offset), time_offset_s=float(settings.time_offset_s),
+        later_candidates=settings.later_candidates,
+        max_carried=None if settings.max_carried is None else int(settings.max_carried),
     )
     automl = None
     if settings.dask_scheduler:
@@ -267,7 +278,8 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             note=r.reason or "", extra={"ill_conditioned": bool(r.ill_conditioned),
                                         "kernel1_rmse_m": float(r.kernel1_rmse) * 1e-3,
                                         "time_offset_s": float(r.time_offset_s),
-                                        "time_offset_std_s": r.time_offset_std_s},
+                                        "time_offset_std_s": r.time_offset_std_s,
+                                        "kernel2": r.kernel2},
         )
         for r in res.iterations
     ]
@@ -303,7 +315,9 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             axis_names=list(src.get("axis_names", ["x", "y", "z"])),
             n_profiles=int(points.scan.n_profiles), n_points=int(points.n_points),
             extra={"profiles_dropped_outside": points.n_outside, "profiles_dropped_gap": points.n_gap,
-                   "preset": settings.preset, "search": settings.search, "seed": settings.seed, "max_points": settings.max_points,
+                   "preset": settings.preset, "search": settings.search,
+                   "later_candidates": settings.later_candidates, "max_carried": settings.max_carried,
+                   "seed": settings.seed, "max_points": settings.max_points,
                    "cv_folds": settings.cv_folds, "stop_reason": res.stop_reason,
                    "time_offset": {"estimated": bool(res.time_offset_estimated),
                                    "requested": bool(settings.estimate_time_offset),

@@ -452,6 +452,10 @@ def test_halving_finalists_equal_the_exhaustive_rows_and_winner(scan):
     ex_rows = {r["name"]: r for r in ex.leaderboard}
     finalists = [r for r in hv.leaderboard if r["search_round"] == 2]
     assert len(finalists) == 3 and hv.leaderboard[:3] == finalists
+    # what IABC carries into its later iterations: the final round's candidates, best first
+    assert hv.finalists == [r["name"] for r in finalists] == automl.finalists(hv)
+    assert automl.finalists(hv, 2) == hv.finalists[:2]
+    assert ex.finalists == [r["name"] for r in ex.leaderboard]      # exhaustive: everyone
     for r in finalists:   # scored on all points with the exhaustive folds: identical
         assert r["fold_rmse"] == ex_rows[r["name"]]["fold_rmse"] and r["n_points_scored"] == 8000
     out = [r for r in hv.leaderboard if r["search_round"] < 2]
@@ -512,6 +516,74 @@ def test_halving_single_finalist_without_full_cv(scan):
     assert all(r["n_points"] < 8000 for r in quick.rounds[:-1]) and quick.rounds[-1]["round"] == "refit"
     assert cv.rounds[-2]["n_points"] == 8000 and cv.rounds[-2]["n_candidates"] == 1
     assert quick.best_name == cv.best_name     # the same choice, one full-data CV less
+    assert quick.finalists == [quick.best_name] and cv.finalists == [cv.best_name]
     assert sorted(r["name"] for r in quick.leaderboard) == sorted(c.name for c in cands)
     # the fast preset's default: one finalist, refit at once
     assert automl.HALVING_DEFAULTS["fast"][2:] == (1, False)
+
+
+def test_refit_carried_is_a_competition_of_one(scan):
+    """A single carried finalist is refit on all points without CV; its row keeps the
+    previous scores, with a note; the model equals a plain refit of the candidate."""
+    X, Y = scan["X"][:3000], scan["Y"][:3000]
+    cand = _cheap_preset()[2]
+    prev = {"name": cand.name, "family": cand.family, "params": {}, "mean_rmse": 0.002, "std_rmse": 0.0,
+            "fold_rmse": [0.002] * 3, "note": "old note", "search_round": 2, "n_points_scored": 8000}
+    res = automl.refit_carried(X, Y, cand, prev, note="carried")
+    assert res.search == "carried" and res.best_name == cand.name and res.finalists == [cand.name]
+    assert res.leaderboard == [{**prev, "rank": 1, "note": "carried; old note"}]
+    assert prev["note"] == "old note"                       # the caller's row is not modified
+    np.testing.assert_array_equal(res.best_estimator.predict(X[:100]), cand.make().fit(X, Y).predict(X[:100]))
+    assert [r["round"] for r in res.rounds] == ["refit"]
+    assert automl.LATER_CANDIDATES_DEFAULT == {"paper": "finalists", "fast": "all"}
+
+
+def test_declared_structural_duplicates_are_not_fitted_by_halving(scan):
+    """A candidate with ``same_as`` is listed as its twin's duplicate without a single fit in
+    the halving search; the exhaustive search still fits it (with the twin's scores)."""
+    X, Y = scan["X"], scan["Y"]
+    scorer = SphereScorer(scan["P"], scan["C"])
+    cands = _nine_candidates()
+    made = Counter()
+
+    def counting(make, name):
+        def f():
+            made[name] += 1
+            return make()
+        return f
+
+    twin = Candidate("ray_hgbm40_31_declared", "hgbm_ray", counting(cands[-1].make, "declared"), {},
+                     same_as="ray_hgbm40_31")
+    cands = cands + [twin]
+    kw = dict(preset=cands, seed=3, halving_min_points=1000, halving_final=2)
+    hv = run_automl(X, Y, scorer, search="halving", **kw)
+    assert made["declared"] == 0 and hv.rounds[0]["n_duplicates"] == 1
+    row = next(r for r in hv.leaderboard if r["name"] == twin.name)
+    orig = next(r for r in hv.leaderboard if r["name"] == "ray_hgbm40_31")
+    assert "structural duplicate of ray_hgbm40_31" in row["note"] and row["fit_time_s"] == 0.0
+    assert row["search_round"] == 1 and (row["fold_rmse"] == orig["fold_rmse"] or orig["search_round"] > 1)
+    plain = run_automl(X, Y, scorer, search="halving", **{**kw, "preset": cands[:-1]})
+    assert plain.best_name == hv.best_name and plain.finalists == hv.finalists
+    ex = run_automl(X, Y, scorer, search="exhaustive", **kw)
+    assert made["declared"] == 3
+    exr = {r["name"]: r for r in ex.leaderboard}
+    assert exr[twin.name]["fold_rmse"] == exr["ray_hgbm40_31"]["fold_rmse"]
+
+
+def test_paper_grid_declared_duplicates_are_bitwise_duplicates(scan):
+    """The paper grid's ``same_as`` declarations (degree-1 interaction_only; HGBM bias column)
+    hold: identical predictions, bit for bit, on a sphere scan."""
+    cands = {c.name: c for c in automl.paper_candidates()}
+    decl = {n: c.same_as for n, c in cands.items() if c.same_as}
+    assert len(decl) == 31 and sum(n.startswith("hgbm") for n in decl) == 21
+    names = list(cands)
+    assert all(names.index(v) < names.index(k) and cands[v].same_as is None for k, v in decl.items())
+    X, Y = scan["X"][:1500], scan["Y"][:1500]
+    Xt = scan["X"][1500:2500]
+    ref = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for k, v in decl.items():
+            if v not in ref:
+                ref[v] = cands[v].make().fit(X, Y).predict(Xt)
+            np.testing.assert_array_equal(cands[k].make().fit(X, Y).predict(Xt), ref[v], err_msg=k)

@@ -192,3 +192,114 @@ def test_calibrate_then_compensate_a_verification_artifact():
     e_iabc = rms_to_truth(r.hand_eye, r.error_model)
     print(f"\npin gauge: traditional {e_trad * 1e3:.2f} um, IABC {e_iabc * 1e3:.2f} um")
     assert e_iabc <= 0.5 * e_trad
+
+
+# ---------------------------------------------------------------------------------------
+# later iterations carry the previous iteration's finalists (IabcConfig.later_candidates)
+def _cheap_candidates():
+    from sklearn.linear_model import LinearRegression
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import PolynomialFeatures
+
+    from iabc_ros.automl import Candidate, RayConstrainedRegressor
+
+    def ray_poly(d):
+        return RayConstrainedRegressor(Pipeline([("poly", PolynomialFeatures(d)), ("reg", LinearRegression())]))
+
+    def ray_hgbm(it, leaves):
+        return RayConstrainedRegressor(HistGradientBoostingRegressor(
+            max_iter=it, max_leaf_nodes=leaves, early_stopping=False, random_state=1))
+
+    out = [Candidate(f"ray_poly{d}", "linear_ray", (lambda d=d: ray_poly(d)), {"degree": d}) for d in (1, 2, 3)]
+    out += [Candidate(f"ray_hgbm{it}_{lv}", "hgbm_ray", (lambda it=it, lv=lv: ray_hgbm(it, lv)),
+                      {"max_iter": it, "leaves": lv}) for it in (5, 20, 40) for lv in (7, 31)]
+    return out
+
+
+class Recorder:
+    """run_automl, recording the candidates and options of every call."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, X, Y, scorer, **kw):
+        from iabc_ros.automl import run_automl
+
+        self.calls.append({"names": [c.name for c in kw["preset"]], "search": kw.get("search")})
+        return run_automl(X, Y, scorer, **kw)
+
+
+def test_later_iterations_compete_only_the_carried_finalists(field_scan):
+    """Iteration 1 runs the whole (halving) grid; iteration 2 cross-validates only its
+    finalists, on all points with the exhaustive folds: on this scan the result equals the
+    run that searches the whole grid again (its iteration-2 winner is one of the finalists),
+    and the best iteration's leaderboard still lists every candidate."""
+    s = field_scan
+    cands = _cheap_candidates()
+    base = dict(radius=10.0, max_iterations=2, max_points=12000, seed=4, preset=cands, search="halving",
+                min_improvement=0.0)
+    with threadpool_limits(1):
+        rec_all, rec_fin = Recorder(), Recorder()
+        r_all = run_iabc(s.x_s, s.z_s, s.tool_position, IabcConfig(**base, later_candidates="all"),
+                         automl=rec_all)
+        r_fin = run_iabc(s.x_s, s.z_s, s.tool_position, IabcConfig(**base, later_candidates="finalists"),
+                         automl=rec_fin)
+    names = [c.name for c in cands]
+    assert [c["names"] for c in rec_all.calls] == [names, names]
+    fin1 = r_fin.automl_results[0].finalists
+    assert 2 <= len(fin1) < len(names) and fin1 == r_all.automl_results[0].finalists
+    # iteration 2: only the finalists, best first, no search option (a list: exhaustive)
+    assert rec_fin.calls == [{"names": names, "search": "halving"}, {"names": fin1, "search": None}]
+    am2 = r_fin.automl_results[1]
+    assert am2.search == "exhaustive" and sorted(r["name"] for r in am2.leaderboard) == sorted(fin1)
+    assert all(r["n_points_scored"] == r_fin.iterations[2].n_train for r in am2.leaderboard)
+    assert r_fin.iterations[1].kernel2 == "whole preset (9 candidates)"
+    assert r_fin.iterations[2].kernel2 == f"{len(fin1)} carried finalists of iteration 1"
+    # the full search's iteration-2 winner is a finalist of iteration 1, so the runs agree
+    assert r_all.automl_results[1].best_name in fin1
+    assert [(it.rmse, it.best_model, it.cv_rmse) for it in r_fin.iterations] == \
+        [(it.rmse, it.best_model, it.cv_rmse) for it in r_all.iterations]
+    assert r_fin.best_iteration == r_all.best_iteration == 2
+    np.testing.assert_array_equal(r_fin.error_model.predict(np.zeros((3, 4)) + [1.0, 70.0, 0.1, 0.1]),
+                                  r_all.error_model.predict(np.zeros((3, 4)) + [1.0, 70.0, 0.1, 0.1]))
+    # the result's leaderboard: the carried rows of iteration 2, then everyone else
+    lb = r_fin.leaderboard
+    assert sorted(r["name"] for r in lb) == sorted(names) and [r["rank"] for r in lb] == list(range(1, 10))
+    assert [r["name"] for r in lb[:len(fin1)]] == [r["name"] for r in am2.leaderboard]
+    assert all(r["note"].startswith("not re-run in iteration 2: scores of iteration 1") for r in lb[len(fin1):])
+    assert not any("not re-run" in r["note"] for r in r_fin.automl_results[0].leaderboard)  # untouched
+
+
+def test_a_single_carried_finalist_is_refit_without_cv(field_scan):
+    s = field_scan
+    cands = _cheap_candidates()
+    rec = Recorder()
+    cfg = IabcConfig(radius=10.0, max_iterations=2, max_points=12000, seed=4, preset=cands, search="halving",
+                     min_improvement=0.0, later_candidates="finalists", max_carried=1)
+    with threadpool_limits(1):
+        r = run_iabc(s.x_s, s.z_s, s.tool_position, cfg, automl=rec)
+    assert len(rec.calls) == 1                       # Kernel 2 ran the grid once
+    win = r.automl_results[0].best_name
+    am2 = r.automl_results[1]
+    assert am2.search == "carried" and am2.best_name == win == r.iterations[2].best_model
+    assert am2.leaderboard[0]["note"].startswith("carried from iteration 1")
+    assert am2.leaderboard[0]["mean_rmse"] == r.automl_results[0].leaderboard[0]["mean_rmse"]
+    assert "refit without CV" in r.iterations[2].kernel2
+    with pytest.raises(CalibrationError, match="later_candidates"):
+        run_iabc(s.x_s, s.z_s, s.tool_position, IabcConfig(radius=10.0, later_candidates="top"), automl=rec)
+
+
+def test_later_candidates_defaults():
+    from iabc_ros.iabc import _later_candidates_mode
+
+    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="paper")) == "finalists"
+    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="fast")) == "all"
+    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="fast", later_candidates="finalists")) == "finalists"
+    # a Kernel-2 stand-in whose names are not the preset's gets the whole preset again
+    stand_in = StandIn()
+    s = calibration_scan(HE_A, seed=3, field=DefaultField(seed=1), noise=0.0015, n_profiles=12)
+    r = run_iabc(s.x_s, s.z_s, s.tool_position,
+                 IabcConfig(radius=10.0, max_iterations=2, max_points=8000, later_candidates="finalists",
+                            min_improvement=0.0), automl=stand_in)
+    assert [c["preset"] for c in stand_in.calls] == ["fast"] * len(stand_in.calls)
+    assert all(it.kernel2.startswith("whole preset") for it in r.iterations[1:])
