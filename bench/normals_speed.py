@@ -1,10 +1,12 @@
 """Organised normals / compensation speed and accuracy on the 800-px verification scans.
 
-    .venv/bin/python bench/normals_speed.py [--cal DIR] [--save ref.npz] [--ref ref.npz]
+    .venv/bin/python bench/normals_speed.py [--cal DIR] [--refine separable|all|steep|none]
+        [--passes N] [--open3d] [--save ref.npz] [--ref ref.npz]
 
-Times ``normals_organised`` (default options) and ``compensate_points`` (organised normals +
-tabulated model, the default) on big_sphere_pos1 / pin_gauge_pos1 (seed 5, 800 px), single
-thread, best of ``--repeat``; prints the verification deviation of organised vs the Open3D
+Times ``normals_organised`` (``--refine``, default ``separable`` = the compensation's default;
+``all`` = the 2-D height-field refit) and ``compensate_points`` (organised normals + tabulated
+model) on big_sphere_pos1 / pin_gauge_pos1 (seed 5, 800 px), single thread, best of
+``--repeat``, CPU time alongside the wall time; prints the verification deviation of organised vs the Open3D
 KD-tree path, the load average with every figure, and (``--ref``) the angle between these
 normals and a saved reference set (e.g. from an older commit, ``--save``).
 """
@@ -32,6 +34,9 @@ def main(argv=None):
     ap.add_argument("--save")
     ap.add_argument("--ref")
     ap.add_argument("--open3d", action="store_true", help="also the KD-tree + exact model path")
+    ap.add_argument("--refine", default="separable",
+                    help="normals_organised refine mode: separable (the compensation default), all (2-D), steep, none")
+    ap.add_argument("--passes", type=int, default=1, help="compensation passes (compensate_points(passes=))")
     a = ap.parse_args(argv)
     from threadpoolctl import threadpool_limits
 
@@ -68,14 +73,16 @@ def main(argv=None):
             tn, cn = [], []
             for _ in range(a.repeat):
                 t0, c0 = time.perf_counter(), time.process_time()
-                nrm, ninfo = normals_organised(P, prof, pix, V, laser_plane_normal=R[:, 1], return_info=True)
+                nrm, ninfo = normals_organised(P, prof, pix, V, laser_plane_normal=R[:, 1], return_info=True,
+                                               refine=a.refine)
                 tn.append(time.perf_counter() - t0)
                 cn.append(time.process_time() - c0)
             tc, cc = [], []
             for _ in range(a.repeat):
                 t0, c0 = time.perf_counter(), time.process_time()
                 res = compensate_points(x_s, z_s, p, prof, pix, cal.hand_eye, cal.model_table, z_l=cal.emitter_z,
-                                        feature_ranges=ranges, policy=info.policy or "clip", max_angle=info.max_angle)
+                                        feature_ranges=ranges, policy=info.policy or "clip", max_angle=info.max_angle,
+                                        normal_options={"refine": a.refine}, passes=a.passes)
                 tc.append(time.perf_counter() - t0)
                 cc.append(time.process_time() - c0)
         Pc = res.P_W[np.all(np.isfinite(res.P_W), axis=1)]

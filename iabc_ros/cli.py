@@ -126,8 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", choices=["sqlite3", "mcap"], default="mcap", help="output storage (default: mcap)")
     p.add_argument("--output-topic", default="/iabc/points")
     p.add_argument("--workpiece-frame", default="workpiece")
-    p.add_argument("--normals", choices=["organised", "open3d"], default=None,
-                   help="normal estimation for the error model (default: the library default)")
+    p.add_argument("--normals", choices=["organised", "organised-2d", "open3d"], default=None,
+                   help="normal estimation for the error model: 'organised' (default; profile grid + "
+                        "separable 1-D geometric refits), 'organised-2d' (profile grid + 2-D "
+                        "height-field refit: the same accuracy on the verification scans, ~1.4x the "
+                        "time), 'open3d' (the paper's KD-tree path)")
     p.add_argument("--exact-model", action="store_true",
                    help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--overwrite", action="store_true")

@@ -43,9 +43,33 @@ from .geometry import lds_to_workpiece
 from .normals import laser_emitter_positions, normals_open3d, normals_organised
 from .types import HandEye
 
-__all__ = ["CompensationResult", "compensate_points", "POLICIES"]
+def _clip_features(X, feature_ranges, policy, max_angle):
+    """(out-of-range mask, features as predicted) under ``policy`` (see the module docstring)."""
+    oor = ~np.all(np.isfinite(X), axis=1)
+    Xc = X.copy()
+    if feature_ranges is not None:
+        fr = np.asarray(feature_ranges, dtype=np.float64).reshape(4, 2)
+        with np.errstate(invalid="ignore"):
+            oor |= np.any((X < fr[:, 0]) | (X > fr[:, 1]), axis=1)
+        if policy == "clip":
+            Xc = np.clip(Xc, fr[:, 0], fr[:, 1])
+    if max_angle is not None:
+        ma = float(max_angle)
+        with np.errstate(invalid="ignore"):
+            oor |= (np.abs(X[:, 2]) > ma) | (np.abs(X[:, 3]) > ma)
+        if policy == "clip":
+            Xc[:, 2:4] = np.clip(Xc[:, 2:4], -ma, ma)
+    return oor, Xc
+
+
+__all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS"]
 
 POLICIES = ("clip", "zero", "nan")
+#: normal estimators: the organised profile grid with separable 1-D geometric refits
+#: (default, ``refine='separable'`` of :func:`~iabc_ros.normals.normals_organised`), the same
+#: grid with the 2-D height-field refit (``refine='all'``, the default before; same accuracy
+#: on the verification scans, ~1.4x the time), Open3D's KD-tree (the paper's path)
+NORMALS = ("organised", "organised-2d", "open3d")
 
 
 @dataclass
@@ -82,7 +106,7 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
                       hand_eye: HandEye, error_model=None, *, z_l: float = 80.0,
                       normals: str = "organised", feature_ranges: np.ndarray | None = None,
                       policy: str = "clip", max_angle: float | None = None,
-                      normal_options: dict | None = None) -> CompensationResult:
+                      normal_options: dict | None = None, passes: int = 1) -> CompensationResult:
     """Compensate measured points of any surface (Algorithm 2).
 
     Args:
@@ -93,19 +117,23 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         hand_eye: ``tool_T_lds``.
         error_model: object with ``predict(X (N, 4)) -> (N, 2)`` Δ in mm, or None (hand-eye only).
         z_l: z of the virtual emission point in S, mm.
-        normals: ``'organised'`` or ``'open3d'``.
+        normals: one of :data:`NORMALS` (``'organised'``, ``'organised-2d'``, ``'open3d'``).
         feature_ranges: (4, 2) trained [min, max] per feature; None → no range check
             (``max_angle`` still applies).
         policy: ``'clip'`` | ``'zero'`` | ``'nan'`` (module docstring).
         max_angle: optional limit on |α| and |β| (rad).
         normal_options: extra keyword arguments for the normal estimator.
+        passes: 1 = Algorithm 2 as in the paper (normals of the ideal-model points); n > 1
+            re-estimates the normals on the points compensated by the previous pass and
+            predicts again (the model was trained with the features of the true surface, and
+            the ideal-model points are off it by the error field): module docstring.
     Returns:
         :class:`CompensationResult`.
     """
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-    if normals not in ("organised", "open3d"):
-        raise ValueError(f"normals must be 'organised' or 'open3d', got {normals!r}")
+    if normals not in NORMALS:
+        raise ValueError(f"normals must be one of {NORMALS}, got {normals!r}")
     x_s = np.asarray(x_s, dtype=np.float64).ravel()
     z_s = np.asarray(z_s, dtype=np.float64).ravel()
     p = np.asarray(tool_position, dtype=np.float64).reshape(-1, 3)
@@ -124,43 +152,35 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
     R = hand_eye.rotation
     L_W = laser_emitter_positions(p, hand_eye, z_l)
     opts = dict(normal_options or {})
-    t0 = time.perf_counter()
-    if normals == "organised":
+    if normals in ("organised", "organised-2d"):
         if profile_index is None or pixel is None:
             raise IabcError("compensate: organised normals need profile_index and pixel")
         opts.setdefault("laser_plane_normal", R[:, 1])
-        n_W = normals_organised(P_ideal, profile_index, pixel, L_W, **opts)
-    else:
-        n_W = normals_open3d(P_ideal, L_W, **opts)
-    timings["normals_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    n_S = n_W @ R
-    X = features_from_normals(x_s, z_s, n_S, z_l)
-    no_normal = ~np.all(np.isfinite(X), axis=1)
-    oor = no_normal.copy()
-    Xc = X.copy()
-    if feature_ranges is not None:
-        fr = np.asarray(feature_ranges, dtype=np.float64).reshape(4, 2)
-        lo, hi = fr[:, 0], fr[:, 1]
-        with np.errstate(invalid="ignore"):
-            outside = np.any((X < lo) | (X > hi), axis=1)
-        oor |= outside
-        if policy == "clip":
-            Xc = np.clip(Xc, lo, hi)
-    if max_angle is not None:
-        ma = float(max_angle)
-        with np.errstate(invalid="ignore"):
-            steep = (np.abs(X[:, 2]) > ma) | (np.abs(X[:, 3]) > ma)
-        oor |= steep
-        if policy == "clip":
-            Xc[:, 2:4] = np.clip(Xc[:, 2:4], -ma, ma)
-    predict = ~no_normal if policy == "clip" else ~oor
-    delta = np.zeros((n, 2))
-    if np.any(predict):
-        d = np.asarray(error_model.predict(Xc[predict]), dtype=np.float64).reshape(-1, 2)
-        delta[predict] = d
-    timings["predict_s"] = time.perf_counter() - t0
+        opts.setdefault("refine", "separable" if normals == "organised" else "all")
+    timings["normals_s"] = 0.0
+    timings["predict_s"] = 0.0
+    P_est = P_ideal
+    for it in range(max(int(passes), 1)):
+        if it:
+            # the next pass estimates the normals on the points compensated by this one: they
+            # lie on the true surface to ~µm, the ideal-model points are off by the field
+            P_est = lds_to_workpiece(x_s + delta[:, 0], z_s + delta[:, 1], p, hand_eye)
+        t0 = time.perf_counter()
+        if normals == "open3d":
+            n_W = normals_open3d(P_est, L_W, **opts)
+        else:
+            n_W = normals_organised(P_est, profile_index, pixel, L_W, **opts)
+        timings["normals_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        X = features_from_normals(x_s, z_s, n_W @ R, z_l)
+        no_normal = ~np.all(np.isfinite(X), axis=1)
+        oor, Xc = _clip_features(X, feature_ranges, policy, max_angle)
+        predict = ~no_normal if policy == "clip" else ~oor
+        delta = np.zeros((n, 2))
+        if np.any(predict):
+            delta[predict] = np.asarray(error_model.predict(Xc[predict]),
+                                        dtype=np.float64).reshape(-1, 2)
+        timings["predict_s"] += time.perf_counter() - t0
     xc = x_s + delta[:, 0]
     zc = z_s + delta[:, 1]
     P = lds_to_workpiece(xc, zc, p, hand_eye)

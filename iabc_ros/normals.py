@@ -42,6 +42,8 @@ from .fitting import single_thread_blas
 
 __all__ = ["normals_organised", "normals_open3d", "orient_towards", "laser_emitter_positions"]
 
+#: ``refine`` modes of :func:`normals_organised`
+REFINE_MODES = ("all", "separable", "steep", "none")
 #: grid cells above which the organised path switches from a dense lookup grid to sorted keys
 _DENSE_GRID_LIMIT = 20_000_000   # int32 cells: 80 MB at most
 
@@ -534,6 +536,294 @@ def _pair_slopes_filter(G, r, c, n_rows, n_cols, m, k):
     return (pU[:, r, c] / puu).T, (pV[:, r, c] / pvv).T
 
 
+
+
+def _tangent_fits(nbrs, offs, C, md2f, g, iL, min_pts, plane=None):
+    """Unit tangents of the curves through every cell along one grid direction, from 1-D
+    geometric fits: the neighbours ``nbrs`` (list of 3 float32 arrays, offsets ``offs`` ≠ 0)
+    within ``md2f`` (squared distance) of the cell ``C`` give a chord ``Σ w·off·d`` (frame
+    t = unit(chord), μ1 = unit(g − (g·t) t), μ2 = t × μ1); a quadratic space curve
+    ``d⊥(s) = c0 + c1 s + c2 s²`` (two components) is fitted in the geometric coordinate
+    ``s = d·t`` — independent of how evenly the pixels / profiles sample the curve — and the
+    tangent is unit(t + c1). Returns (tangent (3 arrays), validity, per-offset weights w and
+    weighted offsets d (lists, for the caller's regressions))."""
+    f32 = np.float32
+    shp = C[0].shape
+    chord = [np.zeros(shp, f32) for _ in range(3)]
+    cnt = np.ones(shp, f32)
+    ds, ws = [], []
+    tmp = np.empty(shp, f32)
+    for nb, o in zip(nbrs, offs):
+        d = [nb[i] - C[i] for i in range(3)]
+        d2 = d[0] * d[0]
+        d2 += np.multiply(d[1], d[1], out=tmp)
+        d2 += np.multiply(d[2], d[2], out=tmp)
+        w = (d2 <= md2f).astype(f32)
+        for i in range(3):
+            d[i] *= w
+            chord[i] += np.multiply(d[i], f32(o), out=tmp)
+        cnt += w
+        ds.append(d)
+        ws.append(w)
+    ln = np.sqrt(chord[0] * chord[0] + chord[1] * chord[1] + chord[2] * chord[2])
+    ok = ln > 0
+    ln[~ok] = f32(1.0)
+    t = [x / ln for x in chord]
+    if plane is not None:
+        # a planar curve (a profile lies in the laser plane): one component, μ1 = e × t
+        e = plane
+        m1 = [e[1] * t[2] - e[2] * t[1], e[2] * t[0] - e[0] * t[2], e[0] * t[1] - e[1] * t[0]]
+    else:
+        gt = g[0] * t[0] + g[1] * t[1] + g[2] * t[2]
+        m1 = [g[i] - gt * t[i] for i in range(3)]
+    l1 = np.sqrt(m1[0] * m1[0] + m1[1] * m1[1] + m1[2] * m1[2])
+    l1[l1 == 0] = f32(1.0)
+    m1 = [x / l1 for x in m1]
+    T = [x * iL for x in t]
+    mus = [m1]
+    if plane is None:
+        mus.append([t[1] * m1[2] - t[2] * m1[1], t[2] * m1[0] - t[0] * m1[2],
+                    t[0] * m1[1] - t[1] * m1[0]])
+    comps = [([x * iL for x in mu], np.zeros(shp, f32), np.zeros(shp, f32), np.zeros(shp, f32))
+             for mu in mus]
+    S1, S2, S3, S4 = (np.zeros(shp, f32) for _ in range(4))
+    s, ss, h = (np.empty(shp, f32) for _ in range(3))
+    for d in ds:
+        np.multiply(d[0], T[0], out=s)
+        s += np.multiply(d[1], T[1], out=tmp)
+        s += np.multiply(d[2], T[2], out=tmp)
+        np.multiply(s, s, out=ss)
+        S1 += s
+        S2 += ss
+        S3 += np.multiply(ss, s, out=tmp)
+        S4 += np.multiply(ss, ss, out=tmp)
+        for M, H0, H1, H2 in comps:
+            np.multiply(d[0], M[0], out=h)
+            h += np.multiply(d[1], M[1], out=tmp)
+            h += np.multiply(d[2], M[2], out=tmp)
+            H0 += h
+            H1 += np.multiply(h, s, out=tmp)
+            H2 += np.multiply(h, ss, out=tmp)
+    n = cnt.astype(np.float64)
+    S1, S2, S3, S4 = (x.astype(np.float64) for x in (S1, S2, S3, S4))
+    # c1 of [[n, S1, S2], [S1, S2, S3], [S2, S3, S4]] c = [H0, H1, H2] by Cramer's rule
+    k0 = S2 * S4 - S3 * S3
+    k1 = S1 * S4 - S3 * S2
+    k2 = S1 * S3 - S2 * S2
+    det = n * k0 - S1 * k1 + S2 * k2
+    ok &= (cnt >= min_pts) & (det > 1e-9 * n * S2 * S4)
+    idet = 1.0 / np.where(ok, det, 1.0)
+    out = [x.copy() for x in t]
+    for mu, (_, H0, H1, H2) in zip(mus, comps):
+        h0, h1, h2 = (x.astype(np.float64) for x in (H0, H1, H2))
+        c1 = ((n * (h1 * S4 - S3 * h2) - h0 * k1 + S2 * (S1 * h2 - h1 * S2)) * idet).astype(f32)
+        for i in range(3):
+            out[i] += c1 * mu[i]
+    lo = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    ok &= np.isfinite(lo)
+    lo[~ok] = f32(1.0)
+    w_ok = ok.astype(f32)
+    # precision of the slope c1 (1 / (G⁻¹)₁₁, L units): the weight of this tangent in the
+    # regressions, so that a 3-point fit at a gap does not count as much as a full one
+    prec = np.where(ok, det / np.maximum(n * S4 - S2 * S2, 1e-30), 0.0).astype(f32)
+    return [x * (w_ok / lo) for x in out], ok, ws, ds, prec
+
+
+def _separable_chunk(G, E, r0, r1, n_cols, m, k, md2f, g, iL, plane=None):
+    """Normals of the grid rows [r0, r1) from two families of 1-D geometric fits
+    (:func:`_tangent_fits`):
+
+    - along-profile curves: every row's tangent from its ±k pixels;
+    - across curves: through each point, the points of the ±m neighbouring profiles at the
+      same along-profile coordinate (``(Q − P)·t_along = 0``, linear interpolation between
+      the two bracketing pixels). Not the same pixel: at grazing incidence a move across slides
+      the hit point far along the profile, and same-pixel neighbours would make a curve almost
+      parallel to the profile (24° apart at |α| > 0.9 on a 4.5 mm cylinder).
+
+    The centre's along tangent is the weighted linear regression of the neighbouring profiles'
+    tangents (at the matched points) on their across coordinate, evaluated at the centre; the
+    across tangent likewise over the ±k neighbouring pixels' across tangents (a plain average
+    is biased where the neighbours sample the surface unevenly or lie on one side). n =
+    t_along × t_across. Neighbours beyond the distance gate or missing (``E`` False) are left
+    out. Returns normals (3, rows, cols) float32 (unoriented, 0 where undetermined) and the
+    existence mask of the rows' cells."""
+    f32 = np.float32
+    nr = r1 - r0
+    Rp, Cp = G.shape[1], G.shape[2]
+    gr = [f32(x) for x in g]
+    # row (along-profile) fits: padded rows [r0, r1 + 2m), cols [k, k + n_cols)
+    ra, rb = r0, r1 + 2 * m
+    nrr = rb - ra
+    Cr = [G[i, ra:rb, k:k + n_cols] for i in range(3)]
+    offs = [dc for dc in range(-k, k + 1) if dc]
+    nbr = [[G[i, ra:rb, k + dc:k + dc + n_cols] for i in range(3)] for dc in offs]
+    trow, okr, w_r, d_r, prow = _tangent_fits(nbr, offs, Cr, md2f, gr, iL, 5, plane)
+    okr &= E[ra:rb, k:k + n_cols]
+    # the rows [ra, rb) packed for the gathers of the matching: x, y, z (the grid, empty =
+    # _EMPTY), the row tangent (0 where invalid) and its precision (0 where invalid)
+    PK = np.zeros((7, nrr, Cp), f32)
+    PK[0:3] = G[:, ra:rb]
+    for i in range(3):
+        PK[3 + i, :, k:k + n_cols] = trow[i]
+    PK[6, :, k:k + n_cols] = np.where(okr, prow, f32(0.0))
+    PKf = PK.reshape(7, -1)
+    ca, cb = r0 + m, r1 + m
+    C = [G[i, ca:cb, k:k + n_cols] for i in range(3)]
+    tc = [trow[i][m:m + nr] for i in range(3)]             # centre along tangents (unit or 0)
+    okt = okr[m:m + nr]
+    cols = np.arange(n_cols)[None, :]
+    offs_c = [dp for dp in range(-m, m + 1) if dp]
+    nbc, tmatch, wmatch = [], [], []
+    big = f32(1e5)
+    for dp in offs_c:
+        pr = ca + dp
+        # first guess from the same pixel and its pixel step (views), then Newton steps on the
+        # interpolated position (the pixel spacing changes fast at grazing incidence)
+        same = [G[i, pr:pr + nr, k:k + n_cols] for i in range(3)]
+        nxt = [G[i, pr:pr + nr, k + 1:k + 1 + n_cols] for i in range(3)]
+        prv = [G[i, pr:pr + nr, k - 1:k - 1 + n_cols] for i in range(3)]
+        ok = okt & E[pr:pr + nr, k:k + n_cols] & E[pr:pr + nr, k + 1:k + 1 + n_cols] \
+            & E[pr:pr + nr, k - 1:k - 1 + n_cols]
+        u = sum((same[i] - C[i]) * tc[i] for i in range(3))
+        step = sum((nxt[i] - prv[i]) * tc[i] for i in range(3)) * f32(0.5)
+        with np.errstate(all="ignore"):
+            delta = np.where(ok, -u / step, f32(0.0))
+        rowbase = ((m + dp + np.arange(nr)) * Cp + k)[:, None] + cols
+        for it in range(_MATCH_NEWTON + 1):
+            ok &= np.abs(delta) <= n_cols                       # False for NaN
+            j0 = np.floor(np.where(ok, delta, f32(0.0))).astype(np.intp)
+            idx = rowbase + j0
+            ok &= (idx >= 0) & (idx < PKf.shape[1] - 1)
+            idx = np.where(ok, idx, 0)
+            f = np.where(ok, delta - j0, f32(0.0)).astype(f32)
+            rows_ = slice(0, 3) if it < _MATCH_NEWTON else slice(0, 7)
+            v0 = PKf[rows_].take(idx, axis=1)
+            v1 = PKf[rows_].take(idx + 1, axis=1)
+            q = [v0[i] + (v1[i] - v0[i]) * f for i in range(3)]
+            if it < _MATCH_NEWTON:
+                uu = sum((q[i] - C[i]) * tc[i] for i in range(3))
+                st = sum((v1[i] - v0[i]) * tc[i] for i in range(3))
+                with np.errstate(all="ignore"):
+                    delta = delta - uu / st
+        ok &= (v0[0] < big) & (v1[0] < big)                     # both bracketing pixels exist
+        uu = sum((q[i] - C[i]) * tc[i] for i in range(3))
+        st = sum((v1[i] - v0[i]) * tc[i] for i in range(3))
+        ok &= np.abs(uu) <= f32(0.5) * np.abs(st)              # converged onto the centre's plane
+        q = [np.where(ok, x, _EMPTY) for x in q]
+        t = [v0[3 + i] + (v1[3 + i] - v0[3 + i]) * f for i in range(3)]
+        pm = np.where(ok & (v0[6] > 0) & (v1[6] > 0), v0[6] + (v1[6] - v0[6]) * f, f32(0.0))
+        nbc.append(q)
+        tmatch.append(t)
+        wmatch.append(pm)
+    tcol, okc, w_c, d_c, pcol = _tangent_fits(nbc, offs_c, C, md2f, gr, iL, 3)
+    okc &= E[ca:cb, k:k + n_cols]
+    wcol = np.where(okc, pcol, f32(0.0))                   # precision-weighted
+    TC = np.zeros((3, nr, Cp), f32)
+    WC = np.zeros((nr, Cp), f32)
+    for i in range(3):
+        TC[i, :, k:k + n_cols] = tcol[i]
+    WC[:, k:k + n_cols] = wcol
+    # the across direction for the coordinates s: the plain mean of the ±k across tangents
+    tb0 = [tcol[i].copy() for i in range(3)]
+    for j, dc in enumerate(offs):
+        wj = w_r[j][m:m + nr] * WC[:, k + dc:k + dc + n_cols]
+        for i in range(3):
+            tb0[i] += TC[i, :, k + dc:k + dc + n_cols] * wj
+    # along tangent: the profiles' tangents at the matched points on s = d·t_across
+    ta, na_ = _regress_tangents(tc, np.where(okt, prow[m:m + nr], f32(0.0)), tmatch,
+                           [wmatch[j] * w_c[j] for j in range(len(offs_c))], d_c, tb0)
+    # across tangent: the ±k pixels' across tangents on u = d·t_along
+    tb, nb_ = _regress_tangents(tcol, wcol,
+                           [[TC[i, :, k + dc:k + dc + n_cols] for i in range(3)] for dc in offs],
+                           [w_r[j][m:m + nr] * WC[:, k + dc:k + dc + n_cols] for j, dc in enumerate(offs)],
+                           [[d_r[j][i][m:m + nr] for i in range(3)] for j in range(len(offs))], ta)
+    nrm = np.stack([ta[1] * tb[2] - ta[2] * tb[1], ta[2] * tb[0] - ta[0] * tb[2],
+                    ta[0] * tb[1] - ta[1] * tb[0]])
+    # enough support in both directions, else the caller's 2-D fallback (sparse windows)
+    ok = E[ca:cb, k:k + n_cols] & (na_ >= _SEP_MIN_ROWS) & (nb_ >= _SEP_MIN_COLS)
+    return nrm, ok
+
+
+def _regress_tangents(t0, w0, ts, ws, ds, other):
+    """Weighted linear regression of neighbouring tangents ``ts`` (weights ``ws``, offsets ``ds``
+    from the centre, 3 arrays each) and the centre's own ``t0`` (weight ``w0``) on the coordinate
+    ``s = d·unit(other)``, intercept at s = 0 (the plain weighted mean where the coordinates do
+    not spread). Returns 3 float32 arrays (unnormalised; 0 where nothing is valid) and the
+    number of tangents that contributed."""
+    f32 = np.float32
+    lo = np.sqrt(other[0] * other[0] + other[1] * other[1] + other[2] * other[2])
+    lo[lo == 0] = f32(1.0)
+    o = [x / lo for x in other]
+    W0 = w0.copy()
+    cnt = (w0 > 0).astype(f32)
+    St = [t0[i] * w0 for i in range(3)]
+    Ws = np.zeros_like(W0)
+    Wss = np.zeros_like(W0)
+    Sst = [np.zeros_like(W0) for _ in range(3)]
+    for t, w, d in zip(ts, ws, ds):
+        s = d[0] * o[0] + d[1] * o[1] + d[2] * o[2]
+        ws_ = w * s
+        W0 += w
+        cnt += w > 0
+        Ws += ws_
+        Wss += ws_ * s
+        for i in range(3):
+            St[i] += w * t[i]
+            Sst[i] += ws_ * t[i]
+    den = W0 * Wss - Ws * Ws
+    reg = den > f32(1e-6) * W0 * Wss
+    return [np.where(reg, Wss * St[i] - Ws * Sst[i], St[i]) for i in range(3)], cnt
+
+
+#: grid rows per chunk of the separable path (cells ≈ rows × columns)
+_SEP_CHUNK_CELLS = 49152
+#: Newton steps of the along-profile matching of the separable path's across neighbours (one
+#: brings the clean 4.5 mm cylinder's |α| > 0.9 error from 0.07° to 0.036°, a second 0.035°)
+_MATCH_NEWTON = 1
+#: the separable normal needs this many valid along tangents (the centre's profile and the
+#: matched neighbouring ones) and across tangents (the centre's and the ±k pixels'); sparser
+#: windows (dropouts at grazing incidence, the scan's edges) take the 2-D path of 'all'
+_SEP_MIN_ROWS = 2
+_SEP_MIN_COLS = 7
+
+
+def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
+    """:func:`_separable_chunk` over the dense grid, chunk by chunk. Returns (N, 3) unit normals
+    (float64, unoriented; NaN where the separable fits are undetermined), the padded grid and
+    the points' (row, col) in it (:func:`_dense_grid`)."""
+    G, r, c, n_rows, n_cols = _dense_grid(P, prof, pix, m, k)
+    E = np.zeros(G.shape[1:], bool)
+    E[r + m, c + k] = True
+    L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    iL = np.float32(1.0 / L)
+    md2f = np.float32(min(md2, 1e10))
+    rc = max(1, _SEP_CHUNK_CELLS // max(G.shape[2], 1))
+    pl = None if plane is None else [np.float32(x) for x in np.asarray(plane, float) / np.linalg.norm(plane)]
+    spans = [(r0, min(r0 + rc, n_rows)) for r0 in range(0, n_rows, rc)]
+    N = np.empty((3, n_rows, n_cols), np.float32)
+    OK = np.empty((n_rows, n_cols), bool)
+
+    def run(span):
+        r0, r1 = span
+        with np.errstate(all="ignore"):
+            N[:, r0:r1], OK[r0:r1] = _separable_chunk(G, E, r0, r1, n_cols, m, k, md2f, g, iL,
+                                                      pl)
+
+    if threads > 1 and len(spans) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            list(ex.map(run, spans))
+    else:
+        for sp in spans:
+            run(sp)
+    out = np.stack([N[i, r, c] for i in range(3)], axis=1).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out /= np.linalg.norm(out, axis=1)[:, None]
+    out[~OK[r, c]] = np.nan
+    return out, G, r, c
+
+
 def _normals_dense_selective(P, prof, pix, m, k, md2, refine, stride, view_dir, cos_thr):
     """Dense path with the refit only where it matters: complete windows get their slopes
     from linear filters and are refitted only if ``|n0 · view_dir| < cos_thr``; incomplete
@@ -653,8 +943,8 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     pix = np.asarray(pixel, dtype=np.int64).ravel()
     if prof.shape[0] != n or pix.shape[0] != n:
         raise ValueError("normals_organised: points, profile_index and pixel differ in length")
-    if refine not in ("steep", "all", "none"):
-        raise ValueError(f"refine must be 'steep', 'all' or 'none', got {refine!r}")
+    if refine not in REFINE_MODES:
+        raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
     info = {"n_one_sided": 0, "n_refined": 0, "n_fallback": 0, "n_nan": 0, "max_distance": float("nan"),
             "pixel_spacing": float("nan"), "profile_spacing": float("nan")}
     if n == 0:
@@ -772,7 +1062,7 @@ def _slopes_to_normals(a, b, use_pairs, info, lookup, X, Y, Z, Xc, Yc, Zc, m, k,
 def _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle):
     """Which normals the height-field refinement revisits: all good ones ('all', or no
     viewpoints), else those seen more obliquely than ``refine_angle`` or one-sided."""
-    if refine == "all" or viewpoints is None:
+    if refine in ("all", "separable") or viewpoints is None:
         return good.copy()
     view = np.asarray(viewpoints, dtype=np.float64) - P
     view = view / np.linalg.norm(view, axis=-1, keepdims=True)
@@ -803,12 +1093,15 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
                            return_info, threads):
     """The rest of :func:`normals_organised` on the dense path (same steps and fallbacks)."""
     stride = max(int(refine_stride), 1)
+    if viewpoints is not None and refine == "separable":
+        return _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2,
+                                 stride, laser_plane_normal, info, return_info, threads)
     if viewpoints is not None and refine != "none":
         # selective refit (the incidence is known): see _REFINE_ALL_ANGLE
         view = np.asarray(viewpoints, dtype=np.float64) - P
         view = view / np.linalg.norm(view, axis=-1, keepdims=True)
         view = np.broadcast_to(view, P.shape)
-        ang = _REFINE_ALL_ANGLE if refine == "all" else float(refine_angle)
+        ang = float(refine_angle) if refine == "steep" else _REFINE_ALL_ANGLE
         cos_thr = np.cos(ang) if ang > 0 else np.inf
         a, b, use_pairs, nr_dense, full = _normals_dense_selective(
             P, prof, pix, m, k, md2, True, stride, view, cos_thr)
@@ -819,7 +1112,7 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
     normals, good = _slopes_to_normals(a, b, use_pairs, info, lookup, X, Y, Z, Xc, Yc, Zc,
                                        m, k, md2)
     if refine != "none" and np.any(good):
-        if full is not None and refine == "all":
+        if full is not None and refine in ("all", "separable"):
             sel = good & (np.isfinite(nr_dense[:, 0]) | ~use_pairs)
         else:
             sel = _refine_selection(normals, good, use_pairs, P, viewpoints, refine, refine_angle)
@@ -832,6 +1125,60 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
                                                 Xc, Yc, Zc, m, k, md2, stride)
         info["n_refined"] = int(sel.sum())
     bad = ~good | ~np.all(np.isfinite(normals), axis=1)
+    normals = _fallback_and_orient(normals, bad, a, P, viewpoints, laser_plane_normal, info)
+    return (normals, info) if return_info else normals
+
+
+def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, stride,
+                      laser_plane_normal, info, return_info, threads):
+    """``refine='separable'``: :func:`_normals_separable` for every point; where its fits lack
+    support (sparse windows) the path of ``refine='all'`` for those points (mirrored pairs + the
+    2-D height-field refit on gathered cells; the quadratic patch where pairs are missing in a
+    direction), then the single-profile fallback."""
+    view = np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape) - P
+    g = np.mean(view[:: max(1, P.shape[0] // 4096)], axis=0)
+    g = g / np.linalg.norm(g)
+    normals, G, r, c = _normals_separable(P, prof, pix, m, k, md2, g, threads=max(int(threads), 1),
+                                          plane=laser_plane_normal)
+    ridx = np.flatnonzero(~np.isfinite(normals[:, 0]))
+    info["n_separable"] = int(P.shape[0] - ridx.size)
+    a = np.zeros_like(P)
+    n_ref = P.shape[0] - ridx.size
+    one = np.zeros(0, np.int64)
+    if ridx.size:
+        L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+        cols = G.shape[2]
+        Gf = G.reshape(3, -1)
+        fpos = (r[ridx] + m) * cols + (c[ridx] + k)
+        use = np.zeros(ridx.size, bool)
+        nr = np.full((ridx.size, 3), np.nan)
+        for s0 in range(0, ridx.size, _CELLS_CHUNK):
+            sl = slice(s0, s0 + _CELLS_CHUNK)
+            aa, bb, uu, rr, _ = _cells_kernel(Gf, fpos[sl], cols, m, k, md2, True, stride, L)
+            a[ridx[sl]] = np.stack(aa, axis=1)
+            use[sl] = uu
+            nr[sl] = rr
+        two = use & np.isfinite(nr[:, 0])
+        normals[ridx[two]] = nr[two]
+        one = ridx[~use]
+        normals[ridx[use & ~two]] = np.nan
+        n_ref -= int(np.sum(use & ~two))
+    info["n_one_sided"] = int(one.size)
+    if one.size:
+        a_r, b_r, ok_r = _quadratic_slopes(one, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2)
+        a[one] = a_r
+        nq = np.cross(a_r, b_r)
+        ln = np.linalg.norm(nq, axis=1)
+        ok_r &= ln > 0
+        nq = nq / np.where(ok_r, ln, np.nan)[:, None]
+        good = np.flatnonzero(ok_r)
+        if good.size:
+            nq[good] = _heightfield_refine(one[good], nq[good], a_r[good], lookup, X, Y, Z, Xc, Yc,
+                                           Zc, m, k, md2, stride)
+        normals[one] = nq
+        n_ref += good.size - one.size
+    info["n_refined"] = int(n_ref)
+    bad = ~np.all(np.isfinite(normals), axis=1)
     normals = _fallback_and_orient(normals, bad, a, P, viewpoints, laser_plane_normal, info)
     return (normals, info) if return_info else normals
 

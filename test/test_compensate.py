@@ -51,7 +51,7 @@ def case(request):
     return request.param, surf, s
 
 
-@pytest.mark.parametrize("normals", ["organised", "open3d"])
+@pytest.mark.parametrize("normals", ["organised", "organised-2d", "open3d"])
 def test_oracle_compensation_removes_most_of_the_error(case, normals):
     name, surf, s = case
     raw = compensate_points(s.x_s, s.z_s, s.tool_position, s.profile_index, s.pixel, HE, None)
@@ -110,3 +110,17 @@ def test_out_of_range_policies():
     np.testing.assert_array_equal(ma.out_of_range, steep)
     with pytest.raises(ValueError):
         compensate_points(*args, policy="extrapolate")
+
+
+def test_second_pass_normals_on_the_compensated_points(case):
+    """passes=2 re-estimates the normals on the points the first pass compensated (on the
+    true surface to ~µm): with the oracle model the features move closer to the true ones."""
+    name, surf, s = case
+    args = (s.x_s, s.z_s, s.tool_position, s.profile_index, s.pixel, HE, Oracle())
+    one = compensate_points(*args)
+    two = compensate_points(*args, passes=2)
+    e1 = np.median(np.abs(one.features[:, 2] - s.features_true[:, 2]))
+    e2 = np.median(np.abs(two.features[:, 2] - s.features_true[:, 2]))
+    print(f"\n{name}: median |α error| 1 pass {e1 * 1e3:.3f} mrad, 2 passes {e2 * 1e3:.3f} mrad")
+    assert e2 < e1
+    assert two.timings["normals_s"] > one.timings["normals_s"] * 0.5

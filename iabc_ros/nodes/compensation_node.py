@@ -106,8 +106,8 @@ PARAMS = [
               "true: predict with the error model itself instead of its tabulation "
               "(error_table.npz, the fast default; see docs/PERFORMANCE.md)"),
     ParamSpec("normals", "",
-              "normal estimation for the error model: organised | open3d; empty = the "
-              "library default (organised)", "'' | organised | open3d"),
+              "normal estimation for the error model: organised | organised-2d | open3d; "
+              "empty = the library default (organised)", "'' | organised | organised-2d | open3d"),
     ParamSpec("context_profiles", -1,
               "neighbouring profiles on each side needed by the normals; -1 = the organised "
               "normals' half window (2)", ">= -1", read_only=True),
@@ -151,7 +151,7 @@ PARAMS = [
               read_only=True),
 ]
 
-_CHOICES = {"normals": ("", "organised", "open3d"), "qos_reliability": RELIABILITY_CHOICES}
+_CHOICES = {"normals": ("", "organised", "organised-2d", "open3d"), "qos_reliability": RELIABILITY_CHOICES}
 _INTS = {"context_profiles": -1, "max_block_profiles": 1, "max_backlog_profiles": 1,
          "qos_depth": 10, "output_depth": 1, "max_pending_profiles": 1}
 
