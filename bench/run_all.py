@@ -292,10 +292,13 @@ def section_compensate(a, cal, results: dict) -> None:
               f"{e.get('build_s', float('nan')):.1f} s; vs the model on {e.get('n', 0):,} training features: "
               f"RMS {e.get('rms_mm', float('nan')) * 1e6:.0f} nm, p99 {e.get('p99_mm', float('nan')) * 1e6:.0f} nm, "
               f"max {e.get('max_mm', float('nan')) * 1e6:.0f} nm")
-    variants = [("organised", "exact"), ("open3d", "exact")] + ([("organised", "table")] if table is not None else [])
+    # (normals, prediction, threads of the normals): the KD-tree + model row is the paper's path
+    variants = [("organised", "exact", 1), ("open3d", "exact", 1)]
+    if table is not None:
+        variants += [("organised-2d", "table", 1), ("organised", "table", 1), ("organised", "table", 2)]
     for scen in verification_scenarios(seed=5, names=list(specs), n_pixels=n_pixels):
         scan, enc, _ = scen.run()
-        for method, pred in variants:
+        for method, pred, nthr in variants:
             model = table if pred == "table" else cal.model
             with threadpool_limits(1):
                 t0 = time.perf_counter()
@@ -305,7 +308,7 @@ def section_compensate(a, cal, results: dict) -> None:
                 res = compensate_points(pts.x_s, pts.z_s, pts.tool_position, pts.scan.profile_index(),
                                         pts.scan.pixel, cal.hand_eye, model, z_l=cal.emitter_z,
                                         normals=method, feature_ranges=ranges, policy=info.policy or "clip",
-                                        max_angle=info.max_angle)
+                                        max_angle=info.max_angle, threads=nthr)
                 t_comp = time.perf_counter() - t1
                 t2 = time.perf_counter()
                 n_out = sum(1 for _ in output_clouds(pts.scan, res.P_W))
@@ -318,22 +321,24 @@ def section_compensate(a, cal, results: dict) -> None:
             t_feat = t_comp - sum(tm.values())  # rest of compensate_points (emitters, features, output P)
             stages = {"pose": t_pose, "forward": tm.get("forward_s", 0), "normals": tm.get("normals_s", 0),
                       "features+predict": tm.get("predict_s", 0), "other": t_feat, "output": t_out}
-            rows.append({"scan": scen.name, "normals": method, "model": pred, "n": n, "profiles": n_out,
+            rows.append({"scan": scen.name, "normals": method, "model": pred, "threads": nthr, "n": n,
+                         "profiles": n_out,
                          "total_s": total, "pts_per_s": n / total, "stages_s": stages, "deviation_mm": dev})
             st = "  ".join(f"{k} {v / total * 100:.0f}%" for k, v in stages.items())
-            print(f"  {scen.name:<15} {method:<9} {pred:<5} N={n:>9,}  {n / total / 1e6:5.3f} M pts/s end to end "
+            print(f"  {scen.name:<15} {method:<12} {pred:<5} {nthr} thr N={n:>9,}  {n / total / 1e6:5.3f} M pts/s end to end "
                   f"({total:.2f} s)  dev {dev * 1e3:+7.2f} um   [{st}]  [{load_str()}]", flush=True)
     for scen in specs:
-        def row(meth, pred):
-            return next((r for r in rows if r["scan"] == scen and r["normals"] == meth and r["model"] == pred), None)
+        def row(meth, pred, nthr):
+            return next((r for r in rows if r["scan"] == scen and r["normals"] == meth and r["model"] == pred
+                         and r["threads"] == nthr), None)
 
-        k = row("open3d", "exact")
-        for meth, pred in variants:
-            o = row(meth, pred)
+        k = row("open3d", "exact", 1)
+        for meth, pred, nthr in variants:
+            o = row(meth, pred, nthr)
             if o is k:
                 continue
             verdict = "no worse" if abs(o["deviation_mm"]) <= abs(k["deviation_mm"]) + 0.5e-3 else "WORSE"
-            print(f"  {scen}: {meth}+{pred} |dev| {abs(o['deviation_mm']) * 1e3:.2f} um vs KD-tree+exact "
+            print(f"  {scen}: {meth}+{pred} ({nthr} thr) |dev| {abs(o['deviation_mm']) * 1e3:.2f} um vs KD-tree+exact "
                   f"{abs(k['deviation_mm']) * 1e3:.2f} um -> {verdict} (0.5 um tolerance); "
                   f"speed ratio {o['pts_per_s'] / k['pts_per_s']:.1f}x")
     print(f"  {machine_lines()[0]}")

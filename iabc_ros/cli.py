@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "separable 1-D geometric refits), 'organised-2d' (profile grid + 2-D "
                         "height-field refit: the same accuracy on the verification scans, ~1.4x the "
                         "time), 'open3d' (the paper's KD-tree path)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="threads for the organised normals (default 1; the result does not depend on it)")
     p.add_argument("--exact-model", action="store_true",
                    help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--overwrite", action="store_true")
@@ -145,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--artifact", required=True, metavar="KIND:SIZE",
                    help="sphere:R (radius), cylinder:D (diameter) or step:H (height), metres")
     p.add_argument("--traditional", action="store_true", help="only the traditional method")
+    p.add_argument("--threads", type=int, default=1,
+                   help="threads for the organised normals (default 1; the result does not depend on it)")
     p.add_argument("--exact-model", action="store_true",
                    help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),

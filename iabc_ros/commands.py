@@ -131,13 +131,13 @@ def cmd_calibrate(args, progress) -> int:
 
 # ----------------------------------------------------------------------------- compensate
 def compensate_bag(bag: Path, calibration, *, traditional: bool, input_kwargs: dict, normals=None,
-                   progress=None, exact_model: bool = False):
+                   progress=None, exact_model: bool = False, threads: int = 1):
     """(CellPoints, (N,3) mm points) of a bag compensated with a calibration."""
     from .pipeline import compensate_cell_points, load_cell_points
 
     points, _ = load_cell_points([bag], progress=getattr(progress, "bag", None), **input_kwargs)
     P = compensate_cell_points(points, calibration, traditional=traditional, normals=normals,
-                               exact_model=exact_model)
+                               exact_model=exact_model, threads=threads)
     return points, P
 
 
@@ -151,7 +151,8 @@ def cmd_compensate(args, progress) -> int:
     cal = load_calibration(args.calibration, load_model=not args.traditional)
     points, P = compensate_bag(args.bag, cal, traditional=args.traditional,
                                input_kwargs=_input_kwargs(args, cal), normals=args.normals, progress=progress,
-                               exact_model=bool(getattr(args, "exact_model", False)))
+                               exact_model=bool(getattr(args, "exact_model", False)),
+                               threads=int(getattr(args, "threads", 1) or 1))
     scan = points.scan
     clouds = ((h, w, xyz) for _, h, w, xyz in output_clouds(scan, P))
     n = write_points_bag(args.out, scan.stamp_ns, clouds, topic=args.output_topic,
@@ -162,7 +163,7 @@ def cmd_compensate(args, progress) -> int:
 
 # ----------------------------------------------------------------------------- verify
 def verify_bag(bag: Path, calibration, spec, *, input_kwargs: dict, methods=("traditional", "iabc"),
-               box_mm=None, progress=None, exact_model: bool = False) -> dict:
+               box_mm=None, progress=None, exact_model: bool = False, threads: int = 1) -> dict:
     """Fit ``spec`` to the bag compensated by each method; {method: ArtifactResult}."""
     from .pipeline import compensate_cell_points, load_cell_points
     from .verify import verify_points
@@ -171,7 +172,7 @@ def verify_bag(bag: Path, calibration, spec, *, input_kwargs: dict, methods=("tr
     out = {}
     for m in methods:
         P = compensate_cell_points(points, calibration, traditional=(m == "traditional"),
-                                   exact_model=exact_model)
+                                   exact_model=exact_model, threads=threads)
         P = P[np.all(np.isfinite(P), axis=1)]
         kw = {}
         if box_mm is not None:
@@ -195,7 +196,8 @@ def cmd_verify(args, progress) -> int:
     methods = ("traditional",) if args.traditional else ("traditional", "iabc")
     box = [v * M for v in args.box] if args.box else None
     res = verify_bag(args.bag, cal, spec, input_kwargs=_input_kwargs(args, cal), methods=methods, box_mm=box,
-                     progress=progress, exact_model=bool(getattr(args, "exact_model", False)))
+                     progress=progress, exact_model=bool(getattr(args, "exact_model", False)),
+                     threads=int(getattr(args, "threads", 1) or 1))
     size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height"}[spec.kind]
     print(f"{args.bag}: {spec.kind}, nominal {size_name} {spec.nominal_mm:.4f} mm")
     print(f"  {'method':<12} {size_name + ' mm':>12} {'deviation um':>13} {'form RMSE um':>13} {'points':>8}")

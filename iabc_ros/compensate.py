@@ -106,7 +106,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
                       hand_eye: HandEye, error_model=None, *, z_l: float = 80.0,
                       normals: str = "organised", feature_ranges: np.ndarray | None = None,
                       policy: str = "clip", max_angle: float | None = None,
-                      normal_options: dict | None = None, passes: int = 1) -> CompensationResult:
+                      normal_options: dict | None = None, passes: int = 1,
+                      threads: int = 1) -> CompensationResult:
     """Compensate measured points of any surface (Algorithm 2).
 
     Args:
@@ -126,7 +127,10 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         passes: 1 = Algorithm 2 as in the paper (normals of the ideal-model points); n > 1
             re-estimates the normals on the points compensated by the previous pass and
             predicts again (the model was trained with the features of the true surface, and
-            the ideal-model points are off it by the error field): module docstring.
+            the ideal-model points are off it by the error field): README, "Two things the
+            numbers show".
+        threads: the organised normals' row chunks run in this many threads (NumPy releases
+            the GIL; the result does not depend on it).
     Returns:
         :class:`CompensationResult`.
     """
@@ -157,6 +161,7 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
             raise IabcError("compensate: organised normals need profile_index and pixel")
         opts.setdefault("laser_plane_normal", R[:, 1])
         opts.setdefault("refine", "separable" if normals == "organised" else "all")
+        opts.setdefault("threads", max(int(threads), 1))
     timings["normals_s"] = 0.0
     timings["predict_s"] = 0.0
     P_est = P_ideal

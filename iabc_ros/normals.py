@@ -42,6 +42,8 @@ from .fitting import single_thread_blas
 
 __all__ = ["normals_organised", "normals_open3d", "orient_towards", "laser_emitter_positions"]
 
+#: points sampled (strided) for the median pixel / profile spacing
+_SPACING_SAMPLE = 50_000
 #: ``refine`` modes of :func:`normals_organised`
 REFINE_MODES = ("all", "separable", "steep", "none")
 #: grid cells above which the organised path switches from a dense lookup grid to sorted keys
@@ -688,30 +690,58 @@ def _separable_chunk(G, E, r0, r1, n_cols, m, k, md2f, g, iL, plane=None):
         step = sum((nxt[i] - prv[i]) * tc[i] for i in range(3)) * f32(0.5)
         with np.errstate(all="ignore"):
             delta = np.where(ok, -u / step, f32(0.0))
-        rowbase = ((m + dp + np.arange(nr)) * Cp + k)[:, None] + cols
-        for it in range(_MATCH_NEWTON + 1):
-            ok &= np.abs(delta) <= n_cols                       # False for NaN
-            j0 = np.floor(np.where(ok, delta, f32(0.0))).astype(np.intp)
-            idx = rowbase + j0
-            ok &= (idx >= 0) & (idx < PKf.shape[1] - 1)
-            idx = np.where(ok, idx, 0)
-            f = np.where(ok, delta - j0, f32(0.0)).astype(f32)
-            rows_ = slice(0, 3) if it < _MATCH_NEWTON else slice(0, 7)
-            v0 = PKf[rows_].take(idx, axis=1)
-            v1 = PKf[rows_].take(idx + 1, axis=1)
-            q = [v0[i] + (v1[i] - v0[i]) * f for i in range(3)]
-            if it < _MATCH_NEWTON:
-                uu = sum((q[i] - C[i]) * tc[i] for i in range(3))
-                st = sum((v1[i] - v0[i]) * tc[i] for i in range(3))
-                with np.errstate(all="ignore"):
-                    delta = delta - uu / st
-        ok &= (v0[0] < big) & (v1[0] < big)                     # both bracketing pixels exist
-        uu = sum((q[i] - C[i]) * tc[i] for i in range(3))
-        st = sum((v1[i] - v0[i]) * tc[i] for i in range(3))
-        ok &= np.abs(uu) <= f32(0.5) * np.abs(st)              # converged onto the centre's plane
-        q = [np.where(ok, x, _EMPTY) for x in q]
-        t = [v0[3 + i] + (v1[3 + i] - v0[3 + i]) * f for i in range(3)]
-        pm = np.where(ok & (v0[6] > 0) & (v1[6] > 0), v0[6] + (v1[6] - v0[6]) * f, f32(0.0))
+        ok &= np.abs(delta) <= n_cols                           # False for NaN
+        delta = np.where(ok, delta, f32(0.0))
+        # within half a pixel: interpolate towards the neighbouring pixel on shifted views
+        # (no gathers); farther (grazing incidence): Newton steps on gathered pairs
+        near = np.abs(delta) < f32(0.5)
+        fwd = delta >= 0
+        a_ = np.abs(delta)
+        pr_rows = slice(m + dp, m + dp + nr)
+        tr0 = [PK[3 + i, pr_rows, k:k + n_cols] for i in range(3)]
+        trn = [np.where(fwd, PK[3 + i, pr_rows, k + 1:k + 1 + n_cols],
+                        PK[3 + i, pr_rows, k - 1:k - 1 + n_cols]) for i in range(3)]
+        p0_ = PK[6, pr_rows, k:k + n_cols]
+        pn_ = np.where(fwd, PK[6, pr_rows, k + 1:k + 1 + n_cols], PK[6, pr_rows, k - 1:k - 1 + n_cols])
+        q = [same[i] + a_ * (np.where(fwd, nxt[i], prv[i]) - same[i]) for i in range(3)]
+        t = [tr0[i] + a_ * (trn[i] - tr0[i]) for i in range(3)]
+        pm = np.where((p0_ > 0) & (pn_ > 0), p0_ + a_ * (pn_ - p0_), f32(0.0))
+        okv = ok.copy()
+        far = np.flatnonzero(ok & ~near)
+        if far.size:
+            dl = delta.ravel()[far]
+            okf = np.ones(far.size, bool)
+            rowbase = ((m + dp + far // n_cols) * Cp + k + far % n_cols)
+            Cf = [x.ravel()[far] for x in C]
+            tcf = [x.ravel()[far] for x in tc]
+            for it in range(_MATCH_NEWTON + 1):
+                okf &= np.abs(dl) <= n_cols
+                j0 = np.floor(np.where(okf, dl, f32(0.0))).astype(np.intp)
+                idx = rowbase + j0
+                okf &= (idx >= 0) & (idx < PKf.shape[1] - 1)
+                idx = np.where(okf, idx, 0)
+                f = np.where(okf, dl - j0, f32(0.0)).astype(f32)
+                rows_ = slice(0, 3) if it < _MATCH_NEWTON else slice(0, 7)
+                v0 = PKf[rows_].take(idx, axis=1)
+                v1 = PKf[rows_].take(idx + 1, axis=1)
+                qf = [v0[i] + (v1[i] - v0[i]) * f for i in range(3)]
+                uu = sum((qf[i] - Cf[i]) * tcf[i] for i in range(3))
+                st = sum((v1[i] - v0[i]) * tcf[i] for i in range(3))
+                if it < _MATCH_NEWTON:
+                    with np.errstate(all="ignore"):
+                        dl = dl - uu / st
+            okf &= (v0[0] < big) & (v1[0] < big)                # both bracketing pixels exist
+            okf &= np.abs(uu) <= f32(0.5) * np.abs(st)         # converged onto the centre's plane
+            for i in range(3):
+                q[i].ravel()[far] = qf[i]
+                t[i].ravel()[far] = v0[3 + i] + (v1[3 + i] - v0[3 + i]) * f
+            pm.ravel()[far] = np.where(okf & (v0[6] > 0) & (v1[6] > 0), v0[6] + (v1[6] - v0[6]) * f,
+                                       f32(0.0))
+            okv.ravel()[far] = okf
+        # the near path: both pixels exist (the same pixel and the one towards δ)
+        okv &= ~near | (same[0] < big) & (np.where(fwd, nxt[0], prv[0]) < big)
+        q = [np.where(okv, x, _EMPTY) for x in q]
+        pm = np.where(okv, pm, f32(0.0))
         nbc.append(q)
         tmatch.append(t)
         wmatch.append(pm)
@@ -775,8 +805,8 @@ def _regress_tangents(t0, w0, ts, ws, ds, other):
     return [np.where(reg, Wss * St[i] - Ws * Sst[i], St[i]) for i in range(3)], cnt
 
 
-#: grid rows per chunk of the separable path (cells ≈ rows × columns)
-_SEP_CHUNK_CELLS = 49152
+#: cells per row chunk of the separable path (each chunk works on its occupied columns only)
+_SEP_CHUNK_CELLS = 16384
 #: Newton steps of the along-profile matching of the separable path's across neighbours (one
 #: brings the clean 4.5 mm cylinder's |α| > 0.9 error from 0.07° to 0.036°, a second 0.035°)
 _MATCH_NEWTON = 1
@@ -800,14 +830,27 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
     rc = max(1, _SEP_CHUNK_CELLS // max(G.shape[2], 1))
     pl = None if plane is None else [np.float32(x) for x in np.asarray(plane, float) / np.linalg.norm(plane)]
     spans = [(r0, min(r0 + rc, n_rows)) for r0 in range(0, n_rows, rc)]
-    N = np.empty((3, n_rows, n_cols), np.float32)
-    OK = np.empty((n_rows, n_cols), bool)
+    N = np.zeros((3, n_rows, n_cols), np.float32)
+    OK = np.zeros((n_rows, n_cols), bool)
+    # occupied columns of every row: each chunk works on the columns its rows (± m) use
+    row_lo = np.full(G.shape[1], G.shape[2], np.int64)
+    row_hi = np.full(G.shape[1], -1, np.int64)
+    np.minimum.at(row_lo, r + m, c + k)
+    np.maximum.at(row_hi, r + m, c + k)
 
     def run(span):
         r0, r1 = span
+        lo = int(row_lo[r0:r1 + 2 * m].min())
+        hi = int(row_hi[r0:r1 + 2 * m].max())
+        if hi < lo:
+            return
+        c0 = max(lo - k, 0)                   # real columns [c0, c1) (padded: + k)
+        c1 = min(hi - k + 1, n_cols)
+        Gs = G[:, :, c0:c1 + 2 * k]
+        Es = E[:, c0:c1 + 2 * k]
         with np.errstate(all="ignore"):
-            N[:, r0:r1], OK[r0:r1] = _separable_chunk(G, E, r0, r1, n_cols, m, k, md2f, g, iL,
-                                                      pl)
+            N[:, r0:r1, c0:c1], OK[r0:r1, c0:c1] = _separable_chunk(Gs, Es, r0, r1, c1 - c0, m, k,
+                                                                    md2f, g, iL, pl)
 
     if threads > 1 and len(spans) > 1:
         from concurrent.futures import ThreadPoolExecutor
@@ -959,13 +1002,15 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     Z = np.append(P[:, 2], 0.0)
     Xc, Yc, Zc = X[:n], Y[:n], Z[:n]
 
+    sample = np.arange(0, n, max(1, n // _SPACING_SAMPLE))     # a strided sample is enough
+
     def spacing(dp, dc):
-        j = lookup(dp, dc)
+        j = lookup(dp, dc, sample)
         ok = j >= 0
         if not np.any(ok):
             return float("nan")
-        jj = j[ok]
-        d = np.sqrt((X[jj] - Xc[ok]) ** 2 + (Y[jj] - Yc[ok]) ** 2 + (Z[jj] - Zc[ok]) ** 2)
+        jj, ii = j[ok], sample[ok]
+        d = np.sqrt((X[jj] - Xc[ii]) ** 2 + (Y[jj] - Yc[ii]) ** 2 + (Z[jj] - Zc[ii]) ** 2)
         return float(np.median(d))
 
     h_pix = spacing(0, 1)

@@ -414,11 +414,12 @@ def save_outcome(outcome: CalibrationOutcome, out_dir: str | Path, overwrite: bo
 # ----------------------------------------------------------------------------- compensation
 def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
                            normals: str | None = None, use_error_model: bool = True,
-                           exact_model: bool = False) -> np.ndarray:
+                           exact_model: bool = False, threads: int = 1) -> np.ndarray:
     """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
 
     ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
     ``use_error_model=False`` keeps the final hand-eye but switches the model off.
+    ``threads``: threads of the organised normals (the result does not depend on it).
     The error model is the calibration's tabulated model (``calibration.model_table``, the
     fast path) when there is one, unless ``exact_model`` asks for the model itself (a
     directory written without a table always uses the model itself).
@@ -445,5 +446,6 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
         kw["normals"] = normals
     res = compensate_points(points.x_s, points.z_s, points.tool_position, points.scan.profile_index(),
                             points.scan.pixel, he, model, z_l=calibration.emitter_z,
-                            feature_ranges=ranges, policy=policy, max_angle=max_angle, **kw)
+                            feature_ranges=ranges, policy=policy, max_angle=max_angle,
+                            threads=threads, **kw)
     return res.P_W

@@ -274,6 +274,8 @@ def test_parameter_validation_rejects_bad_values():
     assert vcal("preview_hand_eye", [1.0]) and vcal("preview_hand_eye", []) is None
     assert vcal("qos_reliability", "sometimes")
     assert vcomp("normals", "kdtree") and vcomp("normals", "") is None
+    assert vcomp("normals", "organised-2d") is None
+    assert vcomp("threads", 0) and vcomp("threads", 2) is None
     assert vcomp("profile_time_offset", float("nan")) is None
     assert vcomp("profile_time_offset", 20.0)
     assert vcomp("workpiece_frame", "") and vcomp("max_block_profiles", 0)

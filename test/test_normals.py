@@ -205,3 +205,14 @@ def test_separable_handles_gaps_and_ends():
     assert info["n_nan"] == 0 and 0 < info["n_separable"] < s.n
     assert np.median(e_sep) < 1.05 * np.median(e_all)
     assert np.percentile(e_sep, 99) < 1.15 * np.percentile(e_all, 99)   # measured 1.05x, 1.12x
+
+
+def test_separable_threads_give_the_same_normals():
+    """Row chunks in 2 threads (compensate_points(threads=2), the node's ``threads``): the
+    chunks are independent, so the normals are bit-identical to one thread."""
+    s, P, V = _scan("sphere", n_pixels=800, n_prof=120)
+    n1 = normals_organised(P, s.profile_index, s.pixel, V, laser_plane_normal=R[:, 1],
+                           refine="separable")
+    n2 = normals_organised(P, s.profile_index, s.pixel, V, laser_plane_normal=R[:, 1],
+                           refine="separable", threads=2)
+    np.testing.assert_array_equal(n1, n2)

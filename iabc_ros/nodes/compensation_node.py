@@ -102,6 +102,9 @@ PARAMS = [
     ParamSpec("traditional", False,
               "true: the iteration-0 (traditional) hand-eye without error model, like "
               "iabc compensate --traditional (overrides use_error_model)"),
+    ParamSpec("threads", 1,
+              "threads for the organised normals of each batch (NumPy releases the GIL; the "
+              "clouds do not depend on it)", ">= 1"),
     ParamSpec("exact_model", False,
               "true: predict with the error model itself instead of its tabulation "
               "(error_table.npz, the fast default; see docs/PERFORMANCE.md)"),
@@ -153,7 +156,7 @@ PARAMS = [
 
 _CHOICES = {"normals": ("", "organised", "organised-2d", "open3d"), "qos_reliability": RELIABILITY_CHOICES}
 _INTS = {"context_profiles": -1, "max_block_profiles": 1, "max_backlog_profiles": 1,
-         "qos_depth": 10, "output_depth": 1, "max_pending_profiles": 1}
+         "qos_depth": 10, "output_depth": 1, "max_pending_profiles": 1, "threads": 1}
 
 
 def validate_parameter(name: str, value: Any) -> str | None:
@@ -324,7 +327,8 @@ class CompensationNode(Node):
 
         return compensate_cell_points(points, act.calibration, traditional=act.traditional,
                                       normals=act.normals, use_error_model=act.use_model,
-                                      exact_model=bool(self.p.get("exact_model", False)))
+                                      exact_model=bool(self.p.get("exact_model", False)),
+                                      threads=max(int(self.p.get("threads", 1) or 1), 1))
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         new = {}
