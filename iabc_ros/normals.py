@@ -253,6 +253,19 @@ def _solve_spd6(G: np.ndarray, g: np.ndarray) -> np.ndarray:
     return np.stack(c, axis=1)
 
 
+def _run_spans(run, spans, threads: int) -> None:
+    """``run(span)`` for every row span, in ``threads`` threads when > 1 (NumPy releases the
+    GIL; the spans write disjoint rows, so the result does not depend on it)."""
+    if threads > 1 and len(spans) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            list(ex.map(run, spans))
+    else:
+        for sp in spans:
+            run(sp)
+
+
 def _dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
     """Padded dense (3, rows, cols) float32 grid of the points relative to their mean
     (empty cells = :data:`_EMPTY`), and each point's (row, col) in the unpadded grid."""
@@ -446,14 +459,7 @@ def _normals_dense(P, prof, pix, m, k, md2, refine, stride, threads=1):
         if refine:
             NR[r0:r1] = nr
 
-    if threads > 1 and len(spans) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as ex:
-            list(ex.map(run, spans))
-    else:
-        for sp in spans:
-            run(sp)
+    _run_spans(run, spans, threads)
     a = np.stack([A[i, r, c] for i in range(3)], axis=1).astype(np.float64)
     b = np.stack([B[i, r, c] for i in range(3)], axis=1).astype(np.float64)
     return a, b, U[r, c], (NR[r, c] if refine else None)
@@ -827,7 +833,9 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
     L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
     iL = np.float32(1.0 / L)
     md2f = np.float32(min(md2, 1e10))
-    rc = max(1, _SEP_CHUNK_CELLS // max(G.shape[2], 1))
+    # one thread: small chunks stay in the cache; threads: larger ones (fewer GIL hand-overs)
+    cells = _SEP_CHUNK_CELLS if threads <= 1 else 4 * _SEP_CHUNK_CELLS
+    rc = max(1, cells // max(G.shape[2], 1))
     pl = None if plane is None else [np.float32(x) for x in np.asarray(plane, float) / np.linalg.norm(plane)]
     spans = [(r0, min(r0 + rc, n_rows)) for r0 in range(0, n_rows, rc)]
     N = np.zeros((3, n_rows, n_cols), np.float32)
@@ -852,14 +860,7 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
             N[:, r0:r1, c0:c1], OK[r0:r1, c0:c1] = _separable_chunk(Gs, Es, r0, r1, c1 - c0, m, k,
                                                                     md2f, g, iL, pl)
 
-    if threads > 1 and len(spans) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as ex:
-            list(ex.map(run, spans))
-    else:
-        for sp in spans:
-            run(sp)
+    _run_spans(run, spans, threads)
     out = np.stack([N[i, r, c] for i in range(3)], axis=1).astype(np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         out /= np.linalg.norm(out, axis=1)[:, None]
@@ -1197,12 +1198,15 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
         fpos = (r[ridx] + m) * cols + (c[ridx] + k)
         use = np.zeros(ridx.size, bool)
         nr = np.full((ridx.size, 3), np.nan)
-        for s0 in range(0, ridx.size, _CELLS_CHUNK):
-            sl = slice(s0, s0 + _CELLS_CHUNK)
+        def fallback(span):
+            sl = slice(*span)
             aa, bb, uu, rr, _ = _cells_kernel(Gf, fpos[sl], cols, m, k, md2, True, stride, L)
             a[ridx[sl]] = np.stack(aa, axis=1)
             use[sl] = uu
             nr[sl] = rr
+
+        _run_spans(fallback, [(s0, min(s0 + _CELLS_CHUNK, ridx.size))
+                              for s0 in range(0, ridx.size, _CELLS_CHUNK)], max(int(threads), 1))
         two = use & np.isfinite(nr[:, 0])
         normals[ridx[two]] = nr[two]
         one = ridx[~use]

@@ -197,23 +197,10 @@ def test_calibrate_then_compensate_a_verification_artifact():
 # ---------------------------------------------------------------------------------------
 # later iterations carry the previous iteration's finalists (IabcConfig.later_candidates)
 def _cheap_candidates():
-    from sklearn.linear_model import LinearRegression
-    from sklearn.pipeline import Pipeline
-    from sklearn.preprocessing import PolynomialFeatures
+    """The nine cheap ray-constrained candidates of test_automl (3 polynomials, 6 HGBM)."""
+    from test_automl import _nine_candidates
 
-    from iabc_ros.automl import Candidate, RayConstrainedRegressor
-
-    def ray_poly(d):
-        return RayConstrainedRegressor(Pipeline([("poly", PolynomialFeatures(d)), ("reg", LinearRegression())]))
-
-    def ray_hgbm(it, leaves):
-        return RayConstrainedRegressor(HistGradientBoostingRegressor(
-            max_iter=it, max_leaf_nodes=leaves, early_stopping=False, random_state=1))
-
-    out = [Candidate(f"ray_poly{d}", "linear_ray", (lambda d=d: ray_poly(d)), {"degree": d}) for d in (1, 2, 3)]
-    out += [Candidate(f"ray_hgbm{it}_{lv}", "hgbm_ray", (lambda it=it, lv=lv: ray_hgbm(it, lv)),
-                      {"max_iter": it, "leaves": lv}) for it in (5, 20, 40) for lv in (7, 31)]
-    return out
+    return _nine_candidates()
 
 
 class Recorder:
