@@ -12,6 +12,12 @@ Two estimators, both returning unit normals oriented towards the sensor
     (one-sided windows), sweep jumps and spikes (distance gate), single profiles
     (in-plane fallback).
 
+    ``refine='separable'`` (the compensation's default, ``iabc_ros.compensate``) replaces the
+    2-D height-field refit by 1-D geometric fits along the profiles and across them (through
+    the neighbouring profiles' points at the same along-profile coordinate), regressed to
+    the centre: the same accuracy with noise, ~1.5-1.9x faster (docs/PERFORMANCE.md,
+    "fourth round"); sparse windows take the 2-D path.
+
 ``normals_open3d`` — the paper's path: Open3D KD-tree normal estimation (k nearest
     neighbours, or a hybrid radius search), re-oriented per point towards the sensor.
 
@@ -945,7 +951,11 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     coordinates of the local frame (t1, t2, n) over the same window removes that bias.
     ``'steep'`` refits only where the first normal's incidence exceeds ``refine_angle`` and at
     one-sided windows (≈ 40 % faster, a little less accurate on small radii); ``'none'``
-    keeps the grid normals.
+    keeps the grid normals. ``'separable'`` (needs ``viewpoints`` and the dense grid, else it
+    is ``'all'``): 1-D geometric fits along every profile and across the profiles through
+    the points at the centre's along-profile coordinate, both regressed linearly to the
+    centre with precision weights (:func:`_separable_chunk`); windows without enough support
+    take the path of ``'all'``. ``laser_plane_normal`` makes the along-profile fits planar.
 
     Args:
         points_W: (N, 3) points in W (ideal or compensated model), mm.
@@ -960,12 +970,13 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
             half-diagonal from the median pixel / profile spacings.
         laser_plane_normal: (3,) normal of the laser plane in W (``R[:, 1]``) for the
             single-profile fallback.
-        refine: ``'all'`` (default), ``'steep'`` or ``'none'`` (see above).
+        refine: ``'all'`` (default), ``'separable'``, ``'steep'`` or ``'none'`` (see above).
         refine_angle: incidence (rad) above which ``'steep'`` refines (needs ``viewpoints``;
             without them every point counts as steep).
         refine_stride: use every n-th pixel offset of the window in the refit (speed).
         return_info: also return a dict (n_one_sided, n_refined, n_fallback, n_nan,
-            max_distance, pixel_spacing, profile_spacing, path).
+            max_distance, pixel_spacing, profile_spacing, path; n_separable with
+            ``'separable'``).
         dense: evaluate the window sums on a dense float32 (profile × pixel) grid with
             shifted views, chunk by chunk (default; no per-offset gathers, ~10x faster);
             False, or a grid larger than ``_DENSE_GRID_LIMIT`` cells, uses the gather path
@@ -977,7 +988,7 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
             ``refine_angle``; ``'all'``: > ``_REFINE_ALL_ANGLE``, 0 = all), incomplete ones
             get the per-offset sums; ``'steep'`` is then ≈ 1.3x faster than ``'all'`` (CPU).
         threads: row chunks of the dense path run in this many threads (NumPy releases the
-            GIL); 1 = this thread only.
+            GIL; the result does not depend on it); 1 = this thread only.
     Returns:
         (N, 3) unit normals (and the info dict when ``return_info``).
     """
