@@ -663,7 +663,7 @@ def _separable_chunk(G, E, r0, r1, n_cols, m, k, md2f, g, iL, plane=None):
     existence mask of the rows' cells."""
     f32 = np.float32
     nr = r1 - r0
-    Rp, Cp = G.shape[1], G.shape[2]
+    Cp = G.shape[2]
     gr = [f32(x) for x in g]
     # row (along-profile) fits: padded rows [r0, r1 + 2m), cols [k, k + n_cols)
     ra, rb = r0, r1 + 2 * m
@@ -685,14 +685,12 @@ def _separable_chunk(G, E, r0, r1, n_cols, m, k, md2f, g, iL, plane=None):
     C = [G[i, ca:cb, k:k + n_cols] for i in range(3)]
     tc = [trow[i][m:m + nr] for i in range(3)]             # centre along tangents (unit or 0)
     okt = okr[m:m + nr]
-    cols = np.arange(n_cols)[None, :]
     offs_c = [dp for dp in range(-m, m + 1) if dp]
     nbc, tmatch, wmatch = [], [], []
     big = f32(1e5)
     for dp in offs_c:
         pr = ca + dp
-        # first guess from the same pixel and its pixel step (views), then Newton steps on the
-        # interpolated position (the pixel spacing changes fast at grazing incidence)
+        # first guess from the same pixel and its pixel step (views)
         same = [G[i, pr:pr + nr, k:k + n_cols] for i in range(3)]
         nxt = [G[i, pr:pr + nr, k + 1:k + 1 + n_cols] for i in range(3)]
         prv = [G[i, pr:pr + nr, k - 1:k - 1 + n_cols] for i in range(3)]
@@ -1211,7 +1209,7 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
         nr = np.full((ridx.size, 3), np.nan)
         def fallback(span):
             sl = slice(*span)
-            aa, bb, uu, rr, _ = _cells_kernel(Gf, fpos[sl], cols, m, k, md2, True, stride, L)
+            aa, _, uu, rr, _ = _cells_kernel(Gf, fpos[sl], cols, m, k, md2, True, stride, L)
             a[ridx[sl]] = np.stack(aa, axis=1)
             use[sl] = uu
             nr[sl] = rr

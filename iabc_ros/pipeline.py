@@ -188,8 +188,10 @@ class CalibrationSettings:
                 f"sphere radius {self.sphere_radius_mm / 1000:g} m is implausible: give metres, not millimetres")
         if self.preset not in ("fast", "paper"):
             raise CalibrationError(f"unknown preset {self.preset!r}: use fast or paper")
-        if self.search not in ("auto", "exhaustive", "halving"):
-            raise CalibrationError(f"unknown search {self.search!r}: use auto, exhaustive or halving")
+        from .automl import SEARCH_MODES
+
+        if self.search not in SEARCH_MODES:
+            raise CalibrationError(f"unknown search {self.search!r}: use {', '.join(SEARCH_MODES)}")
         if self.later_candidates not in ("auto", "all", "finalists"):
             raise CalibrationError(f"unknown later_candidates {self.later_candidates!r}: use auto, all or finalists")
         if self.max_carried is not None and self.max_carried < 1:
