@@ -735,7 +735,11 @@ class StreamCompensator:
     profile arrived more than ``max_latency_s`` ago when its turn comes, it is not
     computed (``overload``, no cloud) but stays in the window as a neighbour of the others,
     so the clouds that are published are still the offline ones. Blocks are sized from
-    the measured compute rate to take about ``target_block_s`` each.
+    the measured compute rate to take about ``target_block_s`` each (0.2 s: a block carries
+    2 × ``context`` neighbour profiles and fixed costs, so small blocks waste the machine
+    exactly when it is behind — 800-px profiles with the error model: 0.16 M points/s with
+    0.05 s blocks, 0.30 M with 0.2 s, 0.34 M with 0.5 s; at low rates a block holds only
+    what is ready, so the latency there does not change).
     Age: with ``max_age_s`` > 0 and a ``stamp_clock`` (the node's ROS clock, ns; it follows
     ``use_sim_time``), a profile whose header stamp is older than ``stamp_clock() −
     max_age_s`` when its turn comes is not computed either (``stale``; it stays a
@@ -748,7 +752,7 @@ class StreamCompensator:
                  context_profiles: int = 2, time_offset_s: float = 0.0,
                  max_gap_s: float = 0.02, flush_timeout_s: float = 0.5,
                  max_block: int = 256, max_backlog: int = 5000, max_pending: int = 20000,
-                 max_latency_s: float | None = None, target_block_s: float = 0.05,
+                 max_latency_s: float | None = None, target_block_s: float = 0.2,
                  time_jump_s: float = 1.0, encoder_wait_s: float = 0.0,
                  max_age_s: float = 0.0, stamp_clock: Callable[[], int | None] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
