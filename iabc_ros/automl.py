@@ -896,14 +896,11 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         check_cancel()
         cand = next(c for c in cands if c.name == row["name"])
         est = cand.make()
-        with warnings.catch_warnings(record=True) as rec, _limits(threads):
-            warnings.simplefilter("always")
-            try:
-                est.fit(X, Y)
-            except Exception as e:  # noqa: BLE001
-                row["note"] = (row["note"] + "; " if row["note"] else "") + f"refit failed: {type(e).__name__}: {e}"
-                continue
-        all_warn.update(Counter(r.category.__name__ for r in rec))
+        e, rec = _fit_counting_warnings(est, X, Y, threads)
+        if e is not None:
+            row["note"] = (row["note"] + "; " if row["note"] else "") + f"refit failed: {type(e).__name__}: {e}"
+            continue
+        all_warn.update(rec)
         best_est, best_name = est, cand.name
         break
     if best_est is None:
@@ -923,6 +920,20 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                         total_time_s=time.perf_counter() - t_start, n_points=n,
                         cv_folds=cv_folds, seed=seed, warnings=dict(all_warn), search=search,
                         rounds=rounds, finalists=finalist_names)
+
+
+
+def _fit_counting_warnings(est, X, Y, threads) -> tuple[Exception | None, Counter]:
+    """Fit ``est`` with ``threads`` BLAS/OpenMP threads; (the exception or None, the warnings
+    raised, counted by category)."""
+    with warnings.catch_warnings(record=True) as rec, _limits(threads):
+        warnings.simplefilter("always")
+        try:
+            est.fit(X, Y)
+            err = None
+        except Exception as e:  # noqa: BLE001
+            err = e
+    return err, Counter(r.category.__name__ for r in rec)
 
 
 def _limits(threads):
@@ -1028,14 +1039,11 @@ def refit_carried(X, Y, candidate: Candidate, row: "dict | None" = None, *,
     if cancel is not None and cancel.is_set():
         raise Cancelled("AutoML cancelled")
     est = candidate.make()
-    with warnings.catch_warnings(record=True) as rec, _limits(threads):
-        warnings.simplefilter("always")
-        try:
-            est.fit(X, Y)
-        except Exception as e:  # noqa: BLE001
-            raise CalibrationError(f"refit of the carried candidate {candidate.name} failed: "
-                                   f"{type(e).__name__}: {e}".splitlines()[0][:300]) from None
-    warn = dict(Counter(r.category.__name__ for r in rec))
+    e, rec = _fit_counting_warnings(est, X, Y, threads)
+    if e is not None:
+        raise CalibrationError(f"refit of the carried candidate {candidate.name} failed: "
+                               f"{type(e).__name__}: {e}".splitlines()[0][:300]) from None
+    warn = dict(rec)
     base = json.loads(json.dumps(row, default=float)) if row is not None else {
         "name": candidate.name, "family": candidate.family, "params": _jsonable(candidate.params),
         "mean_rmse": math.nan, "std_rmse": math.nan, "fold_rmse": [], "mean_regression_rmse": math.nan,
