@@ -43,6 +43,16 @@ from .geometry import lds_to_workpiece
 from .normals import laser_emitter_positions, normals_open3d, normals_organised
 from .types import HandEye
 
+__all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS"]
+
+POLICIES = ("clip", "zero", "nan")
+#: normal estimators: the organised profile grid with separable 1-D geometric refits
+#: (default, ``refine='separable'`` of :func:`~iabc_ros.normals.normals_organised`), the same
+#: grid with the 2-D height-field refit (``refine='all'``, the default before; same accuracy
+#: on the verification scans, ~1.4x the time), Open3D's KD-tree (the paper's path)
+NORMALS = ("organised", "organised-2d", "open3d")
+
+
 def _clip_features(X, feature_ranges, policy, max_angle):
     """(out-of-range mask, features as predicted) under ``policy`` (see the module docstring)."""
     oor = ~np.all(np.isfinite(X), axis=1)
@@ -60,16 +70,6 @@ def _clip_features(X, feature_ranges, policy, max_angle):
         if policy == "clip":
             Xc[:, 2:4] = np.clip(Xc[:, 2:4], -ma, ma)
     return oor, Xc
-
-
-__all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS"]
-
-POLICIES = ("clip", "zero", "nan")
-#: normal estimators: the organised profile grid with separable 1-D geometric refits
-#: (default, ``refine='separable'`` of :func:`~iabc_ros.normals.normals_organised`), the same
-#: grid with the 2-D height-field refit (``refine='all'``, the default before; same accuracy
-#: on the verification scans, ~1.4x the time), Open3D's KD-tree (the paper's path)
-NORMALS = ("organised", "organised-2d", "open3d")
 
 
 @dataclass
@@ -126,9 +126,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         normal_options: extra keyword arguments for the normal estimator.
         passes: 1 = Algorithm 2 as in the paper (normals of the ideal-model points); n > 1
             re-estimates the normals on the points compensated by the previous pass and
-            predicts again (the model was trained with the features of the true surface, and
-            the ideal-model points are off it by the error field): README, "Two things the
-            numbers show".
+            predicts again (closer to the true surface's features; not the default, see the
+            README, "Two things the numbers show").
         threads: the organised normals' row chunks run in this many threads (NumPy releases
             the GIL; the result does not depend on it).
     Returns:
