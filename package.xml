@@ -25,6 +25,8 @@
   <exec_depend>python3-sklearn</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- optional: compiled normals kernels (iabc_ros/normals_jit.py); NumPy path without it -->
+  <exec_depend>python3-numba</exec_depend>
   <!-- A pip-only rosdep key (fine for source builds, not for buildfarm releases). -->
   <exec_depend>python3-open3d-pip</exec_depend>
   <!--

@@ -44,9 +44,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import normals_jit as _jit
 from .fitting import single_thread_blas
 
-__all__ = ["normals_organised", "normals_open3d", "orient_towards", "laser_emitter_positions"]
+__all__ = ["normals_organised", "normals_open3d", "orient_towards", "laser_emitter_positions",
+           "warm_up_kernels"]
 
 #: points sampled (strided) for the median pixel / profile spacing
 _SPACING_SAMPLE = 50_000
@@ -54,6 +56,24 @@ _SPACING_SAMPLE = 50_000
 REFINE_MODES = ("all", "separable", "steep", "none")
 #: grid cells above which the organised path switches from a dense lookup grid to sorted keys
 _DENSE_GRID_LIMIT = 20_000_000   # int32 cells: 80 MB at most
+
+
+def warm_up_kernels() -> float:
+    """Compile (or load from Numba's on-disk cache) the kernels of :mod:`iabc_ros.normals_jit`
+    on a tiny scan, so that the first real scan does not pay for it: ~13 s the very first
+    time on a machine, ~0.5 s from the cache. Returns the seconds it took (0 without Numba)."""
+    if not _jit.AVAILABLE:
+        return 0.0
+    import time
+
+    t0 = time.perf_counter()
+    prof, pix = np.repeat(np.arange(8), 30), np.tile(np.arange(30), 8)
+    P = np.c_[pix * 0.02, prof * 0.1, 0.01 * np.sin(pix * 0.3)]
+    P[5] = (0.1, 0.0, 0.0)    # a far neighbour: the gated and the 2-D fallback branches too
+    normals_organised(P, prof, pix, np.array([0.0, 0.0, 50.0]), refine="separable",
+                      laser_plane_normal=np.array([0.0, 1.0, 0.0]))
+    normals_organised(P, prof, pix, np.array([0.0, 0.0, 50.0]), refine="separable")
+    return time.perf_counter() - t0
 
 
 def laser_emitter_positions(tool_position: np.ndarray, hand_eye, z_l: float = 80.0) -> np.ndarray:
@@ -835,6 +855,8 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
     E = np.zeros(G.shape[1:], bool)
     E[r + m, c + k] = True
     L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    if _jit.AVAILABLE:
+        return _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane)
     iL = np.float32(1.0 / L)
     md2f = np.float32(min(md2, 1e10))
     # one thread: small chunks stay in the cache; threads: larger ones (fewer GIL hand-overs)
@@ -865,6 +887,48 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
                                                                     md2f, g, iL, pl)
 
     _run_spans(run, spans, threads)
+    out = np.stack([N[i, r, c] for i in range(3)], axis=1).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out /= np.linalg.norm(out, axis=1)[:, None]
+    out[~OK[r, c]] = np.nan
+    return out, G, r, c
+
+
+def _row_spans(n_rows: int, n_cols: int, threads: int) -> list:
+    """Row spans of about ``_SEP_CHUNK_CELLS`` cells (one per thread at least)."""
+    rc = max(1, _SEP_CHUNK_CELLS // max(n_cols, 1))
+    if threads > 1:
+        rc = min(rc, max(1, -(-n_rows // threads)))
+    return [(r0, min(r0 + rc, n_rows)) for r0 in range(0, n_rows, rc)]
+
+
+def _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane):
+    """:func:`_normals_separable` with the compiled kernels (:mod:`iabc_ros.normals_jit`): the
+    row tangents of every grid row, then the separable normals of every row span (both
+    release the GIL, so ``threads`` run in parallel)."""
+    md2f = float(min(md2, 1e10))
+    R, Cp = G.shape[1:]
+    T = np.zeros((3, R, Cp))
+    PR = np.zeros((R, Cp))
+    if plane is not None:
+        e = np.asarray(plane, float) / np.linalg.norm(plane)
+        vec, planar = e, True
+    else:
+        vec, planar = np.asarray(g, float), False
+    iL = 1.0 / L
+
+    def rows_run(span):
+        _jit.row_tangents(G, E, span[0], span[1], k, md2f, vec[0], vec[1], vec[2], planar, iL, T, PR)
+
+    _run_spans(rows_run, _row_spans(R, Cp, threads), threads)
+    N = np.zeros((3, n_rows, n_cols), np.float32)
+    OK = np.zeros((n_rows, n_cols), bool)
+
+    def sep_run(span):
+        _jit.separable_rows(G, E, span[0], span[1], m, k, md2f, float(g[0]), float(g[1]), float(g[2]),
+                            iL, T, PR, N, OK)
+
+    _run_spans(sep_run, _row_spans(n_rows, Cp, threads), threads)
     out = np.stack([N[i, r, c] for i in range(3)], axis=1).astype(np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         out /= np.linalg.norm(out, axis=1)[:, None]
@@ -1207,8 +1271,16 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
         fpos = (r[ridx] + m) * cols + (c[ridx] + k)
         use = np.zeros(ridx.size, bool)
         nr = np.full((ridx.size, 3), np.nan)
+        aj = np.zeros((ridx.size, 3))
+        gr_, gc_ = r[ridx] + m, c[ridx] + k
+
         def fallback(span):
             sl = slice(*span)
+            if _jit.AVAILABLE:
+                _jit.window_cells(G, gr_[sl], gc_[sl], m, k, float(min(md2, 1e10)), stride, 1.0 / L,
+                                  aj[sl], nr[sl], use[sl])
+                a[ridx[sl]] = aj[sl]
+                return
             aa, _, uu, rr, _ = _cells_kernel(Gf, fpos[sl], cols, m, k, md2, True, stride, L)
             a[ridx[sl]] = np.stack(aa, axis=1)
             use[sl] = uu
