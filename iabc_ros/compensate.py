@@ -37,13 +37,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import compensate_jit as _cjit
 from .errors import IabcError
 from .features import features_from_normals
 from .geometry import lds_to_workpiece
-from .normals import laser_emitter_positions, normals_open3d, normals_organised
+from .modeltable import ModelTable
+from .normals import laser_emitter_positions, normals_open3d, normals_organised, warm_up_kernels as _warm_normals
 from .types import HandEye
 
-__all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS"]
+__all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS", "warm_up_kernels"]
 
 POLICIES = ("clip", "zero", "nan")
 #: normal estimators: the organised profile grid with separable 1-D geometric refits
@@ -70,6 +72,44 @@ def _clip_features(X, feature_ranges, policy, max_angle):
         if policy == "clip":
             Xc[:, 2:4] = np.clip(Xc[:, 2:4], -ma, ma)
     return oor, Xc
+
+
+def _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, table, feature_ranges, policy, max_angle):
+    """Steps 3–6 with a :class:`ModelTable` in :func:`iabc_ros.compensate_jit.features_table_forward`
+    (the same results as the NumPy steps): P_W, features as predicted, Δ, out-of-range and
+    no-normal masks."""
+    n = x_s.shape[0]
+    has_fr = feature_ranges is not None
+    fr = (np.asarray(feature_ranges, dtype=np.float64).reshape(4, 2) if has_fr else np.zeros((4, 2)))
+    has_ma = max_angle is not None
+    P = np.empty((n, 3))
+    Xc = np.empty((n, 4))
+    delta = np.empty((n, 2))
+    oor = np.empty(n, bool)
+    no_normal = np.empty(n, bool)
+    _cjit.features_table_forward(
+        x_s, z_s, p, np.ascontiguousarray(n_W, dtype=np.float64), hand_eye.translation,
+        hand_eye.rotation, float(z_l), np.ascontiguousarray(fr), has_fr, _cjit.POLICY_CODES[policy],
+        float(max_angle) if has_ma else 0.0, has_ma, table.lo, table._scale,
+        np.asarray(table.shape, dtype=np.float64) - 1.0, table.values, bool(table.ray),
+        int(table.x_col), int(table.d_col), P, Xc, delta, oor, no_normal)
+    return P, Xc, delta, oor, no_normal
+
+
+def warm_up_kernels() -> float:
+    """Compile (or load from Numba's cache) the compiled kernels of the compensation — the
+    normals' (:func:`iabc_ros.normals.warm_up_kernels`) and the tabulated model's — so the
+    first scan does not pay for it. Returns the seconds it took (0 without Numba)."""
+    if not _cjit.AVAILABLE:
+        return _warm_normals()
+    t0 = time.perf_counter()
+    _warm_normals()
+    table = ModelTable(np.zeros(4), np.ones(4), np.zeros((2, 2, 2, 2, 1), np.float32), ray=True)
+    n = 4
+    _fused_predict(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.tile([0.0, 0.0, 1.0], (n, 1)),
+                   HandEye(), 80.0, table, np.zeros((4, 2)), "clip", 0.7)
+    _cjit.forward(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros(3), np.eye(3), np.empty((n, 3)))
+    return time.perf_counter() - t0
 
 
 @dataclass
@@ -145,7 +185,12 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         raise IabcError("compensate: x_s, z_s and tool_position differ in length")
     timings: dict = {}
     t0 = time.perf_counter()
-    P_ideal = lds_to_workpiece(x_s, z_s, p, hand_eye)
+    if _cjit.AVAILABLE:
+        p = np.ascontiguousarray(p)
+        P_ideal = np.empty((n, 3))
+        _cjit.forward(x_s, z_s, p, hand_eye.translation, hand_eye.rotation, P_ideal)
+    else:
+        P_ideal = lds_to_workpiece(x_s, z_s, p, hand_eye)
     timings["forward_s"] = time.perf_counter() - t0
     if error_model is None or n == 0:
         return CompensationResult(P_W=P_ideal.copy(), features=None, delta=np.zeros((n, 2)),
@@ -163,6 +208,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         opts.setdefault("threads", max(int(threads), 1))
     timings["normals_s"] = 0.0
     timings["predict_s"] = 0.0
+    # a tabulated model: features, policy, lookup and output in one compiled loop
+    fused = _cjit.AVAILABLE and isinstance(error_model, ModelTable)
     P_est = P_ideal
     for it in range(max(int(passes), 1)):
         if it:
@@ -176,23 +223,25 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
             n_W = normals_organised(P_est, profile_index, pixel, L_W, **opts)
         timings["normals_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        X = features_from_normals(x_s, z_s, n_W @ R, z_l)
-        no_normal = ~np.all(np.isfinite(X), axis=1)
-        oor, Xc = _clip_features(X, feature_ranges, policy, max_angle)
-        predict = ~no_normal if policy == "clip" else ~oor
-        delta = np.zeros((n, 2))
-        if np.any(predict):
-            delta[predict] = np.asarray(error_model.predict(Xc[predict]),
-                                        dtype=np.float64).reshape(-1, 2)
+        if fused:
+            P, Xc, delta, oor, no_normal = _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, error_model,
+                                                          feature_ranges, policy, max_angle)
+        else:
+            X = features_from_normals(x_s, z_s, n_W @ R, z_l)
+            no_normal = ~np.all(np.isfinite(X), axis=1)
+            oor, Xc = _clip_features(X, feature_ranges, policy, max_angle)
+            predict = ~no_normal if policy == "clip" else ~oor
+            delta = np.zeros((n, 2))
+            if np.any(predict):
+                delta[predict] = np.asarray(error_model.predict(Xc[predict]),
+                                            dtype=np.float64).reshape(-1, 2)
         timings["predict_s"] += time.perf_counter() - t0
-    xc = x_s + delta[:, 0]
-    zc = z_s + delta[:, 1]
-    P = lds_to_workpiece(xc, zc, p, hand_eye)
-    n_dropped = 0
-    if policy == "nan":
-        P[oor] = np.nan
-        n_dropped = int(oor.sum())
-    Xc[no_normal] = np.nan
+    if not fused:
+        P = lds_to_workpiece(x_s + delta[:, 0], z_s + delta[:, 1], p, hand_eye)
+        if policy == "nan":
+            P[oor] = np.nan
+        Xc[no_normal] = np.nan
+    n_dropped = int(oor.sum()) if policy == "nan" else 0
     return CompensationResult(P_W=P, features=Xc, delta=delta, n_out_of_range=int(oor.sum()),
                               n_no_normal=int(no_normal.sum()), n_dropped=n_dropped,
                               out_of_range=oor, normals_W=n_W, P_W_ideal=P_ideal,

@@ -929,11 +929,47 @@ def _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads,
                             iL, T, PR, N, OK)
 
     _run_spans(sep_run, _row_spans(n_rows, Cp, threads), threads)
-    out = np.stack([N[i, r, c] for i in range(3)], axis=1).astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out /= np.linalg.norm(out, axis=1)[:, None]
-    out[~OK[r, c]] = np.nan
+    out = np.empty((r.size, 3))
+    _jit.grid_to_points(N, OK, r, c, out)
     return out, G, r, c
+
+
+def _separable_finish_jit(P, viewpoints, normals, G, r, c, m, k, md2, stride, laser_plane_normal,
+                          info, threads):
+    """The rest of :func:`_separable_finish` with the compiled kernels: the 2-D path (pairs or,
+    one-sided, the quadratic patch, then the height-field refit) for the points without a
+    separable normal, the single-profile fallback and the orientation."""
+    n = P.shape[0]
+    ridx = np.flatnonzero(np.isnan(normals[:, 0]))
+    info["n_separable"] = int(n - ridx.size)
+    a = np.zeros_like(P)
+    n_ref = n - ridx.size
+    if ridx.size:
+        L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+        gr_, gc_ = r[ridx] + m, c[ridx] + k
+        A = np.zeros((ridx.size, 3))
+        NR = np.empty((ridx.size, 3))
+        path = np.empty(ridx.size, np.int8)
+
+        def run(span):
+            sl = slice(*span)
+            _jit.window_cells(G, gr_[sl], gc_[sl], m, k, float(min(md2, 1e10)), stride, 1.0 / L,
+                              A[sl], NR[sl], path[sl])
+
+        _run_spans(run, [(s0, min(s0 + _CELLS_CHUNK, ridx.size))
+                         for s0 in range(0, ridx.size, _CELLS_CHUNK)], threads)
+        normals[ridx] = NR
+        a[ridx] = A
+        info["n_one_sided"] = int(np.count_nonzero(path != _jit.PATH_PAIRS))
+        n_ref += int(np.count_nonzero(~np.isnan(NR[:, 0])))
+    info["n_refined"] = int(n_ref)
+    V = np.ascontiguousarray(np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape))
+    has_e = laser_plane_normal is not None
+    e = (np.asarray(laser_plane_normal, dtype=np.float64).reshape(3) if has_e else np.zeros(3))
+    e = e / np.linalg.norm(e) if has_e else e
+    info["n_fallback"], info["n_nan"] = (int(x) for x in _jit.fallback_and_orient(
+        normals, a, e, has_e, np.ascontiguousarray(P), V))
+    return normals
 
 
 def _normals_dense_selective(P, prof, pix, m, k, md2, refine, stride, view_dir, cos_thr):
@@ -1259,6 +1295,10 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
     g = g / np.linalg.norm(g)
     normals, G, r, c = _normals_separable(P, prof, pix, m, k, md2, g, threads=max(int(threads), 1),
                                           plane=laser_plane_normal)
+    if _jit.AVAILABLE:
+        normals = _separable_finish_jit(P, viewpoints, normals, G, r, c, m, k, md2, stride,
+                                        laser_plane_normal, info, max(int(threads), 1))
+        return (normals, info) if return_info else normals
     ridx = np.flatnonzero(~np.isfinite(normals[:, 0]))
     info["n_separable"] = int(P.shape[0] - ridx.size)
     a = np.zeros_like(P)
@@ -1271,16 +1311,9 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
         fpos = (r[ridx] + m) * cols + (c[ridx] + k)
         use = np.zeros(ridx.size, bool)
         nr = np.full((ridx.size, 3), np.nan)
-        aj = np.zeros((ridx.size, 3))
-        gr_, gc_ = r[ridx] + m, c[ridx] + k
 
         def fallback(span):
             sl = slice(*span)
-            if _jit.AVAILABLE:
-                _jit.window_cells(G, gr_[sl], gc_[sl], m, k, float(min(md2, 1e10)), stride, 1.0 / L,
-                                  aj[sl], nr[sl], use[sl])
-                a[ridx[sl]] = aj[sl]
-                return
             aa, _, uu, rr, _ = _cells_kernel(Gf, fpos[sl], cols, m, k, md2, True, stride, L)
             a[ridx[sl]] = np.stack(aa, axis=1)
             use[sl] = uu
@@ -1292,7 +1325,7 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
         normals[ridx[two]] = nr[two]
         one = ridx[~use]
         normals[ridx[use & ~two]] = np.nan
-        n_ref -= int(np.sum(use & ~two))
+        n_ref += int(two.sum())
     info["n_one_sided"] = int(one.size)
     if one.size:
         a_r, b_r, ok_r = _quadratic_slopes(one, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2)
@@ -1306,7 +1339,7 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
             nq[good] = _heightfield_refine(one[good], nq[good], a_r[good], lookup, X, Y, Z, Xc, Yc,
                                            Zc, m, k, md2, stride)
         normals[one] = nq
-        n_ref += good.size - one.size
+        n_ref += good.size
     info["n_refined"] = int(n_ref)
     bad = ~np.all(np.isfinite(normals), axis=1)
     normals = _fallback_and_orient(normals, bad, a, P, viewpoints, laser_plane_normal, info)

@@ -5,8 +5,9 @@ along the profiles and across them, regressed to the centre) and as the 2-D fall
 sparse windows (:func:`iabc_ros.normals._window_kernel` with the height-field refit), written
 as one loop over grid cells in float64 scalars: no temporaries, no gathers, no GIL
 (``nogil``), so row spans run truly in parallel threads. The NumPy implementation stays the
-reference and the fallback where Numba is missing or ``IABC_NO_JIT=1`` is set; the two agree
-to float32 rounding (``test/test_normals_jit.py``).
+reference and the fallback where Numba is missing or ``IABC_NO_JIT=1`` is set
+(:mod:`iabc_ros.jit`); the two agree to float32 rounding except at the edges of gaps
+(``test/test_normals_jit.py``).
 
 Grid layout (``normals._dense_grid``): ``G`` (3, rows + 2m, cols + 2k) float32 coordinates
 relative to the scan's mean, ``E`` (rows + 2m, cols + 2k) bool, True where a point exists;
@@ -15,22 +16,12 @@ padded cells are empty.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-__all__ = ["AVAILABLE", "row_tangents", "separable_rows", "window_cells"]
+from .jit import AVAILABLE, JIT_OPTIONS, njit
 
-try:  # pragma: no cover - exercised by whichever branch the machine has
-    if os.environ.get("IABC_NO_JIT", "") not in ("", "0"):
-        raise ImportError("disabled by IABC_NO_JIT")
-    from numba import njit
-    AVAILABLE = True
-except ImportError:  # pragma: no cover
-    AVAILABLE = False
-
-    def njit(*_a, **_k):
-        return lambda f: f
+__all__ = ["AVAILABLE", "row_tangents", "separable_rows", "window_cells", "grid_to_points",
+           "fallback_and_orient", "PATH_PAIRS", "PATH_ONE_SIDED", "PATH_NONE"]
 
 #: Newton steps of the across neighbours' along-profile matching (normals._MATCH_NEWTON)
 MATCH_NEWTON = 1
@@ -38,7 +29,7 @@ MATCH_NEWTON = 1
 SEP_MIN_ROWS = 2
 SEP_MIN_COLS = 7
 
-_JIT = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
+_JIT = JIT_OPTIONS
 
 
 @njit(**_JIT)
@@ -418,9 +409,9 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
 
 
 @njit(**_JIT)
-def _solve6(A, b, x):
-    """Gaussian elimination without pivoting of the 6 x 6 SPD system A x = b (in place);
-    returns False where a pivot is not positive and finite."""
+def _solve6m(A, B, X, nrhs):
+    """Gaussian elimination without pivoting of the 6 x 6 SPD system A X = B (``nrhs``
+    columns; A and B are overwritten); False where a pivot is not positive and finite."""
     for kk in range(6):
         piv = A[kk, kk]
         if not (piv > 0.0 and np.isfinite(piv)):
@@ -430,139 +421,284 @@ def _solve6(A, b, x):
             f = A[i, kk] * inv
             for j in range(kk + 1, 6):
                 A[i, j] -= f * A[kk, j]
-            b[i] -= f * b[kk]
-    for i in range(5, -1, -1):
-        acc = b[i]
-        for j in range(i + 1, 6):
-            acc -= A[i, j] * x[j]
-        x[i] = acc / A[i, i]
+            for q in range(nrhs):
+                B[i, q] -= f * B[kk, q]
+    for q in range(nrhs):
+        for i in range(5, -1, -1):
+            acc = B[i, q]
+            for j in range(i + 1, 6):
+                acc -= A[i, j] * X[j, q]
+            X[i, q] = acc / A[i, i]
     return True
 
 
 @njit(**_JIT)
-def window_cells(G, rows, cols, m, k, md2, stride, iL, A_out, N_out, use_out):
-    """The 2-D path for the padded grid cells (rows[i], cols[i]) — normals._window_kernel with
-    the height-field refit: mirrored-pair slopes over the ±k × ±m window (``A_out`` (n, 3),
-    the along-profile slope; ``use_out`` where pairs exist in both directions), then the
-    quadratic height field in the frame (unit(a), n0 × unit(a), n0 = unit(a × b)) →
-    ``N_out`` (n, 3) (NaN where a × b vanishes; n0 where fewer than 8 points)."""
+def _pair_slopes(G, r, c, m, k, md2, ab):
+    """Mirrored-pair slopes of the cell (normals._window_kernel): ``ab[0:3]`` = a (along the
+    profile), ``ab[3:6]`` = b (across); False where pairs are missing in a direction."""
+    x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
+    puu = 0.0
+    pvv = 0.0
+    puv = 0.0
+    ux = 0.0
+    uy = 0.0
+    uz = 0.0
+    vx = 0.0
+    vy = 0.0
+    vz = 0.0
+    for dp in range(0, m + 1):
+        for dc in range(-k, k + 1):
+            if dp == 0 and dc <= 0:
+                continue
+            fx = G[0, r + dp, c + dc] - x0
+            fy = G[1, r + dp, c + dc] - y0
+            fz = G[2, r + dp, c + dc] - z0
+            hx = x0 - G[0, r - dp, c - dc]
+            hy = y0 - G[1, r - dp, c - dc]
+            hz = z0 - G[2, r - dp, c - dc]
+            if fx * fx + fy * fy + fz * fz <= md2 and hx * hx + hy * hy + hz * hz <= md2:
+                tx, ty, tz = fx + hx, fy + hy, fz + hz
+                if dc != 0:
+                    puu += dc * dc
+                    ux += dc * tx
+                    uy += dc * ty
+                    uz += dc * tz
+                if dp != 0:
+                    pvv += dp * dp
+                    vx += dp * tx
+                    vy += dp * ty
+                    vz += dp * tz
+                    if dc != 0:
+                        puv += dc * dp
+    det = puu * pvv - puv * puv
+    if not (puu > 0 and pvv > 0 and det > 0):
+        return False
+    ab[0] = (pvv * ux - puv * vx) / det
+    ab[1] = (pvv * uy - puv * vy) / det
+    ab[2] = (pvv * uz - puv * vz) / det
+    ab[3] = (puu * vx - puv * ux) / det
+    ab[4] = (puu * vy - puv * uy) / det
+    ab[5] = (puu * vz - puv * uz) / det
+    return True
+
+
+@njit(**_JIT)
+def _patch_slopes(G, r, c, m, k, md2, ab, A, B, X):
+    """Slopes of a quadratic patch P(u, v) = c0 + a u + b v + c_uu u² + c_vv v² + c_uv uv over
+    the window in grid coordinates (normals._quadratic_slopes, the one-sided windows): ``ab``
+    as in :func:`_pair_slopes`; False where the used grid positions are collinear."""
+    x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
+    for p in range(6):
+        for q in range(6):
+            A[p, q] = 0.0
+        for q in range(3):
+            B[p, q] = 0.0
+    cnt = 0.0
+    su = 0.0
+    sv = 0.0
+    suu = 0.0
+    svv = 0.0
+    suv = 0.0
+    for dp in range(-m, m + 1):
+        for dc in range(-k, k + 1):
+            ex = G[0, r + dp, c + dc] - x0
+            ey = G[1, r + dp, c + dc] - y0
+            ez = G[2, r + dp, c + dc] - z0
+            if not ex * ex + ey * ey + ez * ez <= md2:
+                continue
+            u = float(dc)
+            v = float(dp)
+            phi = (1.0, u, v, u * u, v * v, u * v)
+            for p in range(6):
+                for q in range(p, 6):
+                    A[p, q] += phi[p] * phi[q]
+                B[p, 0] += phi[p] * ex
+                B[p, 1] += phi[p] * ey
+                B[p, 2] += phi[p] * ez
+            cnt += 1.0
+            su += u
+            sv += v
+            suu += u * u
+            svv += v * v
+            suv += u * v
+    for p in range(6):
+        for q in range(p):
+            A[p, q] = A[q, p]
+    A[1, 1] += 1e-9
+    A[2, 2] += 1e-9
+    A[3, 3] += 1e-6
+    A[4, 4] += 1e-6
+    A[5, 5] += 1e-6
+    if not _solve6m(A, B, X, 3):
+        for q in range(6):
+            ab[q] = 0.0
+        return False
+    for q in range(3):
+        ab[q] = X[1, q]
+        ab[3 + q] = X[2, q]
+    mu = su / cnt
+    mv = sv / cnt
+    cuu = suu - cnt * mu * mu
+    cvv = svv - cnt * mv * mv
+    cuv = suv - cnt * mu * mv
+    return cnt >= 3 and cuu > 0 and cvv > 0 and cuu * cvv - cuv * cuv > 1e-9 * cuu * cvv
+
+
+@njit(**_JIT)
+def _refit(G, r, c, m, k, md2, stride, iL, ab, A, B, X, out):
+    """The quadratic height field in the frame (unit(a), n0 × unit(a), n0 = unit(a × b)) over
+    the window (normals._window_refit / _heightfield_refine) → ``out`` (3): the refined
+    normal, n0 where fewer than 8 points or a singular fit, NaN where a × b vanishes."""
+    ax, ay, az, bx, by, bz = ab[0], ab[1], ab[2], ab[3], ab[4], ab[5]
+    out[0] = np.nan
+    out[1] = np.nan
+    out[2] = np.nan
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+    if not ln > 0.0:
+        return
+    nx /= ln
+    ny /= ln
+    nz /= ln
+    la = np.sqrt(ax * ax + ay * ay + az * az)
+    ia = 1.0 / la if la > 0.0 else 0.0
+    t1x, t1y, t1z = ax * ia, ay * ia, az * ia
+    t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
+    for p in range(6):
+        B[p, 0] = 0.0
+        for q in range(6):
+            A[p, q] = 0.0
+    A[0, 0] = 1.0                    # the point itself: s = 0, h = 0
+    cnt = 1.0
+    x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
+    for dp in range(-m, m + 1):
+        for dc in range(-k, k + 1, stride):
+            if dp == 0 and dc == 0:
+                continue
+            ex = G[0, r + dp, c + dc] - x0
+            ey = G[1, r + dp, c + dc] - y0
+            ez = G[2, r + dp, c + dc] - z0
+            if not ex * ex + ey * ey + ez * ez <= md2:
+                continue
+            u = (ex * t1x + ey * t1y + ez * t1z) * iL
+            v = (ex * t2x + ey * t2y + ez * t2z) * iL
+            h = (ex * nx + ey * ny + ez * nz) * iL
+            phi = (1.0, u, v, u * u, u * v, v * v)
+            cnt += 1.0
+            for p in range(6):
+                B[p, 0] += phi[p] * h
+                for q in range(p, 6):
+                    A[p, q] += phi[p] * phi[q]
+    for p in range(6):
+        for q in range(p):
+            A[p, q] = A[q, p]
+    A[1, 1] += 1e-9
+    A[2, 2] += 1e-9
+    A[3, 3] += 1e-6
+    A[4, 4] += 1e-6
+    A[5, 5] += 1e-6
+    out[0] = nx
+    out[1] = ny
+    out[2] = nz
+    if cnt >= 8 and _solve6m(A, B, X, 1):
+        sx = nx - X[1, 0] * t1x - X[2, 0] * t2x
+        sy = ny - X[1, 0] * t1y - X[2, 0] * t2y
+        sz = nz - X[1, 0] * t1z - X[2, 0] * t2z
+        ls = np.sqrt(sx * sx + sy * sy + sz * sz)
+        if np.isfinite(ls) and ls > 0.0:
+            out[0] = sx / ls
+            out[1] = sy / ls
+            out[2] = sz / ls
+
+
+#: :func:`window_cells` paths
+PATH_PAIRS, PATH_ONE_SIDED, PATH_NONE = 0, 1, 2
+
+
+@njit(**_JIT)
+def window_cells(G, rows, cols, m, k, md2, stride, iL, A_out, N_out, path_out):
+    """The 2-D path for the padded grid cells (rows[i], cols[i]): mirrored-pair slopes over
+    the ±k × ±m window, or where pairs are missing in a direction (one-sided windows) a
+    quadratic patch in grid coordinates, then the height-field refit (:func:`_refit`).
+    ``A_out`` (n, 3) the along-profile slope (for the laser-plane fallback), ``N_out`` (n, 3)
+    the normal (NaN where undetermined), ``path_out`` PATH_PAIRS / PATH_ONE_SIDED / PATH_NONE
+    (a one-sided window whose patch is degenerate)."""
     A = np.empty((6, 6))
-    g = np.empty(6)
-    c6 = np.empty(6)
-    phi = np.empty(6)
+    B = np.empty((6, 3))
+    X = np.empty((6, 3))
+    ab = np.empty(6)
+    out = np.empty(3)
     for i in range(rows.shape[0]):
         r = rows[i]
         c = cols[i]
-        x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
-        puu = 0.0
-        pvv = 0.0
-        puv = 0.0
-        ux = 0.0
-        uy = 0.0
-        uz = 0.0
-        vx = 0.0
-        vy = 0.0
-        vz = 0.0
-        for dp in range(0, m + 1):
-            for dc in range(-k, k + 1):
-                if dp == 0 and dc <= 0:
-                    continue
-                fx = G[0, r + dp, c + dc] - x0
-                fy = G[1, r + dp, c + dc] - y0
-                fz = G[2, r + dp, c + dc] - z0
-                hx = x0 - G[0, r - dp, c - dc]
-                hy = y0 - G[1, r - dp, c - dc]
-                hz = z0 - G[2, r - dp, c - dc]
-                if fx * fx + fy * fy + fz * fz <= md2 and hx * hx + hy * hy + hz * hz <= md2:
-                    tx, ty, tz = fx + hx, fy + hy, fz + hz
-                    if dc != 0:
-                        puu += dc * dc
-                        ux += dc * tx
-                        uy += dc * ty
-                        uz += dc * tz
-                    if dp != 0:
-                        pvv += dp * dp
-                        vx += dp * tx
-                        vy += dp * ty
-                        vz += dp * tz
-                        if dc != 0:
-                            puv += dc * dp
-        det = puu * pvv - puv * puv
-        use = puu > 0 and pvv > 0 and det > 0
-        use_out[i] = use
-        N_out[i, 0] = np.nan
-        N_out[i, 1] = np.nan
-        N_out[i, 2] = np.nan
-        if not use:
-            A_out[i, 0] = 0.0
-            A_out[i, 1] = 0.0
-            A_out[i, 2] = 0.0
+        if _pair_slopes(G, r, c, m, k, md2, ab):
+            path = PATH_PAIRS
+        elif _patch_slopes(G, r, c, m, k, md2, ab, A, B, X):
+            path = PATH_ONE_SIDED
+        else:
+            path = PATH_NONE
+        path_out[i] = path
+        A_out[i, 0] = ab[0]
+        A_out[i, 1] = ab[1]
+        A_out[i, 2] = ab[2]
+        if path == PATH_NONE:
+            N_out[i, 0] = np.nan
+            N_out[i, 1] = np.nan
+            N_out[i, 2] = np.nan
             continue
-        ax = (pvv * ux - puv * vx) / det
-        ay = (pvv * uy - puv * vy) / det
-        az = (pvv * uz - puv * vz) / det
-        bx = (puu * vx - puv * ux) / det
-        by = (puu * vy - puv * uy) / det
-        bz = (puu * vz - puv * uz) / det
-        A_out[i, 0] = ax
-        A_out[i, 1] = ay
-        A_out[i, 2] = az
-        nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if not ln > 0.0:
-            continue
-        nx /= ln
-        ny /= ln
-        nz /= ln
-        la = np.sqrt(ax * ax + ay * ay + az * az)
-        ia = 1.0 / la if la > 0.0 else 0.0
-        t1x, t1y, t1z = ax * ia, ay * ia, az * ia
-        t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
-        for p in range(6):
-            g[p] = 0.0
-            for q in range(6):
-                A[p, q] = 0.0
-        A[0, 0] = 1.0                    # the point itself: s = 0, h = 0
-        cnt = 1.0
-        for dp in range(-m, m + 1):
-            for dc in range(-k, k + 1, stride):
-                if dp == 0 and dc == 0:
-                    continue
-                ex = G[0, r + dp, c + dc] - x0
-                ey = G[1, r + dp, c + dc] - y0
-                ez = G[2, r + dp, c + dc] - z0
-                if not ex * ex + ey * ey + ez * ez <= md2:
-                    continue
-                u = (ex * t1x + ey * t1y + ez * t1z) * iL
-                v = (ex * t2x + ey * t2y + ez * t2z) * iL
-                h = (ex * nx + ey * ny + ez * nz) * iL
-                phi[0] = 1.0
-                phi[1] = u
-                phi[2] = v
-                phi[3] = u * u
-                phi[4] = u * v
-                phi[5] = v * v
-                cnt += 1.0
-                for p in range(6):
-                    g[p] += phi[p] * h
-                    for q in range(p, 6):
-                        A[p, q] += phi[p] * phi[q]
-        for p in range(6):
-            for q in range(p):
-                A[p, q] = A[q, p]
-        A[1, 1] += 1e-9
-        A[2, 2] += 1e-9
-        A[3, 3] += 1e-6
-        A[4, 4] += 1e-6
-        A[5, 5] += 1e-6
-        rx, ry, rz = nx, ny, nz
-        if cnt >= 8 and _solve6(A, g, c6):
-            sx = nx - c6[1] * t1x - c6[2] * t2x
-            sy = ny - c6[1] * t1y - c6[2] * t2y
-            sz = nz - c6[1] * t1z - c6[2] * t2z
-            ls = np.sqrt(sx * sx + sy * sy + sz * sz)
-            if np.isfinite(ls) and ls > 0.0:
-                rx, ry, rz = sx / ls, sy / ls, sz / ls
-        N_out[i, 0] = rx
-        N_out[i, 1] = ry
-        N_out[i, 2] = rz
+        _refit(G, r, c, m, k, md2, stride, iL, ab, A, B, X, out)
+        N_out[i, 0] = out[0]
+        N_out[i, 1] = out[1]
+        N_out[i, 2] = out[2]
+
+
+@njit(**_JIT)
+def grid_to_points(N, OK, r, c, out):
+    """The unit normals of the points' cells (r[i], c[i]) of ``N`` (3, rows, cols) → ``out``
+    (n, 3); NaN where ``OK`` is False or the normal vanishes."""
+    for i in range(r.shape[0]):
+        x = np.float64(N[0, r[i], c[i]])
+        y = np.float64(N[1, r[i], c[i]])
+        z = np.float64(N[2, r[i], c[i]])
+        ln = np.sqrt(x * x + y * y + z * z)
+        if OK[r[i], c[i]] and ln > 0.0:
+            out[i, 0] = x / ln
+            out[i, 1] = y / ln
+            out[i, 2] = z / ln
+        else:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+
+
+@njit(**_JIT)
+def fallback_and_orient(normals, a, e, has_e, P, V):
+    """normals._fallback_and_orient in place for per-point viewpoints ``V`` (n, 3): a
+    non-finite normal becomes unit(e × a) in the laser plane (``has_e``), then every normal
+    is flipped towards V − P. Returns (fallback normals set, normals left NaN)."""
+    n_fb = 0
+    n_nan = 0
+    for i in range(normals.shape[0]):
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
+            if has_e:
+                fx = e[1] * a[i, 2] - e[2] * a[i, 1]
+                fy = e[2] * a[i, 0] - e[0] * a[i, 2]
+                fz = e[0] * a[i, 1] - e[1] * a[i, 0]
+                lf = np.sqrt(fx * fx + fy * fy + fz * fz)
+                if lf > 0.0 and np.isfinite(lf):
+                    nx, ny, nz = fx / lf, fy / lf, fz / lf
+                    n_fb += 1
+                else:
+                    nx, ny, nz = np.nan, np.nan, np.nan
+            else:
+                nx, ny, nz = np.nan, np.nan, np.nan
+        s = nx * (V[i, 0] - P[i, 0]) + ny * (V[i, 1] - P[i, 1]) + nz * (V[i, 2] - P[i, 2])
+        if s < 0.0:
+            nx, ny, nz = -nx, -ny, -nz
+        if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
+            n_nan += 1
+        normals[i, 0] = nx
+        normals[i, 1] = ny
+        normals[i, 2] = nz
+    return n_fb, n_nan

@@ -270,12 +270,12 @@ class CompensationNode(Node):
                                                  output_qos(self.p["output_depth"]))
         self._pub_status = self.create_publisher(String, "~/status", status_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", status_qos())
-        # compile the normals kernels before the first scan arrives (Numba; cached on disk)
-        from ..normals import warm_up_kernels
+        # compile the compensation's kernels before the first scan arrives (Numba; cached on disk)
+        from ..compensate import warm_up_kernels
 
         t_jit = warm_up_kernels()
         if t_jit > 1.0:
-            self.get_logger().info(f"normals kernels compiled in {t_jit:.1f} s (cached from now on)")
+            self.get_logger().info(f"compensation kernels compiled in {t_jit:.1f} s (cached from now on)")
         # inputs are taken by their own thread, not the executor (see DirectReader)
         self._reader = DirectReader(self)
         self._subs = [

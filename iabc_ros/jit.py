@@ -1,0 +1,28 @@
+"""Numba, when it is there: :func:`njit` compiles, else it returns the function unchanged and
+:data:`AVAILABLE` is False (the callers then take their NumPy paths).
+
+``IABC_NO_JIT=1`` disables the compiled kernels (to compare, or where Numba misbehaves).
+Compiled functions are cached on disk (``__pycache__`` beside the module, else Numba's
+user-wide cache directory); the first use on a machine compiles for ~10 s
+(:func:`iabc_ros.normals.warm_up_kernels`).
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["AVAILABLE", "njit", "JIT_OPTIONS"]
+
+try:  # pragma: no cover - exercised by whichever branch the machine has
+    if os.environ.get("IABC_NO_JIT", "") not in ("", "0"):
+        raise ImportError("disabled by IABC_NO_JIT")
+    from numba import njit
+    AVAILABLE = True
+except ImportError:  # pragma: no cover
+    AVAILABLE = False
+
+    def njit(*_a, **_k):
+        return lambda f: f
+
+#: no GIL (row spans run in parallel threads), cached, IEEE semantics (NaN tests stay valid)
+JIT_OPTIONS = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
