@@ -42,7 +42,8 @@ from .errors import IabcError
 from .features import features_from_normals
 from .geometry import lds_to_workpiece
 from .modeltable import ModelTable
-from .normals import laser_emitter_positions, normals_open3d, normals_organised, warm_up_kernels as _warm_normals
+from .normals import _run_spans, laser_emitter_positions, normals_open3d, normals_organised
+from .normals import warm_up_kernels as _warm_normals
 from .types import HandEye
 
 __all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS", "warm_up_kernels"]
@@ -74,7 +75,8 @@ def _clip_features(X, feature_ranges, policy, max_angle):
     return oor, Xc
 
 
-def _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, table, feature_ranges, policy, max_angle):
+def _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, table, feature_ranges, policy, max_angle,
+                   threads=1):
     """Steps 3–6 with a :class:`ModelTable` in :func:`iabc_ros.compensate_jit.features_table_forward`
     (the same results as the NumPy steps): P_W, features as predicted, Δ, out-of-range and
     no-normal masks."""
@@ -87,12 +89,20 @@ def _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, table, feature_ranges, polic
     delta = np.empty((n, 2))
     oor = np.empty(n, bool)
     no_normal = np.empty(n, bool)
-    _cjit.features_table_forward(
-        x_s, z_s, p, np.ascontiguousarray(n_W, dtype=np.float64), hand_eye.translation,
-        hand_eye.rotation, float(z_l), np.ascontiguousarray(fr), has_fr, _cjit.POLICY_CODES[policy],
-        float(max_angle) if has_ma else 0.0, has_ma, table.lo, table._scale,
-        np.asarray(table.shape, dtype=np.float64) - 1.0, table.values, bool(table.ray),
-        int(table.x_col), int(table.d_col), P, Xc, delta, oor, no_normal)
+    n_W = np.ascontiguousarray(n_W, dtype=np.float64)
+    t, R, fr = hand_eye.translation, hand_eye.rotation, np.ascontiguousarray(fr)
+    nmax = np.asarray(table.shape, dtype=np.float64) - 1.0
+    code, ma = _cjit.POLICY_CODES[policy], float(max_angle) if has_ma else 0.0
+
+    def run(span):
+        sl = slice(*span)
+        _cjit.features_table_forward(
+            x_s[sl], z_s[sl], p[sl], n_W[sl], t, R, float(z_l), fr, has_fr, code, ma, has_ma,
+            table.lo, table._scale, nmax, table.values, bool(table.ray), int(table.x_col),
+            int(table.d_col), P[sl], Xc[sl], delta[sl], oor[sl], no_normal[sl])
+
+    step = max(-(-n // max(int(threads), 1)), 1)
+    _run_spans(run, [(s0, min(s0 + step, n)) for s0 in range(0, n, step)], int(threads))
     return P, Xc, delta, oor, no_normal
 
 
@@ -225,7 +235,7 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         t0 = time.perf_counter()
         if fused:
             P, Xc, delta, oor, no_normal = _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, error_model,
-                                                          feature_ranges, policy, max_angle)
+                                                          feature_ranges, policy, max_angle, threads)
         else:
             X = features_from_normals(x_s, z_s, n_W @ R, z_l)
             no_normal = ~np.all(np.isfinite(X), axis=1)

@@ -305,6 +305,20 @@ def _dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int
     return G, r, c, n_rows, n_cols
 
 
+def _dense_grid_jit(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
+    """:func:`_dense_grid` (the same grid) with the compiled scatter, plus the existence mask
+    E of the padded grid."""
+    o = P[:: max(1, P.shape[0] // 65536)].mean(axis=0)     # any origin near the scan will do
+    p0, c0 = int(prof.min()), int(pix.min())
+    r = prof - p0
+    c = pix - c0
+    n_rows, n_cols = int(prof.max()) - p0 + 1, int(pix.max()) - c0 + 1
+    G = np.full((3, n_rows + 2 * m, n_cols + 2 * k), _EMPTY, dtype=np.float32)
+    E = np.zeros(G.shape[1:], bool)
+    _jit.fill_grid(np.ascontiguousarray(P), r, c, m, k, o, G, E)
+    return G, E, r, c, n_rows, n_cols
+
+
 def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
     """Mirrored-pair slopes and (optionally) the height-field refit for the grid rows
     [r0, r1) — the same estimator as the gather path, on shifted views of the dense grid
@@ -851,12 +865,13 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
     """:func:`_separable_chunk` over the dense grid, chunk by chunk. Returns (N, 3) unit normals
     (float64, unoriented; NaN where the separable fits are undetermined), the padded grid and
     the points' (row, col) in it (:func:`_dense_grid`)."""
+    L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    if _jit.AVAILABLE:
+        G, E, r, c, n_rows, n_cols = _dense_grid_jit(P, prof, pix, m, k)
+        return _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane)
     G, r, c, n_rows, n_cols = _dense_grid(P, prof, pix, m, k)
     E = np.zeros(G.shape[1:], bool)
     E[r + m, c + k] = True
-    L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
-    if _jit.AVAILABLE:
-        return _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane)
     iL = np.float32(1.0 / L)
     md2f = np.float32(min(md2, 1e10))
     # one thread: small chunks stay in the cache; threads: larger ones (fewer GIL hand-overs)

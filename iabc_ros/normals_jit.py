@@ -20,7 +20,7 @@ import numpy as np
 
 from .jit import AVAILABLE, JIT_OPTIONS, njit
 
-__all__ = ["AVAILABLE", "row_tangents", "separable_rows", "window_cells", "grid_to_points",
+__all__ = ["AVAILABLE", "fill_grid", "row_tangents", "separable_rows", "window_cells", "grid_to_points",
            "fallback_and_orient", "PATH_PAIRS", "PATH_ONE_SIDED", "PATH_NONE"]
 
 #: Newton steps of the across neighbours' along-profile matching (normals._MATCH_NEWTON)
@@ -564,12 +564,12 @@ def _refit(G, r, c, m, k, md2, stride, iL, ab, A, B, X, out):
     ia = 1.0 / la if la > 0.0 else 0.0
     t1x, t1y, t1z = ax * ia, ay * ia, az * ia
     t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
-    for p in range(6):
-        B[p, 0] = 0.0
-        for q in range(6):
-            A[p, q] = 0.0
-    A[0, 0] = 1.0                    # the point itself: s = 0, h = 0
-    cnt = 1.0
+    # moment sums of the quadratic height fit h ~ (1, u, v, u², uv, v²) (normals._add_moments)
+    cnt = 1.0                        # the point itself: s = 0, h = 0
+    Su = Sv = Suu = Suv = Svv = 0.0
+    Suuu = Suuv = Suvv = Svvv = 0.0
+    Suuuu = Suuuv = Suuvv = Suvvv = Svvvv = 0.0
+    Sh = Suh = Svh = Suuh = Suvh = Svvh = 0.0
     x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
     for dp in range(-m, m + 1):
         for dc in range(-k, k + 1, stride):
@@ -583,20 +583,40 @@ def _refit(G, r, c, m, k, md2, stride, iL, ab, A, B, X, out):
             u = (ex * t1x + ey * t1y + ez * t1z) * iL
             v = (ex * t2x + ey * t2y + ez * t2z) * iL
             h = (ex * nx + ey * ny + ez * nz) * iL
-            phi = (1.0, u, v, u * u, u * v, v * v)
+            uu = u * u
+            uv = u * v
+            vv = v * v
             cnt += 1.0
-            for p in range(6):
-                B[p, 0] += phi[p] * h
-                for q in range(p, 6):
-                    A[p, q] += phi[p] * phi[q]
+            Su += u
+            Sv += v
+            Suu += uu
+            Suv += uv
+            Svv += vv
+            Suuu += uu * u
+            Suuv += uu * v
+            Suvv += uv * v
+            Svvv += vv * v
+            Suuuu += uu * uu
+            Suuuv += uu * uv
+            Suuvv += uu * vv
+            Suvvv += uv * vv
+            Svvvv += vv * vv
+            Sh += h
+            Suh += u * h
+            Svh += v * h
+            Suuh += uu * h
+            Suvh += uv * h
+            Svvh += vv * h
+    A[0, 0], A[0, 1], A[0, 2], A[0, 3], A[0, 4], A[0, 5] = cnt, Su, Sv, Suu, Suv, Svv
+    A[1, 1], A[1, 2], A[1, 3], A[1, 4], A[1, 5] = Suu + 1e-9, Suv, Suuu, Suuv, Suvv
+    A[2, 2], A[2, 3], A[2, 4], A[2, 5] = Svv + 1e-9, Suuv, Suvv, Svvv
+    A[3, 3], A[3, 4], A[3, 5] = Suuuu + 1e-6, Suuuv, Suuvv
+    A[4, 4], A[4, 5] = Suuvv + 1e-6, Suvvv
+    A[5, 5] = Svvvv + 1e-6
     for p in range(6):
         for q in range(p):
             A[p, q] = A[q, p]
-    A[1, 1] += 1e-9
-    A[2, 2] += 1e-9
-    A[3, 3] += 1e-6
-    A[4, 4] += 1e-6
-    A[5, 5] += 1e-6
+    B[0, 0], B[1, 0], B[2, 0], B[3, 0], B[4, 0], B[5, 0] = Sh, Suh, Svh, Suuh, Suvh, Svvh
     out[0] = nx
     out[1] = ny
     out[2] = nz
@@ -702,3 +722,16 @@ def fallback_and_orient(normals, a, e, has_e, P, V):
         normals[i, 1] = ny
         normals[i, 2] = nz
     return n_fb, n_nan
+
+
+@njit(**_JIT)
+def fill_grid(P, r, c, m, k, o, G, E):
+    """normals._dense_grid's scatter: ``G[:, r + m, c + k] = P − o`` (float32) and
+    ``E[r + m, c + k] = True`` (G pre-filled with the empty sentinel, E with False)."""
+    for i in range(P.shape[0]):
+        rr = r[i] + m
+        cc = c[i] + k
+        G[0, rr, cc] = P[i, 0] - o[0]
+        G[1, rr, cc] = P[i, 1] - o[1]
+        G[2, rr, cc] = P[i, 2] - o[2]
+        E[rr, cc] = True
