@@ -158,7 +158,7 @@ class Publisher:
                 "publisher_late_max_ms": round(late_max * 1e3, 2)}
 
 
-def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400) -> dict:
+def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400, threads: int = 1) -> dict:
     """Points/s of the live Algorithm 2 path alone (StreamCompensator, no DDS)."""
     from threadpoolctl import threadpool_limits
 
@@ -167,13 +167,16 @@ def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400) -> d
     from iabc_ros.pipeline import compensate_cell_points
     from iabc_ros.pointcloud import ParsedProfile
 
+    from iabc_ros.compensate import warm_up_kernels
+
     cal = load_calibration(calibration)
+    warm_up_kernels()        # the node does this at start-up too; not part of the figure
     out = {}
     modes = [("hand_eye_only", False)] + ([("error_model", True)] if cal.model is not None
                                             else [])
     for name, use_model in modes:
         comp = StreamCompensator(
-            lambda p, u=use_model: compensate_cell_points(p, cal, use_error_model=u),
+            lambda p, u=use_model: compensate_cell_points(p, cal, use_error_model=u, threads=threads),
             max_block=200)
         for k in range(n_profiles + 1):
             comp.push_encoder(k * 1_000_000, (0.020 * k * 1e-3, 0.0, 0.140))
@@ -208,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-capacity", action="store_true", help="skip the compute-only figure")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--node-log", type=Path, default=None, help="write the node's output here")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="the node's 'threads' parameter (compensation threads; 2 on 2 cores)")
     a = ap.parse_args(argv)
 
     from rclpy.executors import SingleThreadedExecutor
@@ -222,11 +227,12 @@ def main(argv: list[str] | None = None) -> int:
     exe = Path(sys.executable).parent / "compensation_node"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m",
                                            "iabc_ros.nodes.compensation_node"]
-    cmd += ["--ros-args", "-p", f"calibration:={cal}", "-p", "flush_timeout:=0.5"]
+    cmd += ["--ros-args", "-p", f"calibration:={cal}", "-p", "flush_timeout:=0.5",
+            "-p", f"threads:={a.threads}"]
     log = open(a.node_log or tmp / "node.log", "w")
     node_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
     statuses: list[dict] = []
-    result: dict = {"machine": machine(), "pixels": a.pixels, "rate_hz": a.rate,
+    result: dict = {"machine": machine(), "pixels": a.pixels, "rate_hz": a.rate, "threads": a.threads,
                     "duration_s": a.duration, "calibration": str(cal)}
     try:
         with ros_context([]) as stop:
@@ -294,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result["keeps_up"] = False
     if not a.no_capacity:
-        result["compute_capacity"] = compute_capacity(cal, a.pixels)
+        result["compute_capacity"] = compute_capacity(cal, a.pixels, threads=a.threads)
 
     m = result["machine"]
     print(f"machine: {m['cpu']}, {m['cores']} cores, load {m['load'][0]:.2f} "
@@ -316,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"no measurement: {result.get('error', 'no status from the node')}")
     for name, c in result.get("compute_capacity", {}).items():
-        print(f"compute capacity ({name}, one thread, no DDS): {c['points_per_s']:,} points/s "
+        print(f"compute capacity ({name}, {a.threads} thread(s), no DDS): {c['points_per_s']:,} points/s "
               f"= {c['profiles_per_s']} profiles/s of {a.pixels} px")
     if a.json:
         a.json.write_text(json.dumps(result, indent=2))
