@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from .errors import CalibrationError
 
@@ -33,15 +33,23 @@ def single_thread_blas(func):
     The kernels here work on tall, skinny arrays (N × 3 … N × 12) where BLAS threads gain
     nothing, and on a loaded machine (AutoML workers, a ROS node, other jobs) a multi-threaded
     OpenBLAS spin-waits: a 250 k × 6 SVD takes ~3.5× longer, a dot product ~50× longer.
-    The limit is scoped to the call (threadpoolctl, ~0.2 ms).
+    The limit is scoped to the call (threadpoolctl). The controller that finds the loaded
+    BLAS libraries is made once per process: making it per call (``threadpool_limits``)
+    scanned the libraries every time, 4–8 ms per streamed block in the compensation node.
     """
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
+        with _blas_controller().limit(limits=1, user_api="blas"):
             return func(*args, **kwargs)
 
     return wrapper
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller() -> ThreadpoolController:
+    """The process's threadpoolctl controller (libraries loaded by NumPy / SciPy at import)."""
+    return ThreadpoolController()
 
 
 @dataclass

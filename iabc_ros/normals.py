@@ -42,6 +42,8 @@ Tests: ``test/test_normals.py``.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from . import normals_jit as _jit
@@ -280,16 +282,30 @@ def _solve_spd6(G: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 
 def _run_spans(run, spans, threads: int) -> None:
-    """``run(span)`` for every row span, in ``threads`` threads when > 1 (NumPy releases the
-    GIL; the spans write disjoint rows, so the result does not depend on it)."""
+    """``run(span)`` for every row span, in ``threads`` threads when > 1 (NumPy and the
+    compiled kernels release the GIL; the spans write disjoint rows, so the result does not
+    depend on it). The worker threads are kept for the next call (:func:`_span_pool`)."""
     if threads > 1 and len(spans) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as ex:
-            list(ex.map(run, spans))
+        list(_span_pool(threads).map(run, spans))
     else:
         for sp in spans:
             run(sp)
+
+
+_POOLS: dict = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _span_pool(threads: int):
+    """A process-wide pool of ``threads`` workers (made once: starting threads per call cost
+    the streaming node ~1 ms per block)."""
+    with _POOLS_LOCK:
+        pool = _POOLS.get(threads)
+        if pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="iabc-spans")
+        return pool
 
 
 def _dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
