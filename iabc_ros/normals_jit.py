@@ -32,6 +32,15 @@ SEP_MIN_COLS = 7
 _JIT = JIT_OPTIONS
 
 
+@njit(inline="always", **_JIT)
+def _unit(x, y, z):
+    """(x, y, z) / its length; unchanged (zero) where the length is 0."""
+    ln = np.sqrt(x * x + y * y + z * z)
+    if ln == 0.0:
+        return x, y, z
+    return x / ln, y / ln, z / ln
+
+
 @njit(**_JIT)
 def _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, min_pts, out):
     """Unit tangent of a quadratic space curve through the centre and its ``n`` neighbours
@@ -39,9 +48,7 @@ def _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, min_pts, out):
     one cell. ``planar``: (gx, gy, gz) is the laser plane's normal and the curve is planar
     (one component), else it is the view direction (two components). Writes the tangent to
     ``out[0:3]`` and returns its slope precision (0 = invalid)."""
-    cx = 0.0
-    cy = 0.0
-    cz = 0.0
+    cx = cy = cz = 0.0
     cnt = 1.0
     for j in range(n):
         if w[j] > 0.0:
@@ -50,9 +57,7 @@ def _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, min_pts, out):
             cz += off[j] * dz[j]
             cnt += 1.0
     ln = np.sqrt(cx * cx + cy * cy + cz * cz)
-    out[0] = 0.0
-    out[1] = 0.0
-    out[2] = 0.0
+    out[0] = out[1] = out[2] = 0.0
     if not ln > 0.0:
         return 0.0
     tx, ty, tz = cx / ln, cy / ln, cz / ln
@@ -61,23 +66,10 @@ def _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, min_pts, out):
     else:
         gt = gx * tx + gy * ty + gz * tz
         m1x, m1y, m1z = gx - gt * tx, gy - gt * ty, gz - gt * tz
-    l1 = np.sqrt(m1x * m1x + m1y * m1y + m1z * m1z)
-    if l1 == 0.0:
-        l1 = 1.0
-    m1x /= l1
-    m1y /= l1
-    m1z /= l1
+    m1x, m1y, m1z = _unit(m1x, m1y, m1z)
     m2x, m2y, m2z = ty * m1z - tz * m1y, tz * m1x - tx * m1z, tx * m1y - ty * m1x
-    S1 = 0.0
-    S2 = 0.0
-    S3 = 0.0
-    S4 = 0.0
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    b0 = 0.0
-    b1 = 0.0
-    b2 = 0.0
+    S1 = S2 = S3 = S4 = 0.0
+    a0 = a1 = a2 = b0 = b1 = b2 = 0.0
     for j in range(n):
         if w[j] > 0.0:
             s = (dx[j] * tx + dy[j] * ty + dz[j] * tz) * iL
@@ -117,6 +109,26 @@ def _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, min_pts, out):
     return det / max(cnt * S4 - S2 * S2, 1e-30)
 
 
+@njit(inline="always", **_JIT)
+def _row_neighbours(G, E, r, c, k, md2, dx, dy, dz, w):
+    """Differences d (``dx``, ``dy``, ``dz``) of the ±k pixels of the cell's own profile
+    from it (offsets −k … −1, 1 … k) and their validity ``w`` (exists and within the
+    distance gate: 1, else 0)."""
+    x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
+    j = 0
+    for dc in range(-k, k + 1):
+        if dc == 0:
+            continue
+        ex = G[0, r, c + dc] - x0
+        ey = G[1, r, c + dc] - y0
+        ez = G[2, r, c + dc] - z0
+        w[j] = 1.0 if (E[r, c + dc] and ex * ex + ey * ey + ez * ez <= md2) else 0.0
+        dx[j] = ex
+        dy[j] = ey
+        dz[j] = ez
+        j += 1
+
+
 @njit(**_JIT)
 def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
     """Along-profile tangents of the grid rows [r0, r1): ``T`` (3, R, C) float64 unit
@@ -130,25 +142,16 @@ def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
     w = np.empty(n)
     off = np.empty(n)
     out = np.empty(3)
+    j = 0
+    for dc in range(-k, k + 1):
+        if dc != 0:
+            off[j] = dc
+            j += 1
     for r in range(r0, r1):
         for c in range(k, C - k):
             if not E[r, c]:
                 continue
-            x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
-            j = 0
-            for dc in range(-k, k + 1):
-                if dc == 0:
-                    continue
-                ex = G[0, r, c + dc] - x0
-                ey = G[1, r, c + dc] - y0
-                ez = G[2, r, c + dc] - z0
-                ok = E[r, c + dc] and ex * ex + ey * ey + ez * ez <= md2
-                w[j] = 1.0 if ok else 0.0
-                dx[j] = ex
-                dy[j] = ey
-                dz[j] = ez
-                off[j] = dc
-                j += 1
+            _row_neighbours(G, E, r, c, k, md2, dx, dy, dz, w)
             p = _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, 5.0, out)
             PR[r, c] = p
             T[0, r, c] = out[0]
@@ -162,12 +165,7 @@ def _regress(t0x, t0y, t0z, w0, tx, ty, tz, wt, ddx, ddy, ddz, n, ox, oy, oz, ou
     (t, weights wt, offsets d) and the centre's own t0 (weight w0) on s = d·unit(o), evaluated
     at s = 0. Writes the (unnormalised) tangent to out[0:3]; returns the number of tangents
     that contributed."""
-    lo = np.sqrt(ox * ox + oy * oy + oz * oz)
-    if lo == 0.0:
-        lo = 1.0
-    ox /= lo
-    oy /= lo
-    oz /= lo
+    ox, oy, oz = _unit(ox, oy, oz)
     W0 = w0
     cnt = 1 if w0 > 0.0 else 0
     Stx, Sty, Stz = t0x * w0, t0y * w0, t0z * w0
@@ -367,25 +365,22 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
             OK[rr, cc] = False
             if not E[r, c]:
                 continue
-            x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
             # the ±k neighbours along the profile (distance-gated): their across tangents
+            _row_neighbours(G, E, r, c, k, md2, rdx, rdy, rdz, rw)
             bx, by, bz = TC[0, c], TC[1, c], TC[2, c]
             j = 0
             for dc in range(-k, k + 1):
                 if dc == 0:
                     continue
-                ex = G[0, r, c + dc] - x0
-                ey = G[1, r, c + dc] - y0
-                ez = G[2, r, c + dc] - z0
-                wr = 1.0 if (E[r, c + dc] and ex * ex + ey * ey + ez * ez <= md2) else 0.0
+                wr = rw[j]
                 wj = wr * WC[c + dc]
                 rw[j] = wj
                 rtx[j] = TC[0, c + dc]
                 rty[j] = TC[1, c + dc]
                 rtz[j] = TC[2, c + dc]
-                rdx[j] = ex * wr
-                rdy[j] = ey * wr
-                rdz[j] = ez * wr
+                rdx[j] *= wr
+                rdy[j] *= wr
+                rdz[j] *= wr
                 bx += rtx[j] * wj
                 by += rty[j] * wj
                 bz += rtz[j] * wj
