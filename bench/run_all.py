@@ -280,6 +280,9 @@ def section_compensate(a, cal, results: dict) -> None:
 
     header("compensate")
     import open3d  # noqa: F401  (import time is not part of the figure)
+    from iabc_ros.compensate import warm_up_kernels
+
+    print(f"  compiled kernels ready in {warm_up_kernels():.1f} s (Numba; not part of the figures)")
     specs = {"big_sphere_pos1": ArtifactSpec("sphere", 12.7075), "pin_gauge_pos1": ArtifactSpec("cylinder", 9.0)}
     n_pixels = 128 if a.quick else 800
     info = cal.error_model

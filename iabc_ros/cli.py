@@ -53,6 +53,12 @@ class _Progress:
         self("reading", done / max(total, 1), f"{done}/{total} messages")
 
 
+def _add_threads_arg(p) -> None:
+    p.add_argument("--threads", type=int, default=2,
+                   help="threads for the normals and the model lookup (default 2; the result does "
+                        "not depend on it)")
+
+
 def _add_input_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("input topics and synchronisation")
     g.add_argument("--profile-topic", default="/lds/profile",
@@ -131,8 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "separable 1-D geometric refits), 'organised-2d' (profile grid + 2-D "
                         "height-field refit: the same accuracy on the verification scans, ~1.4x the "
                         "time), 'open3d' (the paper's KD-tree path)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="threads for the organised normals (default 1; the result does not depend on it)")
+    _add_threads_arg(p)
     p.add_argument("--exact-model", action="store_true",
                    help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--overwrite", action="store_true")
@@ -147,8 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--artifact", required=True, metavar="KIND:SIZE",
                    help="sphere:R (radius), cylinder:D (diameter) or step:H (height), metres")
     p.add_argument("--traditional", action="store_true", help="only the traditional method")
-    p.add_argument("--threads", type=int, default=1,
-                   help="threads for the organised normals (default 1; the result does not depend on it)")
+    _add_threads_arg(p)
     p.add_argument("--exact-model", action="store_true",
                    help="predict with the error model itself instead of its tabulation (the default when the calibration directory has error_table.npz: multilinear interpolation on a 4-D grid, ~100x faster; see docs/PERFORMANCE.md for its error vs the model)")
     p.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),

@@ -102,9 +102,10 @@ PARAMS = [
     ParamSpec("traditional", False,
               "true: the iteration-0 (traditional) hand-eye without error model, like "
               "iabc compensate --traditional (overrides use_error_model)"),
-    ParamSpec("threads", 1,
-              "threads for the organised normals of each batch (NumPy releases the GIL; the "
-              "clouds do not depend on it)", ">= 1"),
+    ParamSpec("threads", 2,
+              "threads for the normals and the model lookup of each batch (the compiled "
+              "kernels release the GIL: 2 threads ~1.7x on 2 cores; the clouds do not depend "
+              "on it)", ">= 1"),
     ParamSpec("exact_model", False,
               "true: predict with the error model itself instead of its tabulation "
               "(error_table.npz, the fast default; see docs/PERFORMANCE.md)"),
