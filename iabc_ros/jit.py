@@ -16,13 +16,26 @@ __all__ = ["AVAILABLE", "njit", "JIT_OPTIONS"]
 try:  # pragma: no cover - exercised by whichever branch the machine has
     if os.environ.get("IABC_NO_JIT", "") not in ("", "0"):
         raise ImportError("disabled by IABC_NO_JIT")
-    from numba import njit
+    from numba import njit as _numba_njit
     AVAILABLE = True
 except ImportError:  # pragma: no cover
     AVAILABLE = False
+    _numba_njit = None
 
-    def njit(*_a, **_k):
-        return lambda f: f
+
+def njit(*args, **options):
+    """``numba.njit(*args, **options)``; without Numba the function itself. Where no cache
+    directory is writable (a read-only install and no writable home), the kernels are
+    compiled in every process instead of failing at import."""
+    def decorate(func):
+        if _numba_njit is None:
+            return func
+        try:
+            return _numba_njit(*args, **options)(func)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return _numba_njit(*args, **dict(options, cache=False))(func)
+
+    return decorate
 
 #: no GIL (row spans run in parallel threads), cached, IEEE semantics (NaN tests stay valid)
 JIT_OPTIONS = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
