@@ -11,6 +11,10 @@ Pipeline per scan (vectorised):
 5. ``Δ = model.predict(features)``;
 6. ``P_W`` from the compensated model ``(x_s + Δx_s, z_s + Δz_s)``.
 
+With a tabulated model (:class:`iabc_ros.modeltable.ModelTable`, the default) and Numba,
+steps 3–6 are one compiled loop per point (:mod:`iabc_ros.compensate_jit`); the NumPy steps
+are the reference and give the same results.
+
 Out-of-range policy (stated, not an accident)
 ---------------------------------------------
 A point whose features lie outside the model's trained range (per-feature min/max stored
@@ -178,8 +182,9 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
             re-estimates the normals on the points compensated by the previous pass and
             predicts again (closer to the true surface's features; not the default, see the
             README, "Two things the numbers show").
-        threads: the organised normals' row chunks run in this many threads (NumPy releases
-            the GIL; the result does not depend on it).
+        threads: the organised normals' row spans and, with a tabulated model, the fused
+            prediction run in this many threads (the compiled kernels and NumPy release the
+            GIL; the result does not depend on it).
     Returns:
         :class:`CompensationResult`.
     """

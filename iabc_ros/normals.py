@@ -35,9 +35,11 @@ Measured against simulator truth (noise 1.5 µm in z_s, 0.5 µm in x_s), organis
 
 Speed (CPU time per point, 100–360 k points): organised 6–9 µs with refine='all'
 (single-threaded numpy; the height-field refit is about half of it), 3.4–5.6 µs with
-refine='steep', Open3D knn = 30 3.7–4.1 µs (summed over its threads): the organised path buys
-its accuracy with up to 2× the time of Open3D.
-Tests: ``test/test_normals.py``.
+refine='steep', Open3D knn = 30 3.7–4.1 µs (summed over its threads). ``refine='separable'``
+runs as compiled kernels (:mod:`iabc_ros.normals_jit`, Numba; NumPy without it or with
+``IABC_NO_JIT=1``): 1.2–1.4 µs per point on one thread, 0.7 µs wall on two (the kernels
+release the GIL), against 2.0–2.7 µs for its NumPy form (docs/PERFORMANCE.md, fifth round).
+Tests: ``test/test_normals.py``, ``test/test_normals_jit.py``.
 """
 
 from __future__ import annotations

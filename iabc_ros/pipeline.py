@@ -421,7 +421,7 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
 
     ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
     ``use_error_model=False`` keeps the final hand-eye but switches the model off.
-    ``threads``: threads of the organised normals (the result does not depend on it).
+    ``threads``: threads of the normals and the model lookup (the result does not depend on it).
     The error model is the calibration's tabulated model (``calibration.model_table``, the
     fast path) when there is one, unless ``exact_model`` asks for the model itself (a
     directory written without a table always uses the model itself).
