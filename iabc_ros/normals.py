@@ -44,6 +44,7 @@ Tests: ``test/test_normals.py``, ``test/test_normals_jit.py``.
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -296,6 +297,16 @@ def _run_spans(run, spans, threads: int) -> None:
 
 _POOLS: dict = {}
 _POOLS_LOCK = threading.Lock()
+
+
+def _forget_pools_after_fork() -> None:
+    """A forked child has none of the parent's worker threads: it makes its own pools."""
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pools_after_fork)
 
 
 def _span_pool(threads: int):

@@ -216,3 +216,27 @@ def test_separable_threads_give_the_same_normals():
     n2 = normals_organised(P, s.profile_index, s.pixel, V, laser_plane_normal=R[:, 1],
                            refine="separable", threads=2)
     np.testing.assert_array_equal(n1, n2)
+
+
+def test_threads_work_in_a_forked_child():
+    """The span pool persists between calls; a forked child (multiprocessing's 'fork') has
+    none of its threads and must make its own pool instead of waiting forever on the copy."""
+    import subprocess
+    import sys
+
+    code = """if True:
+        import os, numpy as np
+        from iabc_ros.normals import normals_organised
+        prof, pix = np.repeat(np.arange(40), 60), np.tile(np.arange(60), 40)
+        P = np.c_[pix * 0.02, prof * 0.1, 0.01 * np.sin(pix * 0.3)]
+        V = np.array([0.0, 0.0, 50.0])
+        n1 = normals_organised(P, prof, pix, V, refine='separable', threads=2)
+        pid = os.fork()
+        if pid == 0:
+            n2 = normals_organised(P, prof, pix, V, refine='separable', threads=2)
+            os._exit(0 if np.array_equal(n1, n2) else 3)
+        _, st = os.waitpid(pid, 0)
+        raise SystemExit(os.waitstatus_to_exitcode(st))
+    """
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
