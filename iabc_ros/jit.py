@@ -4,7 +4,10 @@
 ``IABC_NO_JIT=1`` disables the compiled kernels (to compare, or where Numba misbehaves).
 Compiled functions are cached on disk (``__pycache__`` beside the module, else Numba's
 user-wide cache directory); the first use on a machine compiles for ~10 s
-(:func:`iabc_ros.normals.warm_up_kernels`).
+(:func:`iabc_ros.normals.warm_up_kernels`). Module constants that a kernel reads (e.g.
+``normals_jit.SEP_MIN_COLS``) are frozen into it when it is compiled, and the cache only
+notices edits of the source file: change them there, never by assignment at run time (a
+recompile after an assignment would store the changed constant in the cache).
 """
 
 from __future__ import annotations
