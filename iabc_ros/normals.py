@@ -65,8 +65,8 @@ _DENSE_GRID_LIMIT = 20_000_000   # int32 cells: 80 MB at most
 
 def warm_up_kernels() -> float:
     """Compile (or load from Numba's on-disk cache) the kernels of :mod:`iabc_ros.normals_jit`
-    on a tiny scan, so that the first real scan does not pay for it: ~13 s the very first
-    time on a machine, ~0.5 s from the cache. Returns the seconds it took (0 without Numba)."""
+    on a tiny scan, so that the first real scan does not pay for it: 12-16 s the very first
+    time on a machine, ~0.4 s from the cache. Returns the seconds it took (0 without Numba)."""
     if not _jit.AVAILABLE:
         return 0.0
     import time
@@ -335,8 +335,9 @@ def _dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int
 
 
 def _dense_grid_jit(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
-    """:func:`_dense_grid` (the same grid) with the compiled scatter, plus the existence mask
-    E of the padded grid."""
+    """:func:`_dense_grid`'s layout with the compiled scatter, plus the existence mask E of
+    the padded grid; the origin is the mean of a strided sample (float32 coordinates relative
+    to it, so the grid differs from :func:`_dense_grid`'s by rounding only)."""
     o = P[:: max(1, P.shape[0] // 65536)].mean(axis=0)     # any origin near the scan will do
     p0, c0 = int(prof.min()), int(pix.min())
     r = prof - p0
