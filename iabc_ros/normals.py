@@ -329,12 +329,24 @@ def _dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int
     c = pix - int(pix.min())
     n_rows, n_cols = int(r.max()) + 1, int(c.max()) + 1
     G = np.full((3, n_rows + 2 * m, n_cols + 2 * k), _EMPTY, dtype=np.float32)
-    if _jit.AVAILABLE:
-        _jit.fill_grid(np.ascontiguousarray(P), r, c, m, k, o, G)
-    else:
-        for i in range(3):
-            G[i, r + m, c + k] = P[:, i] - o[i]
+    for i in range(3):
+        G[i, r + m, c + k] = P[:, i] - o[i]
     return G, r, c, n_rows, n_cols
+
+
+def _dense_grid_jit(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
+    """:func:`_dense_grid`'s layout with the compiled scatter, plus the existence mask E of
+    the padded grid; the origin is the mean of a strided sample (float32 coordinates relative
+    to it, so the grid differs from :func:`_dense_grid`'s by rounding only)."""
+    o = P[:: max(1, P.shape[0] // 65536)].mean(axis=0)     # any origin near the scan will do
+    p0, c0 = int(prof.min()), int(pix.min())
+    r = prof - p0
+    c = pix - c0
+    n_rows, n_cols = int(prof.max()) - p0 + 1, int(pix.max()) - c0 + 1
+    G = np.full((3, n_rows + 2 * m, n_cols + 2 * k), _EMPTY, dtype=np.float32)
+    E = np.zeros(G.shape[1:], bool)
+    _jit.fill_grid(np.ascontiguousarray(P), r, c, m, k, o, G, E)
+    return G, E, r, c, n_rows, n_cols
 
 
 def _dense_chunk(G, r0, r1, n_cols, m, k, md2, refine, stride, L):
@@ -884,11 +896,12 @@ def _normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
     (float64, unoriented; NaN where the separable fits are undetermined), the padded grid and
     the points' (row, col) in it (:func:`_dense_grid`)."""
     L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
+    if _jit.AVAILABLE:
+        G, E, r, c, n_rows, n_cols = _dense_grid_jit(P, prof, pix, m, k)
+        return _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane)
     G, r, c, n_rows, n_cols = _dense_grid(P, prof, pix, m, k)
     E = np.zeros(G.shape[1:], bool)
     E[r + m, c + k] = True
-    if _jit.AVAILABLE:
-        return _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane)
     iL = np.float32(1.0 / L)
     md2f = np.float32(min(md2, 1e10))
     # one thread: small chunks stay in the cache; threads: larger ones (fewer GIL hand-overs)
@@ -1322,8 +1335,8 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
     support (sparse windows) the path of ``refine='all'`` for those points (mirrored pairs + the
     2-D height-field refit on gathered cells; the quadratic patch where pairs are missing in a
     direction), then the single-profile fallback."""
-    st = max(1, P.shape[0] // 4096)
-    g = np.mean(np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape)[::st] - P[::st], axis=0)
+    view = np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape) - P
+    g = np.mean(view[:: max(1, P.shape[0] // 4096)], axis=0)
     g = g / np.linalg.norm(g)
     normals, G, r, c = _normals_separable(P, prof, pix, m, k, md2, g, threads=max(int(threads), 1),
                                           plane=laser_plane_normal)

@@ -720,12 +720,13 @@ def fallback_and_orient(normals, a, e, has_e, P, V):
 
 
 @njit(**_JIT)
-def fill_grid(P, r, c, m, k, o, G):
-    """normals._dense_grid's scatter: ``G[:, r + m, c + k] = P − o`` (float32; G pre-filled
-    with the empty sentinel)."""
+def fill_grid(P, r, c, m, k, o, G, E):
+    """normals._dense_grid's scatter: ``G[:, r + m, c + k] = P − o`` (float32) and
+    ``E[r + m, c + k] = True`` (G pre-filled with the empty sentinel, E with False)."""
     for i in range(P.shape[0]):
         rr = r[i] + m
         cc = c[i] + k
         G[0, rr, cc] = P[i, 0] - o[0]
         G[1, rr, cc] = P[i, 1] - o[1]
         G[2, rr, cc] = P[i, 2] - o[2]
+        E[rr, cc] = True
