@@ -122,7 +122,7 @@ def warm_up_kernels() -> float:
     n = 4
     _fused_predict(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.tile([0.0, 0.0, 1.0], (n, 1)),
                    HandEye(), 80.0, table, np.zeros((4, 2)), "clip", 0.7)
-    lds_to_workpiece(np.zeros(n), np.zeros(n), np.zeros((n, 3)), HandEye())
+    _cjit.forward(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros(3), np.eye(3), np.empty((n, 3)))
     return time.perf_counter() - t0
 
 
@@ -200,8 +200,12 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         raise IabcError("compensate: x_s, z_s and tool_position differ in length")
     timings: dict = {}
     t0 = time.perf_counter()
-    p = np.ascontiguousarray(p)
-    P_ideal = lds_to_workpiece(x_s, z_s, p, hand_eye)
+    if _cjit.AVAILABLE:
+        p = np.ascontiguousarray(p)
+        P_ideal = np.empty((n, 3))
+        _cjit.forward(x_s, z_s, p, hand_eye.translation, hand_eye.rotation, P_ideal)
+    else:
+        P_ideal = lds_to_workpiece(x_s, z_s, p, hand_eye)
     timings["forward_s"] = time.perf_counter() - t0
     if error_model is None or n == 0:
         return CompensationResult(P_W=P_ideal.copy(), features=None, delta=np.zeros((n, 2)),

@@ -16,10 +16,20 @@ import numpy as np
 
 from .jit import AVAILABLE, JIT_OPTIONS, njit
 
-__all__ = ["AVAILABLE", "POLICY_CODES", "features_table_forward"]
+__all__ = ["AVAILABLE", "POLICY_CODES", "forward", "features_table_forward"]
 
 #: policy names → the kernel's codes
 POLICY_CODES = {"clip": 0, "zero": 1, "nan": 2}
+
+
+@njit(**JIT_OPTIONS)
+def forward(x_s, z_s, p, t, R, out):
+    """The ideal forward model (paper Eq. 1) into ``out`` (N, 3): p + t + x_s R[:, 0] + z_s R[:, 2]."""
+    for i in range(x_s.shape[0]):
+        x = x_s[i]
+        z = z_s[i]
+        for j in range(3):
+            out[i, j] = p[i, j] + t[j] + x * R[j, 0] + z * R[j, 2]
 
 
 @njit(inline="always", **JIT_OPTIONS)

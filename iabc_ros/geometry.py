@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import AVAILABLE as _JIT, JIT_OPTIONS, njit
 from .types import HandEye
 
 __all__ = [
@@ -121,24 +120,8 @@ def lds_to_workpiece(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray
         (N, 3) points in the workpiece frame, mm.
     """
     R = tool_T_lds.rotation
-    p = np.asarray(tool_position, dtype=np.float64)
-    x = np.asarray(x_s, dtype=np.float64)
-    z = np.asarray(z_s, dtype=np.float64)
-    if _JIT and p.ndim == 2 and x.ndim == 1 and p.shape == (x.shape[0], 3) and z.shape == x.shape:
-        # one compiled pass, the same sums in the same order (bit-identical), ~5 vs ~57 ns/point
-        out = np.empty(p.shape)
-        _forward(np.ascontiguousarray(x), np.ascontiguousarray(z), np.ascontiguousarray(p),
-                 tool_T_lds.translation, R, out)
-        return out
-    return p + tool_T_lds.translation + np.outer(x, R[:, 0]) + np.outer(z, R[:, 2])
-
-
-@njit(**JIT_OPTIONS)
-def _forward(x_s, z_s, p, t, R, out):
-    """:func:`lds_to_workpiece` for (N,) x_s, z_s and (N, 3) p into ``out``."""
-    for i in range(x_s.shape[0]):
-        for j in range(3):
-            out[i, j] = p[i, j] + t[j] + x_s[i] * R[j, 0] + z_s[i] * R[j, 2]
+    return (np.asarray(tool_position, dtype=np.float64) + tool_T_lds.translation
+            + np.outer(x_s, R[:, 0]) + np.outer(z_s, R[:, 2]))
 
 
 def workpiece_to_lds(P_W: np.ndarray, tool_position: np.ndarray, tool_T_lds: HandEye) -> np.ndarray:
