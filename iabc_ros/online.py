@@ -813,8 +813,15 @@ class StreamCompensator:
 
     # -- input (any thread)
     def push_profile(self, prof: ParsedProfile, recv_time: float | None = None) -> None:
-        p = _Prof(int(prof.stamp_ns), prof.x_m * 1000.0, prof.z_m * 1000.0,
-                  prof.pixel, int(prof.height), int(prof.width),
+        self.push_profile_mm(prof.stamp_ns, prof.x_m * 1000.0, prof.z_m * 1000.0, prof.pixel,
+                             prof.height, prof.width, recv_time)
+
+    def push_profile_mm(self, stamp_ns: int, x_mm: np.ndarray, z_mm: np.ndarray,
+                        pixel: np.ndarray, height: int, width: int,
+                        recv_time: float | None = None) -> None:
+        """:meth:`push_profile` of valid points already in millimetres ((n,) float64 x, z;
+        (n,) int32 flat pixel indices) — the node's fast input path."""
+        p = _Prof(int(stamp_ns), x_mm, z_mm, pixel, int(height), int(width),
                   self.clock() if recv_time is None else float(recv_time))
         with self._in_lock:
             self._in_prof.append(p)

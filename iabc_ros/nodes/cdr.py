@@ -10,7 +10,8 @@ input, little-endian on output).
 :func:`decode_pointcloud2` returns a light object with the attributes of a PointCloud2
 (``header.stamp.sec/nanosec``, ``header.frame_id``, ``height``, ``width``, ``fields``
 (``name offset datatype count``), ``is_bigendian``, ``point_step``, ``row_step``, ``data``
-(a memoryview, no copy), ``is_dense``), which :func:`iabc_ros.pointcloud.parse_profile`
+(a memoryview, no copy), ``is_dense``; also ``data_offset``, where ``data`` starts in the
+serialised bytes), which :func:`iabc_ros.pointcloud.parse_profile`
 accepts. JointState is decoded by :func:`iabc_ros.bagio.decode_joint_state_cdr`.
 """
 
@@ -81,6 +82,7 @@ def decode_pointcloud2(raw: bytes | memoryview) -> Any:
         if pos + n_data > end:
             raise struct.error("data past the end")
         data = b[pos:pos + n_data]
+        data_offset = 4 + pos
         pos += n_data
         is_dense = bool(b[pos]) if pos < end else False
     except (struct.error, IndexError):
@@ -91,7 +93,8 @@ def decode_pointcloud2(raw: bytes | memoryview) -> Any:
     header = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nsec), frame_id=frame_id)
     return SimpleNamespace(header=header, height=height, width=width, fields=fields,
                            is_bigendian=is_bigendian, point_step=point_step,
-                           row_step=row_step, data=data, is_dense=is_dense)
+                           row_step=row_step, data=data, is_dense=is_dense,
+                           data_offset=data_offset)
 
 
 def _fields_blob() -> bytes:

@@ -56,9 +56,7 @@ from ..online import (
     StreamCompensator,
     default_context_profiles,
 )
-from ..bagio import decode_joint_state_cdr
-from ..pointcloud import parse_profile
-from .cdr import decode_pointcloud2, encode_xyz_cloud
+from .cdr import encode_xyz_cloud
 from .common import (
     ParamSpec,
     safe_callback,
@@ -70,6 +68,7 @@ from .common import (
     param_values,
     run_node,
 )
+from .fastinput import EncoderDecoder, ProfileDecoder
 from .qos import RELIABILITY_CHOICES, AdaptiveSubscription, DirectReader, output_qos, status_qos
 
 __all__ = ["CompensationNode", "main", "PARAMS", "validate_parameter"]
@@ -278,6 +277,9 @@ class CompensationNode(Node):
         if t_jit > 1.0:
             self.get_logger().info(f"compensation kernels compiled in {t_jit:.1f} s (cached from now on)")
         # inputs are taken by their own thread, not the executor (see DirectReader)
+        self._decoder = ProfileDecoder(PROFILE_UNITS_LIMIT_M)
+        self._decoder.warm_up()
+        self._enc_decoder = EncoderDecoder(self.mapper)
         self._reader = DirectReader(self)
         self._subs = [
             AdaptiveSubscription(self, PointCloud2, self.p["profile_topic"], self._on_profile,
@@ -363,6 +365,7 @@ class CompensationNode(Node):
             self.p.update(new)
             if "axis_names" in new:
                 self.mapper = AxisMapper(new["axis_names"])
+                self._enc_decoder = EncoderDecoder(self.mapper)
             if "max_encoder_gap" in new:
                 self.comp.set_timing(max_gap_s=new["max_encoder_gap"])
             if "flush_timeout" in new:
@@ -457,41 +460,38 @@ class CompensationNode(Node):
         recv = time.monotonic()
         self._rate_in.add()
         try:
-            prof = parse_profile(decode_pointcloud2(raw), allow_empty=False)
+            prof = self._decoder.decode(raw)
         except (CloudError, ValueError, TypeError) as exc:
             self._counts["rejected_messages"] += 1
             self._last_reject = f"malformed PointCloud2 refused: {exc}"
             self.get_logger().warning(self._last_reject, throttle_duration_sec=5.0)
             return
-        if prof.n_points:
-            # median |(x, z)| > limit  <=>  more than half of the points beyond it
-            lim2 = PROFILE_UNITS_LIMIT_M ** 2
-            far = int(np.count_nonzero(prof.x_m * prof.x_m + prof.z_m * prof.z_m > lim2))
-            if 2 * far > prof.n_points:
-                self._counts["rejected_units"] += 1
-                self._last_reject = ("profile refused: points look like millimetres (most "
-                                     f"are more than {PROFILE_UNITS_LIMIT_M:g} from the "
-                                     "sensor); PointCloud2 must be in metres")
-                self.get_logger().warning(self._last_reject, throttle_duration_sec=5.0)
-                return
+        # median |(x, z)| > limit  <=>  more than half of the points beyond it
+        if 2 * prof.n_far > prof.n_points:
+            self._counts["rejected_units"] += 1
+            self._last_reject = ("profile refused: points look like millimetres (most "
+                                 f"are more than {PROFILE_UNITS_LIMIT_M:g} from the "
+                                 "sensor); PointCloud2 must be in metres")
+            self.get_logger().warning(self._last_reject, throttle_duration_sec=5.0)
+            return
         if self._active is None:
             self._counts["no_calibration"] += 1
             return
-        self.comp.push_profile(prof, recv)
+        self.comp.push_profile_mm(prof.stamp_ns, prof.x_mm, prof.z_mm, prof.pixel,
+                                  prof.height, prof.width, recv)
         self._wake.set()
 
     @safe_callback
     def _on_encoder(self, raw: bytes) -> None:
         try:
-            js = decode_joint_state_cdr(raw)
-            pos = self.mapper.positions(js.name, js.position)
+            stamp_ns, pos = self._enc_decoder.decode(raw)
         except (AxisError, IabcError) as exc:
             self._counts["encoder_axis_errors"] += 1
             self._last_reject = str(exc)
             self.get_logger().warning(f"encoder sample refused: {exc}",
                                       throttle_duration_sec=5.0)
             return
-        self.comp.push_encoder(js.stamp_ns, pos)
+        self.comp.push_encoder(stamp_ns, pos)
         self._wake.set()
 
     def _work(self) -> None:
