@@ -37,6 +37,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .errors import InputUnitsError, IabcError
+from .jit import AVAILABLE as _JIT, JIT_OPTIONS, njit
 from .pointcloud import ParsedProfile
 from .types import EncoderTrack, Scan
 
@@ -695,6 +696,50 @@ class _Track:
             self.pe = self.pe[j:]
 
 
+@njit(**JIT_OPTIONS)
+def _scatter_clouds(pts_mm, pixel, offsets, js, starts, xyz, n_valid):
+    """Output clouds of the block profiles ``js``: rows ``starts[q]:starts[q + 1]`` of ``xyz``
+    (float32 metres) NaN, then the points ``offsets[j]:offsets[j + 1]`` of ``pts_mm`` at their
+    pixels (float32(mm × 1e-3), as NumPy converts); ``n_valid`` counts the finite ones.
+    False (nothing more written) if a pixel lies outside its cloud."""
+    nan = np.float32(np.nan)
+    for q in range(js.shape[0]):
+        j = js[q]
+        base = starts[q]
+        size = starts[q + 1] - base
+        for i in range(base, base + size):
+            xyz[i, 0] = nan
+            xyz[i, 1] = nan
+            xyz[i, 2] = nan
+        cnt = 0
+        for i in range(offsets[j], offsets[j + 1]):
+            px = pixel[i]
+            if px < 0 or px >= size:
+                return False
+            x = np.float32(pts_mm[i, 0] * 1e-3)
+            y = np.float32(pts_mm[i, 1] * 1e-3)
+            z = np.float32(pts_mm[i, 2] * 1e-3)
+            xyz[base + px, 0] = x
+            xyz[base + px, 1] = y
+            xyz[base + px, 2] = z
+            if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+                cnt += 1
+        n_valid[q] = cnt
+    return True
+
+
+def warm_up_kernels() -> float:
+    """Compile :func:`_scatter_clouds` now (from Numba's disk cache after the first time), so
+    that the first block of a live stream is not slowed; returns the seconds it took."""
+    t = time.perf_counter()
+    if _JIT:
+        i0 = np.zeros(2, np.int64)
+        _scatter_clouds(np.zeros((1, 3)), np.zeros(1, np.int32), np.array([0, 1]),
+                        np.zeros(1, np.int64), np.array([0, 1]), np.zeros((1, 3), np.float32),
+                        i0[:1].copy())
+    return time.perf_counter() - t
+
+
 class StreamCompensator:
     """Live Algorithm 2: profiles + encoders in, compensated clouds out, in stamp order.
 
@@ -1116,6 +1161,10 @@ class StreamCompensator:
             cp, offsets = self._cell_points(profs)
             try:
                 pts_mm = np.asarray(compensate(cp), dtype=np.float64)
+                if _JIT and pts_mm.shape == (cp.scan.pixel.shape[0], 3):
+                    return self._finish_block(a, b, lo, np.ascontiguousarray(pts_mm),
+                                              np.ascontiguousarray(cp.scan.pixel, np.int32),
+                                              offsets, t_start, profs)
                 # metres, float32: the same element-wise conversion as output_clouds
                 pts_m = (pts_mm * 1e-3).astype(np.float32)
                 ok_cum = np.concatenate([[0], np.cumsum(np.isfinite(pts_m).all(axis=1))])
@@ -1136,6 +1185,30 @@ class StreamCompensator:
                 n_valid = int(n_ok[j])
             out.append(CompensatedProfile(p.stamp_ns, p.height, p.width, xyz, p.recv_time,
                                           n_valid))
+        return self._done(out, t_start, profs)
+
+    def _finish_block(self, a: int, b: int, lo: int, pts_mm: np.ndarray, pixel: np.ndarray,
+                      offsets: np.ndarray, t_start: float, profs: list) -> list[CompensatedProfile]:
+        """The clouds of the block's profiles from the compensated points in one compiled
+        pass (:func:`_scatter_clouds`; the NumPy loop of :meth:`_compute` otherwise)."""
+        ks = [k for k in range(a, b) if not self._kept[k].skip]
+        js = np.array([k - lo for k in ks], dtype=np.int64)
+        sizes = np.array([self._kept[k].height * self._kept[k].width for k in ks], np.int64)
+        starts = np.zeros(len(ks) + 1, np.int64)
+        np.cumsum(sizes, out=starts[1:])
+        xyz = np.empty((int(starts[-1]), 3), np.float32)
+        n_valid = np.zeros(len(ks), np.int64)
+        if not _scatter_clouds(pts_mm, pixel, offsets, js, starts, xyz, n_valid):
+            raise IabcError("a profile's pixel index lies outside its height x width")
+        out = []
+        for q, k in enumerate(ks):
+            p = self._kept[k]
+            out.append(CompensatedProfile(p.stamp_ns, p.height, p.width,
+                                          xyz[starts[q]:starts[q + 1]], p.recv_time,
+                                          int(n_valid[q])))
+        return self._done(out, t_start, profs)
+
+    def _done(self, out: list, t_start: float, profs: list) -> list[CompensatedProfile]:
         dt = time.perf_counter() - t_start
         n_pts = sum(q.x_mm.shape[0] for q in profs)
         if dt > 0 and n_pts:

@@ -12,6 +12,7 @@ from iabc_ros.bagio import (
     read_cell_bag,
     write_cell_bag,
 )
+from iabc_ros import online
 from iabc_ros.errors import InputUnitsError
 from iabc_ros.geometry import lds_to_workpiece
 from iabc_ros.normals import normals_organised
@@ -596,3 +597,31 @@ def test_max_age_drops_stale_profiles_by_stamp():
     outs = comp.process(flush=True)
     assert [o.stamp_ns for o in outs] == [int(11.5 * s)] and comp.counts["stale"] == 2
     assert _accounted(comp) == comp.counts["profiles_in"] == 7
+
+
+@pytest.mark.skipif(not online._JIT, reason="Numba is not installed")
+def test_compiled_block_output_is_the_numpy_loop_bit_for_bit(sim_bag, monkeypatch):
+    """StreamCompensator._finish_block (one compiled scatter per block) against the NumPy
+    loop it replaces: the same float32 values, NaN pattern and n_valid."""
+    runs = []
+    for jit in (True, False):
+        monkeypatch.setattr(online, "_JIT", jit)
+        clock = FakeClock()
+        comp = StreamCompensator(fake_compensate, clock=clock, max_block=5)
+        runs.append(run_stream(bag_messages(sim_bag), comp, clock))
+    a, b = runs
+    assert len(a) == len(b) > 0
+    for oa, ob in zip(a, b):
+        assert (oa.stamp_ns, oa.height, oa.width, oa.n_valid) == \
+            (ob.stamp_ns, ob.height, ob.width, ob.n_valid)
+        assert oa.xyz.dtype == ob.xyz.dtype == np.float32
+        assert np.array_equal(oa.xyz, ob.xyz, equal_nan=True)
+
+
+@pytest.mark.skipif(not online._JIT, reason="Numba is not installed")
+def test_a_pixel_outside_its_cloud_is_an_error_not_a_write():
+    xyz = np.zeros((4, 3), np.float32)
+    ok = online._scatter_clouds(np.ones((2, 3)), np.array([1, 4], np.int32),
+                                np.array([0, 2]), np.zeros(1, np.int64), np.array([0, 4]),
+                                xyz, np.zeros(1, np.int64))
+    assert not ok

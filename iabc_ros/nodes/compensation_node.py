@@ -273,7 +273,9 @@ class CompensationNode(Node):
         # compile the compensation's kernels before the first scan arrives (Numba; cached on disk)
         from ..compensate import warm_up_kernels
 
-        t_jit = warm_up_kernels()
+        from ..online import warm_up_kernels as warm_up_stream
+
+        t_jit = warm_up_kernels() + warm_up_stream()
         if t_jit > 1.0:
             self.get_logger().info(f"compensation kernels compiled in {t_jit:.1f} s (cached from now on)")
         # inputs are taken by their own thread, not the executor (see DirectReader)
