@@ -123,6 +123,7 @@ def warm_up_kernels() -> float:
     _fused_predict(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.tile([0.0, 0.0, 1.0], (n, 1)),
                    HandEye(), 80.0, table, np.zeros((4, 2)), "clip", 0.7)
     _cjit.forward(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros(3), np.eye(3), np.empty((n, 3)))
+    laser_emitter_positions(np.zeros((n, 3)), HandEye())
     return time.perf_counter() - t0
 
 

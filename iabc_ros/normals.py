@@ -84,7 +84,13 @@ def warm_up_kernels() -> float:
 def laser_emitter_positions(tool_position: np.ndarray, hand_eye, z_l: float = 80.0) -> np.ndarray:
     """(N, 3) virtual emission point L_W = p_T + t + R (0, 0, z_L) of each point's profile."""
     R = hand_eye.rotation
-    return np.asarray(tool_position, dtype=np.float64) + hand_eye.translation + z_l * R[:, 2]
+    p = np.asarray(tool_position, dtype=np.float64)
+    if _jit.AVAILABLE and p.ndim == 2 and p.shape[1] == 3:
+        out = np.empty(p.shape)
+        _jit.emitters(np.ascontiguousarray(p), np.asarray(hand_eye.translation, np.float64),
+                      np.ascontiguousarray(z_l * R[:, 2]), out)   # one pass, same sums
+        return out
+    return p + hand_eye.translation + z_l * R[:, 2]
 
 
 def orient_towards(normals: np.ndarray, points: np.ndarray, viewpoints: np.ndarray) -> np.ndarray:
@@ -1150,23 +1156,39 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
         return (out, info) if return_info else out
     k = max(int(half_window_pixels), 1)
     m = max(int(half_window_profiles), 0)
-    lookup = _grid_lookup(prof, pix, m, k)
-    # coordinates with a trailing dummy entry so that index -1 gathers harmlessly
-    X = np.append(P[:, 0], 0.0)
-    Y = np.append(P[:, 1], 0.0)
-    Z = np.append(P[:, 2], 0.0)
-    Xc, Yc, Zc = X[:n], Y[:n], Z[:n]
+    p_rows = int(prof.max() - prof.min()) + 1 + 2 * m
+    p_cols = int(pix.max() - pix.min()) + 1 + 2 * k
+    use_dense = dense and p_rows * p_cols <= _DENSE_GRID_LIMIT
+    step = max(1, n // _SPACING_SAMPLE)
+    # the compiled separable path needs no index grid and no gather copies: the spacing sample
+    # is found by binary search in a scan in (profile, pixel) order (the same distances)
+    fast = (_jit.AVAILABLE and use_dense and refine == "separable" and viewpoints is not None
+            and _jit.sorted_organised(prof, pix))
+    if fast:
+        lookup = X = Y = Z = Xc = Yc = Zc = None
+        Pc = np.ascontiguousarray(P)
 
-    sample = np.arange(0, n, max(1, n // _SPACING_SAMPLE))     # a strided sample is enough
+        def spacing(dp, dc):
+            d = np.empty(-(-n // step))
+            cnt = _jit.sample_spacing(Pc, prof, pix, step, dp, dc, d)
+            return float(np.median(d[:cnt])) if cnt else float("nan")
+    else:
+        lookup = _grid_lookup(prof, pix, m, k)
+        # coordinates with a trailing dummy entry so that index -1 gathers harmlessly
+        X = np.append(P[:, 0], 0.0)
+        Y = np.append(P[:, 1], 0.0)
+        Z = np.append(P[:, 2], 0.0)
+        Xc, Yc, Zc = X[:n], Y[:n], Z[:n]
+        sample = np.arange(0, n, step)     # a strided sample is enough
 
-    def spacing(dp, dc):
-        j = lookup(dp, dc, sample)
-        ok = j >= 0
-        if not np.any(ok):
-            return float("nan")
-        jj, ii = j[ok], sample[ok]
-        d = np.sqrt((X[jj] - Xc[ii]) ** 2 + (Y[jj] - Yc[ii]) ** 2 + (Z[jj] - Zc[ii]) ** 2)
-        return float(np.median(d))
+        def spacing(dp, dc):
+            j = lookup(dp, dc, sample)
+            ok = j >= 0
+            if not np.any(ok):
+                return float("nan")
+            jj, ii = j[ok], sample[ok]
+            d = np.sqrt((X[jj] - Xc[ii]) ** 2 + (Y[jj] - Yc[ii]) ** 2 + (Z[jj] - Zc[ii]) ** 2)
+            return float(np.median(d))
 
     h_pix = spacing(0, 1)
     h_prof = spacing(1, 0) if m > 0 else 0.0
@@ -1180,9 +1202,6 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     info["max_distance"] = float(max_distance)
     md2 = float(max_distance) ** 2
 
-    p_rows = int(prof.max() - prof.min()) + 1 + 2 * m
-    p_cols = int(pix.max() - pix.min()) + 1 + 2 * k
-    use_dense = dense and p_rows * p_cols <= _DENSE_GRID_LIMIT
     info["path"] = "dense" if use_dense else "gather"
     if use_dense:
         return _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc,
@@ -1335,8 +1354,9 @@ def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, 
     support (sparse windows) the path of ``refine='all'`` for those points (mirrored pairs + the
     2-D height-field refit on gathered cells; the quadratic patch where pairs are missing in a
     direction), then the single-profile fallback."""
-    view = np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape) - P
-    g = np.mean(view[:: max(1, P.shape[0] // 4096)], axis=0)
+    st = max(1, P.shape[0] // 4096)
+    view = np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape)[::st] - P[::st]
+    g = np.mean(view, axis=0)
     g = g / np.linalg.norm(g)
     normals, G, r, c = _normals_separable(P, prof, pix, m, k, md2, g, threads=max(int(threads), 1),
                                           plane=laser_plane_normal)

@@ -20,7 +20,7 @@ import numpy as np
 
 from .jit import AVAILABLE, JIT_OPTIONS, njit
 
-__all__ = ["AVAILABLE", "fill_grid", "row_tangents", "separable_rows", "window_cells", "grid_to_points",
+__all__ = ["AVAILABLE", "fill_grid", "sorted_organised", "sample_spacing", "emitters", "row_tangents", "separable_rows", "window_cells", "grid_to_points",
            "fallback_and_orient", "PATH_PAIRS", "PATH_ONE_SIDED", "PATH_NONE"]
 
 #: Newton steps of the across neighbours' along-profile matching (normals._MATCH_NEWTON)
@@ -730,3 +730,49 @@ def fill_grid(P, r, c, m, k, o, G, E):
         G[1, rr, cc] = P[i, 1] - o[1]
         G[2, rr, cc] = P[i, 2] - o[2]
         E[rr, cc] = True
+
+
+@njit(**_JIT)
+def sorted_organised(prof, pix):
+    """True if (prof, pix) increase strictly, lexicographically (scan order, no duplicates)."""
+    for i in range(1, prof.shape[0]):
+        if prof[i] < prof[i - 1] or (prof[i] == prof[i - 1] and pix[i] <= pix[i - 1]):
+            return False
+    return True
+
+
+@njit(**_JIT)
+def sample_spacing(P, prof, pix, step, dp, dc, out):
+    """Distances from the points 0, step, 2 step, … to their (profile + dp, pixel + dc)
+    neighbours where these exist (binary search: the scan must be sorted, see
+    :func:`sorted_organised`), written to ``out`` in sample order; returns their count.
+    normals_organised's spacing sample without the index grid."""
+    n = prof.shape[0]
+    cnt = 0
+    for i in range(0, n, step):
+        tp = prof[i] + dp
+        tc = pix[i] + dc
+        lo = 0
+        hi = n
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if prof[mid] < tp or (prof[mid] == tp and pix[mid] < tc):
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < n and prof[lo] == tp and pix[lo] == tc:
+            dx = P[lo, 0] - P[i, 0]
+            dy = P[lo, 1] - P[i, 1]
+            dz = P[lo, 2] - P[i, 2]
+            out[cnt] = np.sqrt(dx * dx + dy * dy + dz * dz)
+            cnt += 1
+    return cnt
+
+
+@njit(**_JIT)
+def emitters(p, t, v, out):
+    """normals.laser_emitter_positions: ``out = (p + t) + v`` row by row ((N, 3) p, (3,) t, v),
+    the additions in NumPy's order."""
+    for i in range(p.shape[0]):
+        for j in range(3):
+            out[i, j] = (p[i, j] + t[j]) + v[j]

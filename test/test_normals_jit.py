@@ -77,3 +77,35 @@ def test_iabc_no_jit_selects_the_numpy_path():
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "numpy path ok" in r.stdout
+
+
+def test_spacing_found_without_the_index_grid_is_the_same(monkeypatch):
+    """A scan in (profile, pixel) order takes the compiled spacing sample (binary search, no
+    index grid); the same points shuffled take the index grid: with every point in the sample
+    (N < 50 000) both give the same spacings bit for bit, and the same normals to rounding."""
+    monkeypatch.setattr(NM._jit, "AVAILABLE", True)
+    s, P, V = _scan("sphere", n_pixels=300, n_prof=40)
+    assert 20_000 < s.n < NM._SPACING_SAMPLE
+    assert NM._jit.sorted_organised(s.profile_index.astype(np.int64), s.pixel.astype(np.int64))
+    perm = np.random.default_rng(0).permutation(s.n)
+    kw = dict(laser_plane_normal=R[:, 1], refine="separable", return_info=True)
+    n_fast, i_fast = normals_organised(P, s.profile_index, s.pixel, V, **kw)
+    n_grid, i_grid = normals_organised(P[perm], s.profile_index[perm], s.pixel[perm], V[perm], **kw)
+    for key in ("pixel_spacing", "profile_spacing", "max_distance"):
+        assert i_fast[key] == i_grid[key], key
+    back = np.empty_like(n_grid)
+    back[perm] = n_grid
+    ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n_fast, back), -1, 1)))
+    assert np.median(ang) < 1e-4 and np.mean(ang > 0.01) < 0.01
+
+
+def test_emitter_positions_compiled_are_numpys_bits(monkeypatch):
+    from iabc_ros.types import HandEye
+
+    he = HandEye(np.array([2.3, -1.2, -130.0]), np.array([0.01, -0.02, 0.03]))
+    p = np.random.default_rng(1).normal(0, 300, (1000, 3))
+    monkeypatch.setattr(NM._jit, "AVAILABLE", True)
+    a = NM.laser_emitter_positions(p, he, 81.5)
+    monkeypatch.setattr(NM._jit, "AVAILABLE", False)
+    b = NM.laser_emitter_positions(p, he, 81.5)
+    np.testing.assert_array_equal(a, b)
