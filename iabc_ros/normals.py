@@ -1161,7 +1161,7 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     use_dense = dense and p_rows * p_cols <= _DENSE_GRID_LIMIT
     step = max(1, n // _SPACING_SAMPLE)
     # the compiled separable path needs no index grid and no gather copies: the spacing sample
-    # is found by binary search in a scan in (profile, pixel) order (the same distances)
+    # is found by one forward walk through a scan in (profile, pixel) order (the same distances)
     fast = (_jit.AVAILABLE and use_dense and refine == "separable" and viewpoints is not None
             and _jit.sorted_organised(prof, pix))
     if fast:

@@ -744,26 +744,22 @@ def sorted_organised(prof, pix):
 @njit(**_JIT)
 def sample_spacing(P, prof, pix, step, dp, dc, out):
     """Distances from the points 0, step, 2 step, … to their (profile + dp, pixel + dc)
-    neighbours where these exist (binary search: the scan must be sorted, see
-    :func:`sorted_organised`), written to ``out`` in sample order; returns their count.
+    neighbours where these exist, written to ``out`` in sample order; returns their count.
+    The scan must be in strict (profile, pixel) order (:func:`sorted_organised`): the targets
+    then increase with the sample, so one forward walk finds them all (O(N), sequential).
     normals_organised's spacing sample without the index grid."""
     n = prof.shape[0]
     cnt = 0
+    j = 0
     for i in range(0, n, step):
         tp = prof[i] + dp
         tc = pix[i] + dc
-        lo = 0
-        hi = n
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if prof[mid] < tp or (prof[mid] == tp and pix[mid] < tc):
-                lo = mid + 1
-            else:
-                hi = mid
-        if lo < n and prof[lo] == tp and pix[lo] == tc:
-            dx = P[lo, 0] - P[i, 0]
-            dy = P[lo, 1] - P[i, 1]
-            dz = P[lo, 2] - P[i, 2]
+        while j < n and (prof[j] < tp or (prof[j] == tp and pix[j] < tc)):
+            j += 1
+        if j < n and prof[j] == tp and pix[j] == tc:
+            dx = P[j, 0] - P[i, 0]
+            dy = P[j, 1] - P[i, 1]
+            dz = P[j, 2] - P[i, 2]
             out[cnt] = np.sqrt(dx * dx + dy * dy + dz * dz)
             cnt += 1
     return cnt

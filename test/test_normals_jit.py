@@ -80,7 +80,7 @@ def test_iabc_no_jit_selects_the_numpy_path():
 
 
 def test_spacing_found_without_the_index_grid_is_the_same(monkeypatch):
-    """A scan in (profile, pixel) order takes the compiled spacing sample (binary search, no
+    """A scan in (profile, pixel) order takes the compiled spacing sample (a forward walk, no
     index grid); the same points shuffled take the index grid: with every point in the sample
     (N < 50 000) both give the same spacings bit for bit, and the same normals to rounding."""
     monkeypatch.setattr(NM._jit, "AVAILABLE", True)
