@@ -36,6 +36,7 @@ import json
 import os
 import platform
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -96,13 +97,17 @@ def synthetic_profile(k: int, pixels: int) -> tuple[np.ndarray, np.ndarray]:
 class Publisher:
     """Profiles + encoders at a fixed rate from this process (rclpy)."""
 
-    def __init__(self, node, pixels: int, profile_topic: str, encoder_topic: str) -> None:
+    def __init__(self, node, pixels: int, profile_topic: str, encoder_topic: str,
+                 raw: bool = True) -> None:
+        from rclpy.serialization import serialize_message
         from sensor_msgs.msg import JointState, PointCloud2, PointField
 
+        from iabc_ros.nodes.fastinput import _position_data
         from iabc_ros.nodes.qos import output_qos
 
         self.node = node
         self.pixels = pixels
+        self.raw = raw
         self.pub_p = node.create_publisher(PointCloud2, profile_topic, output_qos(1000))
         self.pub_e = node.create_publisher(JointState, encoder_topic, output_qos(1000))
         self.cloud = PointCloud2(height=1, width=pixels, is_bigendian=False, point_step=12,
@@ -110,13 +115,41 @@ class Publisher:
                                  fields=[PointField(name=n, offset=4 * i, datatype=7, count=1)
                                          for i, n in enumerate("xyz")])
         self.cloud.header.frame_id = "lds"
-        self.js = JointState(name=["x", "y", "z"])
+        self.js = JointState(name=["x", "y", "z"], position=[0.0, 0.0, 0.0])
         # a few distinct profiles, cycled (building 800-px payloads costs time too)
         self.payloads = []
+        self.raw_clouds = []
         for k in range(50):
             x, z = synthetic_profile(k, pixels)
             xyz = np.stack([x, np.zeros_like(x), z], axis=1).astype("<f4")
             self.payloads.append(xyz.tobytes())
+            self.cloud.data = self.payloads[-1]
+            self.raw_clouds.append(bytearray(serialize_message(self.cloud)))
+        # raw: the serialised messages with the stamp (and the positions) patched in, as
+        # cheap for this process as a C++ driver's publishing would be for the machine
+        self.raw_js = bytearray(serialize_message(self.js))
+        self.js_pos_offset = _position_data(self.raw_js)
+
+    def _publish(self, k: int, t_ns: int, period: float) -> None:
+        from iabc_ros.pointcloud import ns_to_stamp
+
+        sec, nsec = ns_to_stamp(t_ns)
+        pos = (0.020 * k * period, 0.0, 0.140)
+        psec, pnsec = ns_to_stamp(t_ns - 500_000)
+        if self.raw:
+            struct.pack_into("<iI", self.raw_js, 4, sec, nsec)
+            struct.pack_into("<3d", self.raw_js, self.js_pos_offset, *pos)
+            self.pub_e.publish(bytes(self.raw_js))
+            buf = self.raw_clouds[k % len(self.raw_clouds)]
+            struct.pack_into("<iI", buf, 4, psec, pnsec)
+            self.pub_p.publish(bytes(buf))
+            return
+        self.js.header.stamp.sec, self.js.header.stamp.nanosec = sec, nsec
+        self.js.position = list(pos)
+        self.pub_e.publish(self.js)
+        self.cloud.header.stamp.sec, self.cloud.header.stamp.nanosec = psec, pnsec
+        self.cloud.data = self.payloads[k % len(self.payloads)]
+        self.pub_p.publish(self.cloud)
 
     def wait_matched(self, timeout: float = 30.0) -> bool:
         return wait_matched(self.pub_p, self.pub_e, timeout)
@@ -144,15 +177,7 @@ class Publisher:
                 time.sleep(d)
             else:
                 late_max = max(late_max, -d)
-            t_ns = ros0 + int(k * period * 1e9)
-            sec, nsec = ns_to_stamp(t_ns)
-            self.js.header.stamp.sec, self.js.header.stamp.nanosec = sec, nsec
-            self.js.position = [0.020 * k * period, 0.0, 0.140]
-            self.pub_e.publish(self.js)
-            sec, nsec = ns_to_stamp(t_ns - 500_000)
-            self.cloud.header.stamp.sec, self.cloud.header.stamp.nanosec = sec, nsec
-            self.cloud.data = self.payloads[k % len(self.payloads)]
-            self.pub_p.publish(self.cloud)
+            self._publish(k, ros0 + int(k * period * 1e9), period)
         dt = time.monotonic() - t0
         return {"profiles": k + 1, "seconds": round(dt, 3), "rate_hz": round((k + 1) / dt, 1),
                 "publisher_late_max_ms": round(late_max * 1e3, 2)}
@@ -211,6 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-capacity", action="store_true", help="skip the compute-only figure")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--node-log", type=Path, default=None, help="write the node's output here")
+    ap.add_argument("--rclpy-messages", action="store_true",
+                    help="publish rclpy message objects (their conversion costs this process "
+                         "~0.1 ms per 800-px profile, on the node's cores) instead of "
+                         "serialised bytes")
     ap.add_argument("--threads", type=int, default=1,
                     help="the node's 'threads' parameter (compensation threads; 2 on 2 cores)")
     a = ap.parse_args(argv)
@@ -233,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     node_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
     statuses: list[dict] = []
     result: dict = {"machine": machine(), "pixels": a.pixels, "rate_hz": a.rate, "threads": a.threads,
+                    "publisher_messages": "rclpy objects" if a.rclpy_messages else "serialised",
                     "duration_s": a.duration, "calibration": str(cal)}
     try:
         with ros_context([]) as stop:
@@ -244,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
                 statuses.append(d)
 
             node.create_subscription(String, "/iabc_compensation/status", on_status, 10)
-            pub = Publisher(node, a.pixels, "/lds/profile", "/axes/joint_states")
+            pub = Publisher(node, a.pixels, "/lds/profile", "/axes/joint_states",
+                            raw=not a.rclpy_messages)
             ex = SingleThreadedExecutor()
             ex.add_node(node)
             th = spin_in_thread(ex)
