@@ -46,8 +46,7 @@ from .errors import IabcError
 from .features import features_from_normals
 from .geometry import lds_to_workpiece
 from .modeltable import ModelTable
-from .normals import (_run_spans, laser_emitter_positions, normals_open3d, normals_organised,
-                      run_points)
+from .normals import _run_spans, laser_emitter_positions, normals_open3d, normals_organised
 from .normals import warm_up_kernels as _warm_normals
 from .types import HandEye
 
@@ -205,9 +204,7 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
     if _cjit.AVAILABLE:
         p = np.ascontiguousarray(p)
         P_ideal = np.empty((n, 3))
-        t, R0 = hand_eye.translation, hand_eye.rotation
-        run_points(lambda s: _cjit.forward(x_s[s], z_s[s], p[s], t, R0, P_ideal[s]), n,
-                   max(int(threads), 1))
+        _cjit.forward(x_s, z_s, p, hand_eye.translation, hand_eye.rotation, P_ideal)
     else:
         P_ideal = lds_to_workpiece(x_s, z_s, p, hand_eye)
     timings["forward_s"] = time.perf_counter() - t0
@@ -217,7 +214,7 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
                                   timings=timings)
 
     R = hand_eye.rotation
-    L_W = laser_emitter_positions(p, hand_eye, z_l, threads=max(int(threads), 1))
+    L_W = laser_emitter_positions(p, hand_eye, z_l)
     opts = dict(normal_options or {})
     if normals in ("organised", "organised-2d"):
         if profile_index is None or pixel is None:

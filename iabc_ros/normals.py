@@ -81,18 +81,14 @@ def warm_up_kernels() -> float:
     return time.perf_counter() - t0
 
 
-def laser_emitter_positions(tool_position: np.ndarray, hand_eye, z_l: float = 80.0,
-                            threads: int = 1) -> np.ndarray:
+def laser_emitter_positions(tool_position: np.ndarray, hand_eye, z_l: float = 80.0) -> np.ndarray:
     """(N, 3) virtual emission point L_W = p_T + t + R (0, 0, z_L) of each point's profile."""
     R = hand_eye.rotation
     p = np.asarray(tool_position, dtype=np.float64)
     if _jit.AVAILABLE and p.ndim == 2 and p.shape[1] == 3:
         out = np.empty(p.shape)
-        pc = np.ascontiguousarray(p)
-        t = np.asarray(hand_eye.translation, np.float64)
-        v = np.ascontiguousarray(z_l * R[:, 2])
-        # one pass, the same sums as below
-        run_points(lambda s: _jit.emitters(pc[s], t, v, out[s]), p.shape[0], threads)
+        _jit.emitters(np.ascontiguousarray(p), np.asarray(hand_eye.translation, np.float64),
+                      np.ascontiguousarray(z_l * R[:, 2]), out)   # one pass, same sums
         return out
     return p + hand_eye.translation + z_l * R[:, 2]
 
@@ -292,22 +288,6 @@ def _solve_spd6(G: np.ndarray, g: np.ndarray) -> np.ndarray:
                 acc -= A[i][j] * c[j]
             c[i] = acc / A[i][i]
     return np.stack(c, axis=1)
-
-
-#: below this many points a per-point kernel runs in the calling thread only
-_POINT_SPAN_MIN = 32768
-
-
-def run_points(fn, n: int, threads: int = 1) -> None:
-    """``fn(slice)`` over [0, n) in ``threads`` contiguous pieces (for compiled per-point
-    kernels, which release the GIL; each point is independent, so the result does not depend
-    on it); in this thread alone below ``_POINT_SPAN_MIN`` points."""
-    if threads > 1 and n >= _POINT_SPAN_MIN:
-        step = -(-n // threads)
-        _run_spans(lambda sp: fn(slice(*sp)), [(a, min(a + step, n)) for a in range(0, n, step)],
-                   threads)
-    else:
-        fn(slice(0, n))
 
 
 def _run_spans(run, spans, threads: int) -> None:
@@ -1001,7 +981,7 @@ def _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads,
 
     _run_spans(sep_run, _row_spans(n_rows, Cp, threads), threads)
     out = np.empty((r.size, 3))
-    run_points(lambda s: _jit.grid_to_points(N, OK, r[s], c[s], out[s]), r.size, threads)
+    _jit.grid_to_points(N, OK, r, c, out)
     return out, G, r, c
 
 
