@@ -344,7 +344,7 @@ def _dense_grid_jit(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k:
     """:func:`_dense_grid`'s layout with the compiled scatter, plus the existence mask E of
     the padded grid; the origin is the mean of a strided sample (float32 coordinates relative
     to it, so the grid differs from :func:`_dense_grid`'s by rounding only)."""
-    o = P[:: max(1, P.shape[0] // 65536)].mean(axis=0)     # any origin near the scan will do
+    o = P[:: max(1, P.shape[0] // 4096)].mean(axis=0)     # any origin near the scan will do
     p0, c0 = int(prof.min()), int(pix.min())
     r = prof - p0
     c = pix - c0
