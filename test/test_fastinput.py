@@ -15,6 +15,8 @@ from iabc_ros.jit import AVAILABLE
 from iabc_ros.nodes.fastinput import EncoderDecoder, ProfileDecoder
 from iabc_ros.online import AxisError, AxisMapper
 
+from test_pointcloud_fuzz import apply_mutations
+
 rclpy_ser = pytest.importorskip("rclpy.serialization")
 sensor_msgs = pytest.importorskip("sensor_msgs.msg")
 
@@ -115,21 +117,7 @@ def test_units_count_and_truncated_data_after_a_learnt_layout():
 def mutated(draw):
     raw = bytearray(cloud_bytes(height=draw(st.integers(1, 2)), width=draw(st.integers(1, 12)),
                                 seed=draw(st.integers(0, 3))))
-    for _ in range(draw(st.integers(1, 4))):
-        kind = draw(st.sampled_from(["flip", "cut", "insert", "u32"]))
-        if kind == "flip" and raw:
-            i = draw(st.integers(0, len(raw) - 1))
-            raw[i] = draw(st.integers(0, 255))
-        elif kind == "cut":
-            raw = raw[:draw(st.integers(0, len(raw)))]
-        elif kind == "insert":
-            i = draw(st.integers(0, len(raw)))
-            raw[i:i] = draw(st.binary(min_size=1, max_size=8))
-        elif kind == "u32" and len(raw) >= 8:
-            i = draw(st.integers(4, len(raw) - 4)) & ~3
-            raw[i:i + 4] = struct.pack("<I", draw(st.sampled_from(
-                [0, 1, 3, 4, 8, 12, 255, 2**16, 2**31 - 1, 2**32 - 1])))
-    return bytes(raw)
+    return apply_mutations(draw, raw, max_mutations=4)
 
 
 @needs_jit

@@ -144,11 +144,9 @@ def _valid_serialised(height: int, width: int, seed: int) -> bytes:
     return encode_xyz_cloud(1_700_000_000_000_000_000 + seed, "lds", height, width, xyz)
 
 
-@st.composite
-def mutated(draw):
-    raw = bytearray(_valid_serialised(draw(st.integers(0, 3)), draw(st.integers(0, 30)),
-                                      draw(st.integers(0, 5))))
-    for _ in range(draw(st.integers(1, 6))):
+def apply_mutations(draw, raw: bytearray, max_mutations: int = 6) -> bytes:
+    """1 … ``max_mutations`` random byte flips, cuts, insertions and u32 overwrites."""
+    for _ in range(draw(st.integers(1, max_mutations))):
         kind = draw(st.sampled_from(["flip", "cut", "insert", "u32"]))
         if kind == "flip" and raw:
             i = draw(st.integers(0, len(raw) - 1))
@@ -163,6 +161,13 @@ def mutated(draw):
             raw[i:i + 4] = struct.pack("<I", draw(st.sampled_from(
                 [0, 1, 3, 7, 8, 12, 255, 2**16, 2**31 - 1, 2**31, 2**32 - 1])))
     return bytes(raw)
+
+
+@st.composite
+def mutated(draw):
+    raw = bytearray(_valid_serialised(draw(st.integers(0, 3)), draw(st.integers(0, 30)),
+                                      draw(st.integers(0, 5))))
+    return apply_mutations(draw, raw)
 
 
 @settings(**SETTINGS)
