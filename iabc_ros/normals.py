@@ -1014,7 +1014,9 @@ def _separable_finish_jit(P, viewpoints, normals, G, r, c, m, k, md2, stride, la
         info["n_one_sided"] = int(np.count_nonzero(path != _jit.PATH_PAIRS))
         n_ref += int(np.count_nonzero(~np.isnan(NR[:, 0])))
     info["n_refined"] = int(n_ref)
-    V = np.ascontiguousarray(np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape))
+    V = np.asarray(viewpoints, dtype=np.float64)
+    if not (V.shape == P.shape and V.flags.c_contiguous and V.flags.writeable):
+        V = np.array(np.broadcast_to(V, P.shape), order="C")   # one kernel signature: writable, C
     has_e = laser_plane_normal is not None
     e = (np.asarray(laser_plane_normal, dtype=np.float64).reshape(3) if has_e else np.zeros(3))
     e = e / np.linalg.norm(e) if has_e else e

@@ -142,9 +142,11 @@ class ProfileDecoder:
 
         t = time.perf_counter()
         if self.fast:
-            k = np.zeros(4, np.uint8)
-            _extract_xz_f32(np.zeros(32, np.uint8), np.zeros(8, "<f4"), 0, k, k, 1, 2, 4, 3, 0,
-                            2, self.lim2)
+            # the live types: read-only views of the message bytes and of the layout key
+            raw = bytes(32)
+            key = np.frombuffer(bytes(4), np.uint8)
+            _extract_xz_f32(np.frombuffer(raw, np.uint8), np.frombuffer(raw, "<f4"), 0, key,
+                            np.full(4, 0xFF, np.uint8), 1, 2, 4, 3, 0, 2, self.lim2)
         return time.perf_counter() - t
 
     def decode(self, raw: bytes | bytearray | memoryview) -> MmProfile:
