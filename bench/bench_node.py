@@ -102,7 +102,7 @@ class Publisher:
         from rclpy.serialization import serialize_message
         from sensor_msgs.msg import JointState, PointCloud2, PointField
 
-        from iabc_ros.nodes.fastinput import _position_data
+        from iabc_ros.bagio import joint_state_cdr_with_offset
         from iabc_ros.nodes.qos import output_qos
 
         self.node = node
@@ -128,7 +128,7 @@ class Publisher:
         # raw: the serialised messages with the stamp (and the positions) patched in, as
         # cheap for this process as a C++ driver's publishing would be for the machine
         self.raw_js = bytearray(serialize_message(self.js))
-        self.js_pos_offset = _position_data(self.raw_js)
+        self.js_pos_offset = joint_state_cdr_with_offset(bytes(self.raw_js))[1]
 
     def _publish(self, k: int, t_ns: int, period: float) -> None:
         from iabc_ros.pointcloud import ns_to_stamp

@@ -50,6 +50,7 @@ __all__ = [
     "BagReport",
     "JointStateData",
     "decode_joint_state_cdr",
+    "joint_state_cdr_with_offset",
     "read_cell_bag",
     "write_cell_bag",
     "write_points_bag",
@@ -156,6 +157,12 @@ def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
     Raises:
         BagError: truncated or non-CDR data.
     """
+    return joint_state_cdr_with_offset(raw)[0]
+
+
+def joint_state_cdr_with_offset(raw: bytes | memoryview) -> tuple[JointStateData, int | None]:
+    """:func:`decode_joint_state_cdr`, plus the offset in ``raw`` of the first position
+    (None without positions): where a reader of same-layout messages finds them."""
     if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
         head = bytes(raw[:2]).hex() if len(raw) >= 2 else "too short"
         raise BagError(f"JointState is not plain CDR (encapsulation {head})")
@@ -187,7 +194,8 @@ def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
             text, pos = string(pos)
             names.append(text)
         seqs = []
-        for _ in range(3):
+        pos_offset = None
+        for q in range(3):
             pos = (pos + 3) & ~3
             (n,) = u32(body, pos)
             pos += 4
@@ -195,6 +203,8 @@ def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
                 seqs.append(np.zeros(0, np.float64))
                 continue
             pos = (pos + 7) & ~7
+            if q == 0:
+                pos_offset = 4 + pos
             if pos + 8 * n > end:
                 raise struct.error("sequence past the end")
             seqs.append(np.frombuffer(body, dtype=e + "f8", count=n, offset=pos)
@@ -204,7 +214,7 @@ def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
         raise BagError(f"truncated JointState CDR message ({len(raw)} bytes)") from None
     except UnicodeDecodeError as exc:
         raise BagError(f"JointState with a non-UTF-8 string: {exc}") from None
-    return JointStateData(sec * 1_000_000_000 + nanosec, frame_id, names, *seqs)
+    return JointStateData(sec * 1_000_000_000 + nanosec, frame_id, names, *seqs), pos_offset
 
 
 def _deserialize_cloud(raw: bytes | memoryview) -> Any:

@@ -20,7 +20,8 @@ import numpy as np
 
 from .jit import AVAILABLE, JIT_OPTIONS, njit
 
-__all__ = ["AVAILABLE", "fill_grid", "sorted_organised", "sample_spacing", "emitters", "row_tangents", "separable_rows", "window_cells", "grid_to_points",
+__all__ = ["AVAILABLE", "fill_grid", "sorted_organised", "sample_spacing", "emitters",
+           "row_tangents", "separable_rows", "window_cells", "grid_to_points",
            "fallback_and_orient", "PATH_PAIRS", "PATH_ONE_SIDED", "PATH_NONE"]
 
 #: Newton steps of the across neighbours' along-profile matching (normals._MATCH_NEWTON)

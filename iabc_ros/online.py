@@ -733,10 +733,9 @@ def warm_up_kernels() -> float:
     that the first block of a live stream is not slowed; returns the seconds it took."""
     t = time.perf_counter()
     if _JIT:
-        i0 = np.zeros(2, np.int64)
-        _scatter_clouds(np.zeros((1, 3)), np.zeros(1, np.int32), np.array([0, 1]),
-                        np.zeros(1, np.int64), np.array([0, 1]), np.zeros((1, 3), np.float32),
-                        i0[:1].copy())
+        one = np.array([0, 1], np.int64)
+        _scatter_clouds(np.zeros((1, 3)), np.zeros(1, np.int32), one, np.zeros(1, np.int64),
+                        one, np.zeros((1, 3), np.float32), np.zeros(1, np.int64))
     return time.perf_counter() - t
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..bagio import decode_joint_state_cdr
+from ..bagio import joint_state_cdr_with_offset
 from ..jit import AVAILABLE, JIT_OPTIONS, njit
 from ..pointcloud import FLOAT32, parse_profile
 from .cdr import decode_pointcloud2
@@ -36,7 +36,6 @@ _HEAD = struct.Struct("<iII").unpack_from
 _STAMP = struct.Struct("<iI").unpack_from
 _U32 = struct.Struct("<I").unpack_from
 _F64 = struct.Struct("<d").unpack_from
-_LAYOUT_TAIL = 16  # point_step, row_step, data length (u32 each) end the layout bytes
 
 
 @dataclass
@@ -112,6 +111,8 @@ class _Plan:
     xo: int
     zo: int
     n_data: int         # bytes of data
+    fid_raw: bytes      # the frame id as serialised (with its NUL)
+    frame_id: str
 
 
 class ProfileDecoder:
@@ -130,8 +131,6 @@ class ProfileDecoder:
         self.lim2 = float(limit_m) ** 2
         self.fast = bool(fast) and AVAILABLE
         self._plan: _Plan | None = None
-        self._fid_raw = b""
-        self._fid = ""
         self.n_fast = 0
         self.n_generic = 0
 
@@ -155,7 +154,7 @@ class ProfileDecoder:
             sec, nsec, n = _HEAD(raw, 4)
             pos = 4 + ((12 + n + 3) & ~3)      # the layout starts 4-aligned after frame_id
             if (pos + plan.key.shape[0] + plan.n_data <= len(raw)
-                    and raw[16:16 + n] == self._fid_raw):
+                    and raw[16:16 + n] == plan.fid_raw):
                 u8 = np.frombuffer(raw, dtype=np.uint8)
                 f = np.frombuffer(raw, dtype="<f4", count=len(raw) // 4)
                 ok, x, z, pix, far = _extract_xz_f32(u8, f, pos, plan.key, plan.mask,
@@ -164,7 +163,7 @@ class ProfileDecoder:
                                                      self.lim2)
                 if ok:
                     self.n_fast += 1
-                    return MmProfile(sec * 1_000_000_000 + nsec, self._fid, plan.height,
+                    return MmProfile(sec * 1_000_000_000 + nsec, plan.frame_id, plan.height,
                                      plan.width, x, z, pix, int(far))
         return self._generic(raw)
 
@@ -176,10 +175,6 @@ class ProfileDecoder:
         z_mm = prof.z_m * 1000.0
         far = int(np.count_nonzero(prof.x_m * prof.x_m + prof.z_m * prof.z_m > self.lim2))
         self._plan = self._make_plan(raw, msg) if self.fast else None
-        if self._plan is not None:
-            (n,) = struct.unpack_from("<I", raw, 12)
-            self._fid_raw = bytes(raw[16:16 + n])
-            self._fid = prof.frame_id
         return MmProfile(prof.stamp_ns, prof.frame_id, prof.height, prof.width, x_mm, z_mm,
                          prof.pixel, far)
 
@@ -196,7 +191,7 @@ class ProfileDecoder:
         if (int(fx.datatype) != FLOAT32 or int(fz.datatype) != FLOAT32
                 or (ps | rs | int(fx.offset) | int(fz.offset)) & 3):
             return None
-        (n,) = struct.unpack_from("<I", mv, 12)
+        (n,) = _U32(mv, 12)
         start = 4 + ((12 + n + 3) & ~3)
         end = int(msg.data_offset)           # the layout bytes end with the data length
         if end & 3 or end <= start:
@@ -206,7 +201,8 @@ class ProfileDecoder:
         if mask is None:
             return None
         return _Plan(key, mask, int(msg.height), int(msg.width), rs // 4, ps // 4,
-                     int(fx.offset) // 4, int(fz.offset) // 4, len(msg.data))
+                     int(fx.offset) // 4, int(fz.offset) // 4, len(msg.data),
+                     bytes(mv[16:16 + n]), str(msg.header.frame_id))
 
 
 
@@ -259,41 +255,14 @@ class EncoderDecoder:
             self.n_fast += 1
             return (sec * 1_000_000_000 + nsec,
                     (_F64(raw, i)[0], _F64(raw, j)[0], _F64(raw, k)[0]))
-        js = decode_joint_state_cdr(raw)
+        js, start = joint_state_cdr_with_offset(raw)
         pos = self.mapper.positions(js.name, js.position)
         self.n_generic += 1
         self._key = None
-        if raw[1] == 1:
-            start = _position_data(raw)
-            if start is not None:
-                idx = self.mapper.index(js.name)
-                self._key = bytes(raw[12:start])
-                self._len = len(raw)
-                self._offs = tuple(start + 8 * int(q) for q in idx)
+        if raw[1] == 1 and start is not None:         # little-endian, with positions
+            idx = self.mapper.index(js.name)
+            self._key = bytes(raw[12:start])
+            self._len = len(raw)
+            self._offs = tuple(start + 8 * int(q) for q in idx)
         return js.stamp_ns, pos
 
-
-def _position_data(raw: bytes | bytearray | memoryview) -> int | None:
-    """Offset in ``raw`` of a little-endian JointState's first position (after frame_id,
-    the names and the position count), or None if it has no positions."""
-    body = 4
-    pos = 8                                     # after the stamp, relative to the body
-
-    def skip_string(pos: int) -> int:
-        pos = (pos + 3) & ~3
-        (n,) = _U32(raw, body + pos)
-        return pos + 4 + n
-
-    pos = skip_string(pos)                      # frame_id
-    pos = (pos + 3) & ~3
-    (n_names,) = _U32(raw, body + pos)
-    pos += 4
-    for _ in range(n_names):
-        pos = skip_string(pos)
-    pos = (pos + 3) & ~3
-    (n,) = _U32(raw, body + pos)
-    pos += 4
-    if n == 0:
-        return None
-    pos = (pos + 7) & ~7
-    return body + pos
