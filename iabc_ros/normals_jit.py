@@ -2,12 +2,19 @@
 
 The same estimator as :func:`iabc_ros.normals._separable_chunk` (1-D geometric tangent fits
 along the profiles and across them, regressed to the centre) and as the 2-D fallback of
-sparse windows (:func:`iabc_ros.normals._window_kernel` with the height-field refit), written
-as one loop over grid cells in float64 scalars: no temporaries, no gathers, no GIL
-(``nogil``), so row spans run truly in parallel threads. The NumPy implementation stays the
-reference and the fallback where Numba is missing or ``IABC_NO_JIT=1`` is set
-(:mod:`iabc_ros.jit`); the two agree to float32 rounding except at the edges of gaps
-(``test/test_normals_jit.py``).
+sparse windows (:func:`iabc_ros.normals._window_kernel` with the height-field refit), in
+float64 scalars: no temporaries, no gathers, no GIL (``nogil``), so row spans run truly in
+parallel threads. The NumPy implementation stays the reference and the fallback where Numba
+is missing or ``IABC_NO_JIT=1`` is set (:mod:`iabc_ros.jit`); the two agree to float32
+rounding except at the edges of gaps (``test/test_normals_jit.py``).
+
+The tangent fits and the regressions (:func:`row_tangents`, :func:`separable_rows`) run
+column-wise over tiles of ``TILE`` columns of a grid row: per-column accumulators, one
+branch-free loop over contiguous columns per neighbour (selects instead of ``if``), which
+LLVM turns into SIMD, and unsigned column indices (a signed index costs a negative-index
+test on every load, which kept these loops scalar). Each cell's sums are formed in the same
+order as the cell-by-cell form they replaced, so the results are the same bits. Only the
+across neighbours' matching stays cell by cell (data-dependent columns).
 
 Grid layout (``normals._dense_grid``): ``G`` (3, rows + 2m, cols + 2k) float32 coordinates
 relative to the scan's mean, ``E`` (rows + 2m, cols + 2k) bool, True where a point exists;
@@ -42,164 +49,227 @@ def _unit(x, y, z):
     return x / ln, y / ln, z / ln
 
 
+#: columns per tile of the column-wise kernels (their per-column accumulators stay in L1)
+TILE = 64
+#: rows of a tile's accumulators (``_fit_*``): the first moments c (3) and the count, the
+#: tangent t and the frame m1, m2 (9), the moments S1 … S4, a0 … a2, b0 … b2 (10), and the
+#: results (tangent (3), precision)
+FIT_ROWS = 27
+
+
 @njit(**_JIT)
-def _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, min_pts, out):
-    """Unit tangent of a quadratic space curve through the centre and its ``n`` neighbours
-    (differences d, validity w in {0, 1}, signed offsets ``off``) — normals._tangent_fits for
-    one cell. ``planar``: (gx, gy, gz) is the laser plane's normal and the curve is planar
-    (one component), else it is the view direction (two components). Writes the tangent to
-    ``out[0:3]`` and returns its slope precision (0 = invalid)."""
-    cx = cy = cz = 0.0
-    cnt = 1.0
-    for j in range(n):
-        if w[j] > 0.0:
-            cx += off[j] * dx[j]
-            cy += off[j] * dy[j]
-            cz += off[j] * dz[j]
-            cnt += 1.0
-    ln = np.sqrt(cx * cx + cy * cy + cz * cz)
-    out[0] = out[1] = out[2] = 0.0
-    if not ln > 0.0:
-        return 0.0
-    tx, ty, tz = cx / ln, cy / ln, cz / ln
-    if planar:
-        m1x, m1y, m1z = gy * tz - gz * ty, gz * tx - gx * tz, gx * ty - gy * tx
-    else:
-        gt = gx * tx + gy * ty + gz * tz
-        m1x, m1y, m1z = gx - gt * tx, gy - gt * ty, gz - gt * tz
-    m1x, m1y, m1z = _unit(m1x, m1y, m1z)
-    m2x, m2y, m2z = ty * m1z - tz * m1y, tz * m1x - tx * m1z, tx * m1y - ty * m1x
-    S1 = S2 = S3 = S4 = 0.0
-    a0 = a1 = a2 = b0 = b1 = b2 = 0.0
-    for j in range(n):
-        if w[j] > 0.0:
-            s = (dx[j] * tx + dy[j] * ty + dz[j] * tz) * iL
-            ss = s * s
-            S1 += s
-            S2 += ss
-            S3 += ss * s
-            S4 += ss * ss
-            h = (dx[j] * m1x + dy[j] * m1y + dz[j] * m1z) * iL
-            a0 += h
-            a1 += h * s
-            a2 += h * ss
-            if not planar:
-                h = (dx[j] * m2x + dy[j] * m2y + dz[j] * m2z) * iL
-                b0 += h
-                b1 += h * s
-                b2 += h * ss
-    k0 = S2 * S4 - S3 * S3
-    k1 = S1 * S4 - S3 * S2
-    k2 = S1 * S3 - S2 * S2
-    det = cnt * k0 - S1 * k1 + S2 * k2
-    if not (cnt >= min_pts and det > 1e-9 * cnt * S2 * S4):
-        return 0.0
-    c1 = (cnt * (a1 * S4 - S3 * a2) - a0 * k1 + S2 * (S1 * a2 - a1 * S2)) / det
-    ox, oy, oz = tx + c1 * m1x, ty + c1 * m1y, tz + c1 * m1z
-    if not planar:
-        c2 = (cnt * (b1 * S4 - S3 * b2) - b0 * k1 + S2 * (S1 * b2 - b1 * S2)) / det
-        ox += c2 * m2x
-        oy += c2 * m2y
-        oz += c2 * m2z
-    lo = np.sqrt(ox * ox + oy * oy + oz * oz)
-    if not (np.isfinite(lo) and lo > 0.0):
-        return 0.0
-    out[0] = ox / lo
-    out[1] = oy / lo
-    out[2] = oz / lo
-    return det / max(cnt * S4 - S2 * S2, 1e-30)
+def _fit_frame(A, L, gx, gy, gz, planar):
+    """Stage 2 of the column-wise tangent fit (``normals._tangent_fits``: a quadratic space
+    curve through a cell and its neighbours) of ``L`` cells. ``A`` (FIT_ROWS, TILE): rows 0-3
+    hold the first moments Σ off·d and the count (stage 1, the caller's neighbour loop).
+    Writes the chord direction t and the frame m1, m2 (rows 4-12): m1 ⟂ t in the laser plane
+    (``planar``: (gx, gy, gz) is the plane's normal) or towards the view direction g; zeroes
+    the moments of stage 3 (rows 13-22: with s = d·t/L, h = d·m1/L, g = d·m2/L, S1 … S4 = Σ s …
+    s⁴, a0 … a2 = Σ h, h·s, h·s², b0 … b2 likewise of g)."""
+    for i in range(L):
+        cx = A[0, i]
+        cy = A[1, i]
+        cz = A[2, i]
+        ln = np.sqrt(cx * cx + cy * cy + cz * cz)
+        ux = cx / ln
+        uy = cy / ln
+        uz = cz / ln
+        if planar:
+            vx, vy, vz = gy * uz - gz * uy, gz * ux - gx * uz, gx * uy - gy * ux
+        else:
+            gt = gx * ux + gy * uy + gz * uz
+            vx, vy, vz = gx - gt * ux, gy - gt * uy, gz - gt * uz
+        lv = np.sqrt(vx * vx + vy * vy + vz * vz)
+        zl = lv == 0.0
+        vx = vx if zl else vx / lv
+        vy = vy if zl else vy / lv
+        vz = vz if zl else vz / lv
+        A[4, i] = ux
+        A[5, i] = uy
+        A[6, i] = uz
+        A[7, i] = vx
+        A[8, i] = vy
+        A[9, i] = vz
+        A[10, i] = uy * vz - uz * vy
+        A[11, i] = uz * vx - ux * vz
+        A[12, i] = ux * vy - uy * vx
+        for q in range(13, 23):
+            A[q, i] = 0.0
 
 
-@njit(inline="always", **_JIT)
-def _row_neighbours(G, E, r, c, k, md2, dx, dy, dz, w):
-    """Differences d (``dx``, ``dy``, ``dz``) of the ±k pixels of the cell's own profile
-    from it (offsets −k … −1, 1 … k) and their validity ``w`` (exists and within the
-    distance gate: 1, else 0)."""
-    x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
-    j = 0
-    for dc in range(-k, k + 1):
-        if dc == 0:
-            continue
-        ex = G[0, r, c + dc] - x0
-        ey = G[1, r, c + dc] - y0
-        ez = G[2, r, c + dc] - z0
-        w[j] = 1.0 if (E[r, c + dc] and ex * ex + ey * ey + ez * ez <= md2) else 0.0
-        dx[j] = ex
-        dy[j] = ey
-        dz[j] = ez
-        j += 1
+@njit(**_JIT)
+def _fit_solve(A, L, planar, min_pts):
+    """Stage 4 of the column-wise tangent fit (rows 13-22 of ``A`` hold the moments): the
+    quadratic fit's unit tangent at the centre to rows 23-25 and its slope precision to row 26
+    (0 where there are fewer than ``min_pts`` points, the fit is singular or not finite)."""
+    for i in range(L):
+        s1 = A[13, i]
+        s2 = A[14, i]
+        s3 = A[15, i]
+        s4 = A[16, i]
+        n0 = A[3, i]
+        k0 = s2 * s4 - s3 * s3
+        k1 = s1 * s4 - s3 * s2
+        k2 = s1 * s3 - s2 * s2
+        det = n0 * k0 - s1 * k1 + s2 * k2
+        a0, a1, a2 = A[17, i], A[18, i], A[19, i]
+        c1 = (n0 * (a1 * s4 - s3 * a2) - a0 * k1 + s2 * (s1 * a2 - a1 * s2)) / det
+        ox = A[4, i] + c1 * A[7, i]
+        oy = A[5, i] + c1 * A[8, i]
+        oz = A[6, i] + c1 * A[9, i]
+        if not planar:
+            b0, b1, b2 = A[20, i], A[21, i], A[22, i]
+            c2 = (n0 * (b1 * s4 - s3 * b2) - b0 * k1 + s2 * (s1 * b2 - b1 * s2)) / det
+            ox += c2 * A[10, i]
+            oy += c2 * A[11, i]
+            oz += c2 * A[12, i]
+        lo = np.sqrt(ox * ox + oy * oy + oz * oz)
+        cx, cy, cz = A[0, i], A[1, i], A[2, i]
+        good = ((cx * cx + cy * cy + cz * cz > 0.0) & (n0 >= min_pts)
+                & (det > 1e-9 * n0 * s2 * s4) & np.isfinite(lo) & (lo > 0.0))
+        A[26, i] = det / max(n0 * s4 - s2 * s2, 1e-30) if good else 0.0
+        A[23, i] = ox / lo if good else 0.0
+        A[24, i] = oy / lo if good else 0.0
+        A[25, i] = oz / lo if good else 0.0
 
 
 @njit(**_JIT)
 def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
     """Along-profile tangents of the grid rows [r0, r1): ``T`` (3, R, C) float64 unit
     tangents (0 where invalid) and ``PR`` (R, C) their precision (0 where invalid or the cell
-    is empty), for the real columns [k, C − k)."""
+    is empty), for the real columns [k, C − k).
+
+    The tangent fit of each cell's ±k pixels (distance-gated), column-wise over tiles of
+    ``TILE`` columns (:func:`_fit_frame`, :func:`_fit_solve`). The neighbours' differences are
+    recomputed from the float32 grid in both moment loops: storing them was ~20 ns per cell
+    slower."""
     C = G.shape[2]
-    n = 2 * k
-    dx = np.empty(n)
-    dy = np.empty(n)
-    dz = np.empty(n)
-    w = np.empty(n)
-    off = np.empty(n)
-    out = np.empty(3)
-    j = 0
-    for dc in range(-k, k + 1):
-        if dc != 0:
-            off[j] = dc
-            j += 1
+    A = np.empty((FIT_ROWS, TILE))
+    cx = A[0]
+    cy = A[1]
+    cz = A[2]
+    cnt = A[3]
+    tx = A[4]
+    ty = A[5]
+    tz = A[6]
+    m1x = A[7]
+    m1y = A[8]
+    m1z = A[9]
+    m2x = A[10]
+    m2y = A[11]
+    m2z = A[12]
+    S1 = A[13]
+    S2 = A[14]
+    S3 = A[15]
+    S4 = A[16]
+    a0 = A[17]
+    a1 = A[18]
+    a2 = A[19]
+    b0 = A[20]
+    b1 = A[21]
+    b2 = A[22]
     for r in range(r0, r1):
-        for c in range(k, C - k):
-            if not E[r, c]:
-                continue
-            _row_neighbours(G, E, r, c, k, md2, dx, dy, dz, w)
-            p = _tangent_fit(dx, dy, dz, w, off, n, gx, gy, gz, planar, iL, 5.0, out)
-            PR[r, c] = p
-            T[0, r, c] = out[0]
-            T[1, r, c] = out[1]
-            T[2, r, c] = out[2]
+        Xr = G[0, r]
+        Yr = G[1, r]
+        Zr = G[2, r]
+        Er = E[r]
+        for cs in range(k, C - k, TILE):
+            L = min(TILE, C - k - cs)
+            for i in range(L):
+                cx[i] = 0.0
+                cy[i] = 0.0
+                cz[i] = 0.0
+                cnt[i] = 1.0
+            for dc in range(-k, k + 1):
+                if dc == 0:
+                    continue
+                off = float(dc)
+                for i in range(L):
+                    c = np.uintp(cs + i)             # unsigned: no wraparound test
+                    q = np.uintp(cs + i + dc)
+                    ex = Xr[q] - Xr[c]
+                    ey = Yr[q] - Yr[c]
+                    ez = Zr[q] - Zr[c]
+                    ok = Er[q] & (ex * ex + ey * ey + ez * ez <= md2)
+                    cx[i] += off * ex if ok else 0.0
+                    cy[i] += off * ey if ok else 0.0
+                    cz[i] += off * ez if ok else 0.0
+                    cnt[i] += 1.0 if ok else 0.0
+            _fit_frame(A, L, gx, gy, gz, planar)
+            for dc in range(-k, k + 1):
+                if dc == 0:
+                    continue
+                for i in range(L):
+                    c = np.uintp(cs + i)
+                    q = np.uintp(cs + i + dc)
+                    ex = Xr[q] - Xr[c]
+                    ey = Yr[q] - Yr[c]
+                    ez = Zr[q] - Zr[c]
+                    ok = Er[q] & (ex * ex + ey * ey + ez * ez <= md2)
+                    s = (ex * tx[i] + ey * ty[i] + ez * tz[i]) * iL
+                    ss = s * s
+                    h = (ex * m1x[i] + ey * m1y[i] + ez * m1z[i]) * iL
+                    g = (ex * m2x[i] + ey * m2y[i] + ez * m2z[i]) * iL
+                    S1[i] += s if ok else 0.0
+                    S2[i] += ss if ok else 0.0
+                    S3[i] += ss * s if ok else 0.0
+                    S4[i] += ss * ss if ok else 0.0
+                    a0[i] += h if ok else 0.0
+                    a1[i] += h * s if ok else 0.0
+                    a2[i] += h * ss if ok else 0.0
+                    b0[i] += g if ok else 0.0
+                    b1[i] += g * s if ok else 0.0
+                    b2[i] += g * ss if ok else 0.0
+            _fit_solve(A, L, planar, 5.0)
+            for i in range(L):
+                c = cs + i
+                if Er[c]:
+                    PR[r, c] = A[26, i]
+                    T[0, r, c] = A[23, i]
+                    T[1, r, c] = A[24, i]
+                    T[2, r, c] = A[25, i]
+
+
+
+#: rows of a tile's regression sums (``_regress_*``): the tangent (3), the number of
+#: contributions, W0, St (3), Ws, Wss, S (3)
+REG_ROWS = 13
 
 
 @njit(**_JIT)
-def _regress(t0x, t0y, t0z, w0, tx, ty, tz, wt, ddx, ddy, ddz, n, ox, oy, oz, out):
-    """normals._regress_tangents for one cell: the weighted linear regression of the tangents
-    (t, weights wt, offsets d) and the centre's own t0 (weight w0) on s = d·unit(o), evaluated
-    at s = 0. Writes the (unnormalised) tangent to out[0:3]; returns the number of tangents
-    that contributed."""
-    ox, oy, oz = _unit(ox, oy, oz)
-    W0 = w0
-    cnt = 1 if w0 > 0.0 else 0
-    Stx, Sty, Stz = t0x * w0, t0y * w0, t0z * w0
-    Ws = 0.0
-    Wss = 0.0
-    Sx = 0.0
-    Sy = 0.0
-    Sz = 0.0
-    for j in range(n):
-        wj = wt[j]
-        if wj > 0.0:
-            s = ddx[j] * ox + ddy[j] * oy + ddz[j] * oz
-            ws = wj * s
-            W0 += wj
-            cnt += 1
-            Ws += ws
-            Wss += ws * s
-            Stx += wj * tx[j]
-            Sty += wj * ty[j]
-            Stz += wj * tz[j]
-            Sx += ws * tx[j]
-            Sy += ws * ty[j]
-            Sz += ws * tz[j]
-    den = W0 * Wss - Ws * Ws
-    if den > 1e-6 * W0 * Wss:
-        out[0] = Wss * Stx - Ws * Sx
-        out[1] = Wss * Sty - Ws * Sy
-        out[2] = Wss * Stz - Ws * Sz
-    else:
-        out[0] = Stx
-        out[1] = Sty
-        out[2] = Stz
-    return cnt
+def _regress_start(R, L, t0x, t0y, t0z, w0, o, DIR):
+    """Stage 1 of the column-wise regression of tangents on their offsets
+    (``normals._regress_tangents``) of ``L`` cells: ``DIR`` (3, TILE) the directions, made unit
+    (unchanged where 0) in place; cell i's own tangent ``t0*[o + i]`` with weight
+    ``w0[o + i]`` starts the sums in ``R`` (REG_ROWS, TILE) rows 3-12. The caller adds the
+    neighbours (tangent t, weight w > 0, offset d; s = d·DIR): W0 += w, count += 1, Ws += w·s,
+    Wss += w·s², St += w·t, S += w·s·t."""
+    for i in range(L):
+        c = np.uintp(o + i)
+        ux, uy, uz = _unit(DIR[0, i], DIR[1, i], DIR[2, i])
+        DIR[0, i] = ux
+        DIR[1, i] = uy
+        DIR[2, i] = uz
+        wc = w0[c]
+        R[3, i] = 1.0 if wc > 0.0 else 0.0
+        R[4, i] = wc
+        R[5, i] = t0x[c] * wc
+        R[6, i] = t0y[c] * wc
+        R[7, i] = t0z[c] * wc
+        for q in range(8, REG_ROWS):
+            R[q, i] = 0.0
+
+
+@njit(**_JIT)
+def _regress_end(R, L):
+    """Stage 3 of the column-wise regression: the regressed tangent at s = 0 (unnormalised; the
+    weighted mean where the offsets do not spread) to ``R`` rows 0-2."""
+    for i in range(L):
+        W0, Ws, Wss = R[4, i], R[8, i], R[9, i]
+        lin = W0 * Wss - Ws * Ws > 1e-6 * W0 * Wss
+        R[0, i] = Wss * R[5, i] - Ws * R[10, i] if lin else R[5, i]
+        R[1, i] = Wss * R[6, i] - Ws * R[11, i] if lin else R[6, i]
+        R[2, i] = Wss * R[7, i] - Ws * R[12, i] if lin else R[7, i]
 
 
 @njit(**_JIT)
@@ -209,47 +279,91 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
     through the neighbouring profiles' points at the centre's along-profile coordinate (linear
     interpolation, ``MATCH_NEWTON`` Newton steps beyond half a pixel), then the two
     precision-weighted regressions. Writes ``N`` (3, rows, cols) float32 (unnormalised) and
-    ``OK`` (rows, cols) bool (enough support; else the caller's 2-D fallback)."""
+    ``OK`` (rows, cols) bool (enough support; else the caller's 2-D fallback).
+
+    The matching runs cell by cell into the row buffer ``Q``; the across fits and the two
+    regressions run over tiles of ``TILE`` columns (:func:`_fit_frame`/:func:`_fit_solve`,
+    :func:`_regress_start`/:func:`_regress_end` around the neighbour loops)."""
     C = G.shape[2]
     n_cols = C - 2 * k
     na = 2 * m
     # per-row buffers: across tangents and their precision-weights of every column
     TC = np.zeros((3, C))
     WC = np.zeros(C)
-    # matched neighbours of every column: t (3), weight, d (3)
-    MT = np.zeros((C, na, 7))
-    qx = np.empty(na)
-    qy = np.empty(na)
-    qz = np.empty(na)
-    qw = np.empty(na)
+    # matched across neighbours of every column: t (3), weight, d (3), validity
+    Q = np.zeros((8, na, C))
+    A = np.empty((FIT_ROWS, TILE))
+    cx = A[0]
+    cy = A[1]
+    cz = A[2]
+    cnt = A[3]
+    tx = A[4]
+    ty = A[5]
+    tz = A[6]
+    m1x = A[7]
+    m1y = A[8]
+    m1z = A[9]
+    m2x = A[10]
+    m2y = A[11]
+    m2z = A[12]
+    S1 = A[13]
+    S2 = A[14]
+    S3 = A[15]
+    S4 = A[16]
+    a0 = A[17]
+    a1 = A[18]
+    a2 = A[19]
+    b0 = A[20]
+    b1 = A[21]
+    b2 = A[22]
+    DIR = np.empty((3, TILE))
+    RA = np.empty((REG_ROWS, TILE))
+    RB = np.empty((REG_ROWS, TILE))
+    nA = RA[3]
+    W0A = RA[4]
+    StxA = RA[5]
+    StyA = RA[6]
+    StzA = RA[7]
+    WsA = RA[8]
+    WssA = RA[9]
+    SxA = RA[10]
+    SyA = RA[11]
+    SzA = RA[12]
+    nB = RB[3]
+    W0B = RB[4]
+    StxB = RB[5]
+    StyB = RB[6]
+    StzB = RB[7]
+    WsB = RB[8]
+    WssB = RB[9]
+    SxB = RB[10]
+    SyB = RB[11]
+    SzB = RB[12]
     qo = np.empty(na)
-    qp = np.empty(na)
-    rtx = np.empty(2 * k)
-    rty = np.empty(2 * k)
-    rtz = np.empty(2 * k)
-    rw = np.empty(2 * k)
-    rdx = np.empty(2 * k)
-    rdy = np.empty(2 * k)
-    rdz = np.empty(2 * k)
-    ttx = np.empty(na)
-    tty = np.empty(na)
-    ttz = np.empty(na)
-    tw = np.empty(na)
-    out = np.empty(3)
-    ta = np.empty(3)
-    tb = np.empty(3)
+    j = 0
+    for dp in range(-m, m + 1):
+        if dp != 0:
+            qo[j] = dp
+            j += 1
     for rr in range(r0, r1):
         r = rr + m
+        Er = E[r]
+        Xr = G[0, r]
+        Yr = G[1, r]
+        Zr = G[2, r]
         for c in range(C):
             TC[0, c] = 0.0
             TC[1, c] = 0.0
             TC[2, c] = 0.0
             WC[c] = 0.0
-        # pass 1: matched across neighbours and the across tangent of every column
+        # pass 1: matched across neighbours of every column
         for c in range(k, C - k):
-            if not E[r, c]:
+            if not Er[c]:
+                for j in range(na):
+                    Q[3, j, c] = 0.0
+                    Q[7, j, c] = 0.0
                 continue
-            x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
+            x0, y0, z0 = Xr[c], Yr[c], Zr[c]
             okt = PR[r, c] > 0.0
             tcx, tcy, tcz = T[0, r, c], T[1, r, c], T[2, r, c]
             j = 0
@@ -257,12 +371,8 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                 if dp == 0:
                     continue
                 pr = r + dp
-                qo[j] = dp
-                qw[j] = 0.0
-                qp[j] = 0.0
-                MT[c, j, 0] = 0.0
-                MT[c, j, 1] = 0.0
-                MT[c, j, 2] = 0.0
+                qx = qy = qz = qw = qp = 0.0
+                mx = my = mz = 0.0
                 c0 = c
                 c1 = c
                 f = 0.0
@@ -335,73 +445,169 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                     ey = G[1, pr, c0] + (G[1, pr, c1] - G[1, pr, c0]) * f - y0
                     ez = G[2, pr, c0] + (G[2, pr, c1] - G[2, pr, c0]) * f - z0
                     if ex * ex + ey * ey + ez * ez <= md2:
-                        qx[j] = ex
-                        qy[j] = ey
-                        qz[j] = ez
-                        qw[j] = 1.0
+                        qx = ex
+                        qy = ey
+                        qz = ez
+                        qw = 1.0
                         p0 = PR[pr, c0]
                         p1 = PR[pr, c1]
                         if p0 > 0.0 and p1 > 0.0:
-                            qp[j] = p0 + (p1 - p0) * f
-                        MT[c, j, 0] = T[0, pr, c0] + (T[0, pr, c1] - T[0, pr, c0]) * f
-                        MT[c, j, 1] = T[1, pr, c0] + (T[1, pr, c1] - T[1, pr, c0]) * f
-                        MT[c, j, 2] = T[2, pr, c0] + (T[2, pr, c1] - T[2, pr, c0]) * f
-                if qw[j] == 0.0:
-                    qx[j] = 0.0
-                    qy[j] = 0.0
-                    qz[j] = 0.0
-                MT[c, j, 3] = qp[j] * qw[j]
-                MT[c, j, 4] = qx[j]
-                MT[c, j, 5] = qy[j]
-                MT[c, j, 6] = qz[j]
+                            qp = p0 + (p1 - p0) * f
+                        mx = T[0, pr, c0] + (T[0, pr, c1] - T[0, pr, c0]) * f
+                        my = T[1, pr, c0] + (T[1, pr, c1] - T[1, pr, c0]) * f
+                        mz = T[2, pr, c0] + (T[2, pr, c1] - T[2, pr, c0]) * f
+                Q[0, j, c] = mx
+                Q[1, j, c] = my
+                Q[2, j, c] = mz
+                Q[3, j, c] = qp * qw
+                Q[4, j, c] = qx
+                Q[5, j, c] = qy
+                Q[6, j, c] = qz
+                Q[7, j, c] = qw
                 j += 1
-            p = _tangent_fit(qx, qy, qz, qw, qo, na, gx, gy, gz, False, iL, 3.0, out)
-            TC[0, c] = out[0]
-            TC[1, c] = out[1]
-            TC[2, c] = out[2]
-            WC[c] = p
+        # the across tangents of every column: the column-wise tangent fit (as in
+        # row_tangents) of the matched neighbours
+        for cs in range(k, C - k, TILE):
+            L = min(TILE, C - k - cs)
+            for i in range(L):
+                cx[i] = 0.0
+                cy[i] = 0.0
+                cz[i] = 0.0
+                cnt[i] = 1.0
+            for j in range(na):
+                off = qo[j]
+                for i in range(L):
+                    q = np.uintp(cs + i)
+                    ok = Q[7, j, q] > 0.0
+                    cx[i] += off * Q[4, j, q] if ok else 0.0
+                    cy[i] += off * Q[5, j, q] if ok else 0.0
+                    cz[i] += off * Q[6, j, q] if ok else 0.0
+                    cnt[i] += 1.0 if ok else 0.0
+            _fit_frame(A, L, gx, gy, gz, False)
+            for j in range(na):
+                for i in range(L):
+                    q = np.uintp(cs + i)
+                    ok = Q[7, j, q] > 0.0
+                    ex = Q[4, j, q]
+                    ey = Q[5, j, q]
+                    ez = Q[6, j, q]
+                    s = (ex * tx[i] + ey * ty[i] + ez * tz[i]) * iL
+                    ss = s * s
+                    h = (ex * m1x[i] + ey * m1y[i] + ez * m1z[i]) * iL
+                    g = (ex * m2x[i] + ey * m2y[i] + ez * m2z[i]) * iL
+                    S1[i] += s if ok else 0.0
+                    S2[i] += ss if ok else 0.0
+                    S3[i] += ss * s if ok else 0.0
+                    S4[i] += ss * ss if ok else 0.0
+                    a0[i] += h if ok else 0.0
+                    a1[i] += h * s if ok else 0.0
+                    a2[i] += h * ss if ok else 0.0
+                    b0[i] += g if ok else 0.0
+                    b1[i] += g * s if ok else 0.0
+                    b2[i] += g * ss if ok else 0.0
+            _fit_solve(A, L, False, 3.0)
+            for i in range(L):
+                c = cs + i
+                e = Er[c]
+                TC[0, c] = A[23, i] if e else 0.0
+                TC[1, c] = A[24, i] if e else 0.0
+                TC[2, c] = A[25, i] if e else 0.0
+                WC[c] = A[26, i] if e else 0.0
         # pass 2: the two regressions and the normal
-        for c in range(k, C - k):
-            cc = c - k
-            OK[rr, cc] = False
-            if not E[r, c]:
-                continue
+        for cs in range(k, C - k, TILE):
+            L = min(TILE, C - k - cs)
+            for i in range(L):
+                c = np.uintp(cs + i)
+                DIR[0, i] = TC[0, c]
+                DIR[1, i] = TC[1, c]
+                DIR[2, i] = TC[2, c]
             # the ±k neighbours along the profile (distance-gated): their across tangents
-            _row_neighbours(G, E, r, c, k, md2, rdx, rdy, rdz, rw)
-            bx, by, bz = TC[0, c], TC[1, c], TC[2, c]
-            j = 0
+            dx_ = DIR[0]
+            dy_ = DIR[1]
+            dz_ = DIR[2]
             for dc in range(-k, k + 1):
                 if dc == 0:
                     continue
-                wr = rw[j]
-                wj = wr * WC[c + dc]
-                rw[j] = wj
-                rtx[j] = TC[0, c + dc]
-                rty[j] = TC[1, c + dc]
-                rtz[j] = TC[2, c + dc]
-                rdx[j] *= wr
-                rdy[j] *= wr
-                rdz[j] *= wr
-                bx += rtx[j] * wj
-                by += rty[j] * wj
-                bz += rtz[j] * wj
-                j += 1
+                for i in range(L):
+                    c = np.uintp(cs + i)
+                    q = np.uintp(cs + i + dc)
+                    ex = Xr[q] - Xr[c]
+                    ey = Yr[q] - Yr[c]
+                    ez = Zr[q] - Zr[c]
+                    wr = 1.0 if (Er[q] & (ex * ex + ey * ey + ez * ez <= md2)) else 0.0
+                    wj = wr * WC[q]
+                    dx_[i] += TC[0, q] * wj
+                    dy_[i] += TC[1, q] * wj
+                    dz_[i] += TC[2, q] * wj
+            # regression A: the matched neighbours' row tangents, along the across direction
+            _regress_start(RA, L, T[0, r], T[1, r], T[2, r], PR[r], cs, DIR)
             for j in range(na):
-                ttx[j] = MT[c, j, 0]
-                tty[j] = MT[c, j, 1]
-                ttz[j] = MT[c, j, 2]
-                tw[j] = MT[c, j, 3]
-                qx[j] = MT[c, j, 4]
-                qy[j] = MT[c, j, 5]
-                qz[j] = MT[c, j, 6]
-            n_a = _regress(T[0, r, c], T[1, r, c], T[2, r, c], PR[r, c], ttx, tty, ttz, tw,
-                           qx, qy, qz, na, bx, by, bz, ta)
-            n_b = _regress(TC[0, c], TC[1, c], TC[2, c], WC[c], rtx, rty, rtz, rw,
-                           rdx, rdy, rdz, 2 * k, ta[0], ta[1], ta[2], tb)
-            N[0, rr, cc] = ta[1] * tb[2] - ta[2] * tb[1]
-            N[1, rr, cc] = ta[2] * tb[0] - ta[0] * tb[2]
-            N[2, rr, cc] = ta[0] * tb[1] - ta[1] * tb[0]
-            OK[rr, cc] = n_a >= SEP_MIN_ROWS and n_b >= SEP_MIN_COLS
+                for i in range(L):
+                    q = np.uintp(cs + i)
+                    wj = Q[3, j, q]
+                    ok = wj > 0.0
+                    s = Q[4, j, q] * dx_[i] + Q[5, j, q] * dy_[i] + Q[6, j, q] * dz_[i]
+                    ws = wj * s
+                    nx = Q[0, j, q]
+                    ny = Q[1, j, q]
+                    nz = Q[2, j, q]
+                    nA[i] += 1.0 if ok else 0.0
+                    W0A[i] += wj if ok else 0.0
+                    StxA[i] += wj * nx if ok else 0.0
+                    StyA[i] += wj * ny if ok else 0.0
+                    StzA[i] += wj * nz if ok else 0.0
+                    WsA[i] += ws if ok else 0.0
+                    WssA[i] += ws * s if ok else 0.0
+                    SxA[i] += ws * nx if ok else 0.0
+                    SyA[i] += ws * ny if ok else 0.0
+                    SzA[i] += ws * nz if ok else 0.0
+            _regress_end(RA, L)
+            # regression B: the row neighbours' across tangents, along the regressed A
+            for i in range(L):
+                dx_[i] = RA[0, i]
+                dy_[i] = RA[1, i]
+                dz_[i] = RA[2, i]
+            _regress_start(RB, L, TC[0], TC[1], TC[2], WC, cs, DIR)
+            for dc in range(-k, k + 1):
+                if dc == 0:
+                    continue
+                for i in range(L):
+                    c = np.uintp(cs + i)
+                    q = np.uintp(cs + i + dc)
+                    ex = Xr[q] - Xr[c]
+                    ey = Yr[q] - Yr[c]
+                    ez = Zr[q] - Zr[c]
+                    wr = 1.0 if (Er[q] & (ex * ex + ey * ey + ez * ez <= md2)) else 0.0
+                    wj = wr * WC[q]
+                    ok = wj > 0.0
+                    s = (ex * wr) * dx_[i] + (ey * wr) * dy_[i] + (ez * wr) * dz_[i]
+                    ws = wj * s
+                    nx = TC[0, q]
+                    ny = TC[1, q]
+                    nz = TC[2, q]
+                    nB[i] += 1.0 if ok else 0.0
+                    W0B[i] += wj if ok else 0.0
+                    StxB[i] += wj * nx if ok else 0.0
+                    StyB[i] += wj * ny if ok else 0.0
+                    StzB[i] += wj * nz if ok else 0.0
+                    WsB[i] += ws if ok else 0.0
+                    WssB[i] += ws * s if ok else 0.0
+                    SxB[i] += ws * nx if ok else 0.0
+                    SyB[i] += ws * ny if ok else 0.0
+                    SzB[i] += ws * nz if ok else 0.0
+            _regress_end(RB, L)
+            for i in range(L):
+                c = cs + i
+                cc = c - k
+                if not Er[c]:
+                    OK[rr, cc] = False
+                    continue
+                ax, ay, az = RA[0, i], RA[1, i], RA[2, i]
+                bx, by, bz = RB[0, i], RB[1, i], RB[2, i]
+                N[0, rr, cc] = ay * bz - az * by
+                N[1, rr, cc] = az * bx - ax * bz
+                N[2, rr, cc] = ax * by - ay * bx
+                OK[rr, cc] = RA[3, i] >= SEP_MIN_ROWS and RB[3, i] >= SEP_MIN_COLS
 
 
 @njit(**_JIT)
