@@ -5,8 +5,8 @@
     .venv/bin/python bench/bench_node.py --json out.json
 
 Starts ``compensation_node`` as a subprocess, publishes synthetic laser profiles (a gently
-curved surface under an ``--pixels``-pixel sensor moving at 20 mm/s; every 10th pixel
-invalid) and encoder samples at ``--rate`` Hz in real time from this process (each
+curved surface under an ``--pixels``-pixel sensor sweeping at 20 mm/s across its laser
+line, as a planned scan does; every 10th pixel invalid) and encoder samples at ``--rate`` Hz in real time from this process (each
 profile is stamped 0.5 ms before the encoder sample published with it, as a triggered
 sensor would be), reads the node's ``~/status`` every second, then stops the node with
 SIGINT (its exit status must be 0) and prints:
@@ -35,6 +35,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import signal
 import struct
 import subprocess
@@ -86,6 +87,29 @@ def wait_matched(pub_profiles, pub_encoders, timeout: float = 30.0) -> bool:
     return False
 
 
+#: the synthetic scan: a straight sweep at this speed (m/s; the encoders publish metres) ...
+SWEEP_SPEED = 0.020
+#: ... at this machine Z (m): the surface near the middle of the measuring range
+SWEEP_Z = 0.140
+
+
+def sweep_direction(calibration: Path) -> np.ndarray:
+    """(3,) unit horizontal direction across the laser line of ``calibration``'s hand-eye
+    (:func:`iabc_ros.simulate.laser_axes_in_workpiece`), the direction planned scans sweep in.
+    A sweep along the line would lay successive profiles on top of each other, shifted along
+    it by about a pixel: a degenerate scan, and the slowest case of the normals' matching."""
+    from iabc_ros.calibfile import load_calibration
+    from iabc_ros.simulate import laser_axes_in_workpiece
+
+    return laser_axes_in_workpiece(load_calibration(calibration).hand_eye)[1]
+
+
+def sweep_position(t_s: float, across: np.ndarray) -> tuple[float, float, float]:
+    """Axis positions (m) ``t_s`` seconds into the synthetic sweep along ``across``."""
+    d = SWEEP_SPEED * t_s
+    return (float(d * across[0]), float(d * across[1]), SWEEP_Z + float(d * across[2]))
+
+
 def synthetic_profile(k: int, pixels: int) -> tuple[np.ndarray, np.ndarray]:
     """(x_s, z_s) metres of profile k: a gently curved surface, every 10th pixel NaN."""
     x = np.linspace(-7.5e-3, 7.5e-3, pixels)
@@ -98,7 +122,7 @@ class Publisher:
     """Profiles + encoders at a fixed rate from this process (rclpy)."""
 
     def __init__(self, node, pixels: int, profile_topic: str, encoder_topic: str,
-                 raw: bool = True) -> None:
+                 across: np.ndarray, raw: bool = True) -> None:
         from rclpy.serialization import serialize_message
         from sensor_msgs.msg import JointState, PointCloud2, PointField
 
@@ -107,6 +131,7 @@ class Publisher:
 
         self.node = node
         self.pixels = pixels
+        self.across = across
         self.raw = raw
         self.pub_p = node.create_publisher(PointCloud2, profile_topic, output_qos(1000))
         self.pub_e = node.create_publisher(JointState, encoder_topic, output_qos(1000))
@@ -134,7 +159,7 @@ class Publisher:
         from iabc_ros.pointcloud import ns_to_stamp
 
         sec, nsec = ns_to_stamp(t_ns)
-        pos = (0.020 * k * period, 0.0, 0.140)
+        pos = sweep_position(k * period, self.across)
         psec, pnsec = ns_to_stamp(t_ns - 500_000)
         if self.raw:
             struct.pack_into("<iI", self.raw_js, 4, sec, nsec)
@@ -165,7 +190,7 @@ class Publisher:
         # one encoder sample before the first profile, so that every profile has a pose
         sec, nsec = ns_to_stamp(ros0 - int(period * 1e9))
         self.js.header.stamp.sec, self.js.header.stamp.nanosec = sec, nsec
-        self.js.position = [-0.020 * period, 0.0, 0.140]
+        self.js.position = list(sweep_position(-period, self.across))
         self.pub_e.publish(self.js)
         k = 0
         for k in range(n):
@@ -195,6 +220,7 @@ def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400, thre
     from iabc_ros.compensate import warm_up_kernels
 
     cal = load_calibration(calibration)
+    across = sweep_direction(calibration)
     warm_up_kernels()        # the node does this at start-up too; not part of the figure
     out = {}
     modes = [("hand_eye_only", False)] + ([("error_model", True)] if cal.model is not None
@@ -204,7 +230,7 @@ def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400, thre
             lambda p, u=use_model: compensate_cell_points(p, cal, use_error_model=u, threads=threads),
             max_block=200)
         for k in range(n_profiles + 1):
-            comp.push_encoder(k * 1_000_000, (0.020 * k * 1e-3, 0.0, 0.140))
+            comp.push_encoder(k * 1_000_000, sweep_position(k * 1e-3, across))
         profs = []
         for k in range(n_profiles):
             x, z = synthetic_profile(k, pixels)
@@ -275,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
 
             node.create_subscription(String, "/iabc_compensation/status", on_status, 10)
             pub = Publisher(node, a.pixels, "/lds/profile", "/axes/joint_states",
-                            raw=not a.rclpy_messages)
+                            sweep_direction(cal), raw=not a.rclpy_messages)
             ex = SingleThreadedExecutor()
             ex.add_node(node)
             th = spin_in_thread(ex)
@@ -358,7 +384,17 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         a.json.write_text(json.dumps(result, indent=2))
     print("JSON " + json.dumps(result))
+    tidy_tmp(tmp, rc == 0)
     return 0 if result["keeps_up"] and rc == 0 else 1
+
+
+def tidy_tmp(tmp: Path, ok: bool) -> None:
+    """Remove the run's temporary directory (node log, default calibration), or keep it and
+    say where it is when the node failed."""
+    if ok:
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        print(f"kept {tmp} (the node's log is there)")
 
 
 if __name__ == "__main__":

@@ -50,8 +50,8 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from bench_node import (hand_eye_only_calibration, machine, synthetic_profile,  # noqa: E402
-                        wait_matched)
+from bench_node import (hand_eye_only_calibration, machine, sweep_direction,  # noqa: E402
+                        sweep_position, synthetic_profile, tidy_tmp, wait_matched)
 
 
 def rss_mb(pid: int) -> tuple[float, float]:
@@ -151,7 +151,7 @@ def listen_main(argv: list[str]) -> int:
 
 # ----------------------------------------------------------------------------- publisher
 class Publisher:
-    def __init__(self, node, pixels: int) -> None:
+    def __init__(self, node, pixels: int, across: np.ndarray) -> None:
         from rclpy.serialization import deserialize_message
         from sensor_msgs.msg import JointState, PointCloud2
 
@@ -163,6 +163,7 @@ class Publisher:
         self.pub_e = node.create_publisher(JointState, "/axes/joint_states", output_qos(2000))
         self.encode = encode_xyz_cloud
         self.names = ("x", "y", "z")
+        self.across = across
         ref = JointState(name=list(self.names), position=[0.1, 0.0, 0.14])
         ref.header.stamp.sec, ref.header.stamp.nanosec = 12, 34
         mine = joint_state_cdr(12_000_000_034, self.names, (0.1, 0.0, 0.14))
@@ -185,7 +186,7 @@ class Publisher:
         t0 = time.monotonic()
         late_max = 0.0
         self.pub_e.publish(joint_state_cdr(ros0 - int(period * 1e9), self.names,
-                                           (-0.020 * period, 0.0, 0.140)))
+                                           sweep_position(-period, self.across)))
         k = -1
         for k in range(n):
             if stop.is_set():
@@ -198,7 +199,7 @@ class Publisher:
                 late_max = max(late_max, -d)
             t_ns = ros0 + int(k * period * 1e9)
             self.pub_e.publish(joint_state_cdr(t_ns, self.names,
-                                               (0.020 * k * period, 0.0, 0.140)))
+                                               sweep_position(k * period, self.across)))
             # stamped 0.5 ms before its encoder sample, on the schedule (the end-to-end
             # latency therefore includes any lateness of this publisher)
             self.pub_p.publish(self.encode(t_ns - 500_000, "lds", 1, self.pixels,
@@ -293,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
                 statuses.append(d)
 
             node.create_subscription(String, "/iabc_compensation/status", on_status, 10)
-            pub = Publisher(node, a.pixels)
+            pub = Publisher(node, a.pixels, sweep_direction(cal))
             ex = SingleThreadedExecutor()
             ex.add_node(node)
             th = spin_in_thread(ex)
@@ -346,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     _print(result)
     if a.json:
         a.json.write_text(json.dumps(result, indent=1))
+    tidy_tmp(tmp, bool(result.get("ok")))
     return 0 if result.get("ok") else 1
 
 
