@@ -273,6 +273,91 @@ def _regress_end(R, L):
 
 
 @njit(**_JIT)
+def _match_newton(G, E, pr, c, x0, y0, z0, tcx, tcy, tcz, delta, n_cols):
+    """The match of cell c (centre (x0, y0, z0), row tangent t) on grid row ``pr`` where the
+    first estimate ``delta`` (pixels along the row) is beyond half a pixel: ``MATCH_NEWTON``
+    Newton steps on the linear interpolation, stopping at the edge of a gap. Returns
+    (ok, c0, c1, f): the matched point is G[:, pr, c0] + (G[:, pr, c1] − G[:, pr, c0])·f."""
+    C = G.shape[2]
+    c0 = c
+    c1 = c
+    f = 0.0
+    uu = 0.0
+    st = 1.0
+    dl = delta
+    ok = True
+    for it in range(MATCH_NEWTON + 1):
+        ok = abs(dl) <= n_cols
+        if not ok:
+            break
+        j0 = int(np.floor(dl))
+        c0 = c + j0
+        if c0 < 0 or c0 + 1 >= C:
+            ok = False
+            break
+        c1 = c0 + 1
+        f = dl - j0
+        vx = G[0, pr, c0] + (G[0, pr, c1] - G[0, pr, c0]) * f
+        vy = G[1, pr, c0] + (G[1, pr, c1] - G[1, pr, c0]) * f
+        vz = G[2, pr, c0] + (G[2, pr, c1] - G[2, pr, c0]) * f
+        uu = (vx - x0) * tcx + (vy - y0) * tcy + (vz - z0) * tcz
+        st = ((G[0, pr, c1] - G[0, pr, c0]) * tcx + (G[1, pr, c1] - G[1, pr, c0]) * tcy
+              + (G[2, pr, c1] - G[2, pr, c0]) * tcz)
+        if it < MATCH_NEWTON:
+            if E[pr, c0] and E[pr, c1]:
+                dl = dl - uu / st
+            elif E[pr, c0]:          # a gap ahead: stop at its edge
+                dl = float(j0)
+            elif E[pr, c1]:
+                dl = float(j0 + 1)
+            else:
+                ok = False
+                break
+    if not ok:
+        return False, c0, c1, f
+    # on a pixel to rounding (the edge of a gap): that pixel alone
+    tol = 1e-6 * (1.0 + abs(dl))
+    if f > 1.0 - tol:
+        c0 = c1
+        f = 0.0
+    elif f < tol:
+        c1 = c0
+        f = 0.0
+    if c1 == c0 and E[pr, c0]:
+        uu = ((G[0, pr, c0] - x0) * tcx + (G[1, pr, c0] - y0) * tcy
+              + (G[2, pr, c0] - z0) * tcz)
+        cb = c0 + 1 if (c0 + 1 < C and E[pr, c0 + 1]) else c0 - 1
+        st = ((G[0, pr, cb] - G[0, pr, c0]) * tcx + (G[1, pr, cb] - G[1, pr, c0]) * tcy
+              + (G[2, pr, cb] - G[2, pr, c0]) * tcz)
+        ok = cb >= 0 and E[pr, cb] and abs(uu) <= 0.5 * abs(st)
+    else:
+        ok = E[pr, c0] and E[pr, c1] and abs(uu) <= 0.5 * abs(st)
+    return ok, c0, c1, f
+
+
+@njit(**_JIT)
+def _match_point(G, T, PR, pr, c0, c1, f, x0, y0, z0, md2, Q, j, c):
+    """Writes the matched neighbour j of cell c (:func:`_match_newton`) to ``Q[:, j, c]`` if
+    it is within the distance gate: its row tangent and precision (interpolated; the
+    precision 0 unless both ends have one), its offset from the centre and validity 1."""
+    ex = G[0, pr, c0] + (G[0, pr, c1] - G[0, pr, c0]) * f - x0
+    ey = G[1, pr, c0] + (G[1, pr, c1] - G[1, pr, c0]) * f - y0
+    ez = G[2, pr, c0] + (G[2, pr, c1] - G[2, pr, c0]) * f - z0
+    if not ex * ex + ey * ey + ez * ez <= md2:
+        return
+    p0 = PR[pr, c0]
+    p1 = PR[pr, c1]
+    Q[0, j, c] = T[0, pr, c0] + (T[0, pr, c1] - T[0, pr, c0]) * f
+    Q[1, j, c] = T[1, pr, c0] + (T[1, pr, c1] - T[1, pr, c0]) * f
+    Q[2, j, c] = T[2, pr, c0] + (T[2, pr, c1] - T[2, pr, c0]) * f
+    Q[3, j, c] = p0 + (p1 - p0) * f if (p0 > 0.0 and p1 > 0.0) else 0.0
+    Q[4, j, c] = ex
+    Q[5, j, c] = ey
+    Q[6, j, c] = ez
+    Q[7, j, c] = 1.0
+
+
+@njit(**_JIT)
 def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
     """Separable normals of the real grid rows [r0, r1) (grid rows r0 + m …) from the row
     tangents ``T``/``PR`` (:func:`row_tangents`, needed on rows r0 … r1 + 2m): across curves
@@ -290,8 +375,9 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
     # per-row buffers: across tangents and their precision-weights of every column
     TC = np.zeros((3, C))
     WC = np.zeros(C)
-    # matched across neighbours of every column: t (3), weight, d (3), validity
-    Q = np.zeros((8, na, C))
+    # matched across neighbours of every column: row tangent t (3), its weight, offset d (3),
+    # validity, the first estimate of the match (pixels along the row), Newton needed
+    Q = np.zeros((10, na, C))
     A = np.empty((FIT_ROWS, TILE))
     cx = A[0]
     cy = A[1]
@@ -351,120 +437,106 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
         Xr = G[0, r]
         Yr = G[1, r]
         Zr = G[2, r]
+        Tr0 = T[0, r]
+        Tr1 = T[1, r]
+        Tr2 = T[2, r]
+        PRr = PR[r]
         for c in range(C):
             TC[0, c] = 0.0
             TC[1, c] = 0.0
             TC[2, c] = 0.0
             WC[c] = 0.0
-        # pass 1: matched across neighbours of every column
-        for c in range(k, C - k):
-            if not Er[c]:
-                for j in range(na):
-                    Q[3, j, c] = 0.0
-                    Q[7, j, c] = 0.0
-                continue
-            x0, y0, z0 = Xr[c], Yr[c], Zr[c]
-            okt = PR[r, c] > 0.0
-            tcx, tcy, tcz = T[0, r, c], T[1, r, c], T[2, r, c]
-            j = 0
-            for dp in range(-m, m + 1):
-                if dp == 0:
-                    continue
-                pr = r + dp
-                qx = qy = qz = qw = qp = 0.0
-                mx = my = mz = 0.0
-                c0 = c
-                c1 = c
-                f = 0.0
-                uu = 0.0
-                st = 1.0
-                delta = 0.0
-                ok = okt and E[pr, c] and E[pr, c + 1] and E[pr, c - 1]
-                if ok:
-                    u = ((G[0, pr, c] - x0) * tcx + (G[1, pr, c] - y0) * tcy
-                         + (G[2, pr, c] - z0) * tcz)
-                    st = 0.5 * ((G[0, pr, c + 1] - G[0, pr, c - 1]) * tcx
-                                + (G[1, pr, c + 1] - G[1, pr, c - 1]) * tcy
-                                + (G[2, pr, c + 1] - G[2, pr, c - 1]) * tcz)
+        # pass 1: the matched across neighbours of every column (Q). The first estimate and
+        # the matches within half a pixel of the cell's own column column-wise, in three
+        # short branch-free loops (as one loop, LLVM left it scalar); the matches beyond
+        # (Q row 9) by Newton steps, cell by cell
+        for cs in range(k, C - k, TILE):
+            L = min(TILE, C - k - cs)
+            for j in range(na):
+                pr = r + int(qo[j])
+                Xp = G[0, pr]
+                Yp = G[1, pr]
+                Zp = G[2, pr]
+                Ep = E[pr]
+                Pp = PR[pr]
+                Tp0 = T[0, pr]
+                Tp1 = T[1, pr]
+                Tp2 = T[2, pr]
+                for i in range(L):
+                    c = np.uintp(cs + i)
+                    cp = np.uintp(cs + i + 1)
+                    cm = np.uintp(cs + i - 1)
+                    x0 = Xr[c]
+                    y0 = Yr[c]
+                    z0 = Zr[c]
+                    tcx = Tr0[c]
+                    tcy = Tr1[c]
+                    tcz = Tr2[c]
+                    ok = Er[c] & (PRr[c] > 0.0) & Ep[c] & Ep[cp] & Ep[cm]
+                    u = (Xp[c] - x0) * tcx + (Yp[c] - y0) * tcy + (Zp[c] - z0) * tcz
+                    st = 0.5 * ((Xp[cp] - Xp[cm]) * tcx + (Yp[cp] - Yp[cm]) * tcy
+                                + (Zp[cp] - Zp[cm]) * tcz)
                     delta = -u / st
-                    ok = abs(delta) <= n_cols           # False for NaN
-                if ok:
-                    if abs(delta) < 0.5:
-                        c0 = c
-                        c1 = c + 1 if delta >= 0.0 else c - 1
-                        f = abs(delta)
-                    else:
-                        dl = delta
-                        for it in range(MATCH_NEWTON + 1):
-                            ok = abs(dl) <= n_cols
-                            if not ok:
-                                break
-                            j0 = int(np.floor(dl))
-                            c0 = c + j0
-                            if c0 < 0 or c0 + 1 >= C:
-                                ok = False
-                                break
-                            c1 = c0 + 1
-                            f = dl - j0
-                            vx = G[0, pr, c0] + (G[0, pr, c1] - G[0, pr, c0]) * f
-                            vy = G[1, pr, c0] + (G[1, pr, c1] - G[1, pr, c0]) * f
-                            vz = G[2, pr, c0] + (G[2, pr, c1] - G[2, pr, c0]) * f
-                            uu = (vx - x0) * tcx + (vy - y0) * tcy + (vz - z0) * tcz
-                            st = ((G[0, pr, c1] - G[0, pr, c0]) * tcx + (G[1, pr, c1] - G[1, pr, c0]) * tcy
-                                  + (G[2, pr, c1] - G[2, pr, c0]) * tcz)
-                            if it < MATCH_NEWTON:
-                                if E[pr, c0] and E[pr, c1]:
-                                    dl = dl - uu / st
-                                elif E[pr, c0]:          # a gap ahead: stop at its edge
-                                    dl = float(j0)
-                                elif E[pr, c1]:
-                                    dl = float(j0 + 1)
-                                else:
-                                    ok = False
-                                    break
+                    f = abs(delta)
+                    Q[8, j, c] = delta
+                    Q[9, j, c] = 1.0 if ok & (f >= 0.5) & (f <= n_cols) else 0.0  # not NaN
+                    Q[7, j, c] = 1.0 if ok & (f < 0.5) else 0.0
+                # the matches within half a pixel: their offsets, distance-gated
+                for i in range(L):
+                    c = np.uintp(cs + i)
+                    cp = np.uintp(cs + i + 1)
+                    cm = np.uintp(cs + i - 1)
+                    x0 = Xr[c]
+                    y0 = Yr[c]
+                    z0 = Zr[c]
+                    delta = Q[8, j, c]
+                    f = abs(delta)
+                    # both sides loaded, then selected: a load inside a conditional
+                    # expression is a branch, which keeps the loop scalar
+                    up = delta >= 0.0
+                    xa, xb, xc = Xp[cp], Xp[cm], Xp[c]
+                    ya, yb, yc = Yp[cp], Yp[cm], Yp[c]
+                    za, zb, zc = Zp[cp], Zp[cm], Zp[c]
+                    ex = xc + ((xa if up else xb) - xc) * f - x0
+                    ey = yc + ((ya if up else yb) - yc) * f - y0
+                    ez = zc + ((za if up else zb) - zc) * f - z0
+                    hit = (Q[7, j, c] > 0.0) & (ex * ex + ey * ey + ez * ez <= md2)
+                    Q[4, j, c] = ex if hit else 0.0
+                    Q[5, j, c] = ey if hit else 0.0
+                    Q[6, j, c] = ez if hit else 0.0
+                    Q[7, j, c] = 1.0 if hit else 0.0
+                # their row tangents and precisions
+                for i in range(L):
+                    c = np.uintp(cs + i)
+                    cp = np.uintp(cs + i + 1)
+                    cm = np.uintp(cs + i - 1)
+                    delta = Q[8, j, c]
+                    f = abs(delta)
+                    up = delta >= 0.0
+                    hit = Q[7, j, c] > 0.0
+                    p0, pa, pb = Pp[c], Pp[cp], Pp[cm]
+                    p1 = pa if up else pb
+                    qp = p0 + (p1 - p0) * f if (p0 > 0.0) & (p1 > 0.0) else 0.0
+                    t0, ta, tb = Tp0[c], Tp0[cp], Tp0[cm]
+                    mx = t0 + ((ta if up else tb) - t0) * f
+                    t0, ta, tb = Tp1[c], Tp1[cp], Tp1[cm]
+                    my = t0 + ((ta if up else tb) - t0) * f
+                    t0, ta, tb = Tp2[c], Tp2[cp], Tp2[cm]
+                    mz = t0 + ((ta if up else tb) - t0) * f
+                    Q[0, j, c] = mx if hit else 0.0
+                    Q[1, j, c] = my if hit else 0.0
+                    Q[2, j, c] = mz if hit else 0.0
+                    Q[3, j, c] = qp if hit else 0.0
+            for j in range(na):
+                pr = r + int(qo[j])
+                for i in range(L):
+                    c = cs + i
+                    if Q[9, j, c] > 0.0:
+                        ok, c0, c1, f = _match_newton(G, E, pr, c, Xr[c], Yr[c], Zr[c], Tr0[c],
+                                                      Tr1[c], Tr2[c], Q[8, j, c], n_cols)
                         if ok:
-                            # on a pixel to rounding (the edge of a gap): that pixel alone
-                            tol = 1e-6 * (1.0 + abs(dl))
-                            if f > 1.0 - tol:
-                                c0 = c1
-                                f = 0.0
-                            elif f < tol:
-                                c1 = c0
-                                f = 0.0
-                            if c1 == c0 and E[pr, c0]:
-                                uu = ((G[0, pr, c0] - x0) * tcx + (G[1, pr, c0] - y0) * tcy
-                                      + (G[2, pr, c0] - z0) * tcz)
-                                cb = c0 + 1 if (c0 + 1 < C and E[pr, c0 + 1]) else c0 - 1
-                                st = ((G[0, pr, cb] - G[0, pr, c0]) * tcx + (G[1, pr, cb] - G[1, pr, c0]) * tcy
-                                      + (G[2, pr, cb] - G[2, pr, c0]) * tcz)
-                                ok = cb >= 0 and E[pr, cb] and abs(uu) <= 0.5 * abs(st)
-                            else:
-                                ok = E[pr, c0] and E[pr, c1] and abs(uu) <= 0.5 * abs(st)
-                if ok:
-                    ex = G[0, pr, c0] + (G[0, pr, c1] - G[0, pr, c0]) * f - x0
-                    ey = G[1, pr, c0] + (G[1, pr, c1] - G[1, pr, c0]) * f - y0
-                    ez = G[2, pr, c0] + (G[2, pr, c1] - G[2, pr, c0]) * f - z0
-                    if ex * ex + ey * ey + ez * ez <= md2:
-                        qx = ex
-                        qy = ey
-                        qz = ez
-                        qw = 1.0
-                        p0 = PR[pr, c0]
-                        p1 = PR[pr, c1]
-                        if p0 > 0.0 and p1 > 0.0:
-                            qp = p0 + (p1 - p0) * f
-                        mx = T[0, pr, c0] + (T[0, pr, c1] - T[0, pr, c0]) * f
-                        my = T[1, pr, c0] + (T[1, pr, c1] - T[1, pr, c0]) * f
-                        mz = T[2, pr, c0] + (T[2, pr, c1] - T[2, pr, c0]) * f
-                Q[0, j, c] = mx
-                Q[1, j, c] = my
-                Q[2, j, c] = mz
-                Q[3, j, c] = qp * qw
-                Q[4, j, c] = qx
-                Q[5, j, c] = qy
-                Q[6, j, c] = qz
-                Q[7, j, c] = qw
-                j += 1
+                            _match_point(G, T, PR, pr, c0, c1, f, Xr[c], Yr[c], Zr[c], md2,
+                                         Q, j, c)
         # the across tangents of every column: the column-wise tangent fit (as in
         # row_tangents) of the matched neighbours
         for cs in range(k, C - k, TILE):
