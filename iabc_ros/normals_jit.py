@@ -272,7 +272,7 @@ def _regress_end(R, L):
         R[2, i] = Wss * R[7, i] - Ws * R[12, i] if lin else R[7, i]
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _match_newton(G, E, pr, c, x0, y0, z0, tcx, tcy, tcz, delta, n_cols):
     """The match of cell c (centre (x0, y0, z0), row tangent t) on grid row ``pr`` where the
     first estimate ``delta`` (pixels along the row) is beyond half a pixel: ``MATCH_NEWTON``
@@ -335,7 +335,7 @@ def _match_newton(G, E, pr, c, x0, y0, z0, tcx, tcy, tcz, delta, n_cols):
     return ok, c0, c1, f
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _match_point(G, T, PR, pr, c0, c1, f, x0, y0, z0, md2, Q, j, c):
     """Writes the matched neighbour j of cell c (:func:`_match_newton`) to ``Q[:, j, c]`` if
     it is within the distance gate: its row tangent and precision (interpolated; the
