@@ -57,6 +57,57 @@ TILE = 64
 FIT_ROWS = 27
 
 
+@njit(inline="always", **_JIT)
+def _row_diff(Xr, Yr, Zr, Er, c, q, md2):
+    """Pixel q of a grid row relative to pixel c (float32, as the grid), and whether it
+    counts: it exists and is within the distance gate."""
+    ex = Xr[q] - Xr[c]
+    ey = Yr[q] - Yr[c]
+    ez = Zr[q] - Zr[c]
+    return ex, ey, ez, Er[q] & (ex * ex + ey * ey + ez * ez <= md2)
+
+
+@njit(**_JIT)
+def _fit_start(A, L):
+    """Clears stage 1 of the column-wise tangent fit (rows 0-3 of ``A``; the count starts at
+    1, the cell itself)."""
+    for i in range(L):
+        A[0, i] = 0.0
+        A[1, i] = 0.0
+        A[2, i] = 0.0
+        A[3, i] = 1.0
+
+
+@njit(inline="always", **_JIT)
+def _fit_first(A, i, ok, off, ex, ey, ez):
+    """Stage 1 of the column-wise tangent fit, one neighbour (offset ``off``, difference e)
+    of cell i: Σ off·d and the count (rows 0-3 of ``A``) where ``ok``."""
+    A[0, i] += off * ex if ok else 0.0
+    A[1, i] += off * ey if ok else 0.0
+    A[2, i] += off * ez if ok else 0.0
+    A[3, i] += 1.0 if ok else 0.0
+
+
+@njit(inline="always", **_JIT)
+def _fit_moments(A, i, ok, ex, ey, ez, iL):
+    """Stage 3 of the column-wise tangent fit, one neighbour of cell i: its moments in the
+    frame of stage 2 (rows 13-22 of ``A``, see :func:`_fit_frame`) where ``ok``."""
+    s = (ex * A[4, i] + ey * A[5, i] + ez * A[6, i]) * iL
+    ss = s * s
+    h = (ex * A[7, i] + ey * A[8, i] + ez * A[9, i]) * iL
+    g = (ex * A[10, i] + ey * A[11, i] + ez * A[12, i]) * iL
+    A[13, i] += s if ok else 0.0
+    A[14, i] += ss if ok else 0.0
+    A[15, i] += ss * s if ok else 0.0
+    A[16, i] += ss * ss if ok else 0.0
+    A[17, i] += h if ok else 0.0
+    A[18, i] += h * s if ok else 0.0
+    A[19, i] += h * ss if ok else 0.0
+    A[20, i] += g if ok else 0.0
+    A[21, i] += g * s if ok else 0.0
+    A[22, i] += g * ss if ok else 0.0
+
+
 @njit(**_JIT)
 def _fit_frame(A, L, gx, gy, gz, planar):
     """Stage 2 of the column-wise tangent fit (``normals._tangent_fits``: a quadratic space
@@ -145,29 +196,6 @@ def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
     slower."""
     C = G.shape[2]
     A = np.empty((FIT_ROWS, TILE))
-    cx = A[0]
-    cy = A[1]
-    cz = A[2]
-    cnt = A[3]
-    tx = A[4]
-    ty = A[5]
-    tz = A[6]
-    m1x = A[7]
-    m1y = A[8]
-    m1z = A[9]
-    m2x = A[10]
-    m2y = A[11]
-    m2z = A[12]
-    S1 = A[13]
-    S2 = A[14]
-    S3 = A[15]
-    S4 = A[16]
-    a0 = A[17]
-    a1 = A[18]
-    a2 = A[19]
-    b0 = A[20]
-    b1 = A[21]
-    b2 = A[22]
     for r in range(r0, r1):
         Xr = G[0, r]
         Yr = G[1, r]
@@ -175,11 +203,7 @@ def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
         Er = E[r]
         for cs in range(k, C - k, TILE):
             L = min(TILE, C - k - cs)
-            for i in range(L):
-                cx[i] = 0.0
-                cy[i] = 0.0
-                cz[i] = 0.0
-                cnt[i] = 1.0
+            _fit_start(A, L)
             for dc in range(-k, k + 1):
                 if dc == 0:
                     continue
@@ -187,14 +211,8 @@ def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
                 for i in range(L):
                     c = np.uintp(cs + i)             # unsigned: no wraparound test
                     q = np.uintp(cs + i + dc)
-                    ex = Xr[q] - Xr[c]
-                    ey = Yr[q] - Yr[c]
-                    ez = Zr[q] - Zr[c]
-                    ok = Er[q] & (ex * ex + ey * ey + ez * ez <= md2)
-                    cx[i] += off * ex if ok else 0.0
-                    cy[i] += off * ey if ok else 0.0
-                    cz[i] += off * ez if ok else 0.0
-                    cnt[i] += 1.0 if ok else 0.0
+                    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
+                    _fit_first(A, i, ok, off, ex, ey, ez)
             _fit_frame(A, L, gx, gy, gz, planar)
             for dc in range(-k, k + 1):
                 if dc == 0:
@@ -202,24 +220,8 @@ def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
                 for i in range(L):
                     c = np.uintp(cs + i)
                     q = np.uintp(cs + i + dc)
-                    ex = Xr[q] - Xr[c]
-                    ey = Yr[q] - Yr[c]
-                    ez = Zr[q] - Zr[c]
-                    ok = Er[q] & (ex * ex + ey * ey + ez * ez <= md2)
-                    s = (ex * tx[i] + ey * ty[i] + ez * tz[i]) * iL
-                    ss = s * s
-                    h = (ex * m1x[i] + ey * m1y[i] + ez * m1z[i]) * iL
-                    g = (ex * m2x[i] + ey * m2y[i] + ez * m2z[i]) * iL
-                    S1[i] += s if ok else 0.0
-                    S2[i] += ss if ok else 0.0
-                    S3[i] += ss * s if ok else 0.0
-                    S4[i] += ss * ss if ok else 0.0
-                    a0[i] += h if ok else 0.0
-                    a1[i] += h * s if ok else 0.0
-                    a2[i] += h * ss if ok else 0.0
-                    b0[i] += g if ok else 0.0
-                    b1[i] += g * s if ok else 0.0
-                    b2[i] += g * ss if ok else 0.0
+                    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
+                    _fit_moments(A, i, ok, ex, ey, ez, iL)
             _fit_solve(A, L, planar, 5.0)
             for i in range(L):
                 c = cs + i
@@ -258,6 +260,23 @@ def _regress_start(R, L, t0x, t0y, t0z, w0, o, DIR):
         R[7, i] = t0z[c] * wc
         for q in range(8, REG_ROWS):
             R[q, i] = 0.0
+
+
+@njit(inline="always", **_JIT)
+def _regress_add(R, i, ok, w, s, tx, ty, tz):
+    """Stage 2 of the column-wise regression, one neighbour of cell i (weight ``w``, offset
+    along the direction ``s``, tangent t) where ``ok``: the sums of :func:`_regress_start`."""
+    ws = w * s
+    R[3, i] += 1.0 if ok else 0.0
+    R[4, i] += w if ok else 0.0
+    R[5, i] += w * tx if ok else 0.0
+    R[6, i] += w * ty if ok else 0.0
+    R[7, i] += w * tz if ok else 0.0
+    R[8, i] += ws if ok else 0.0
+    R[9, i] += ws * s if ok else 0.0
+    R[10, i] += ws * tx if ok else 0.0
+    R[11, i] += ws * ty if ok else 0.0
+    R[12, i] += ws * tz if ok else 0.0
 
 
 @njit(**_JIT)
@@ -379,52 +398,9 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
     # validity, the first estimate of the match (pixels along the row), Newton needed
     Q = np.zeros((10, na, C))
     A = np.empty((FIT_ROWS, TILE))
-    cx = A[0]
-    cy = A[1]
-    cz = A[2]
-    cnt = A[3]
-    tx = A[4]
-    ty = A[5]
-    tz = A[6]
-    m1x = A[7]
-    m1y = A[8]
-    m1z = A[9]
-    m2x = A[10]
-    m2y = A[11]
-    m2z = A[12]
-    S1 = A[13]
-    S2 = A[14]
-    S3 = A[15]
-    S4 = A[16]
-    a0 = A[17]
-    a1 = A[18]
-    a2 = A[19]
-    b0 = A[20]
-    b1 = A[21]
-    b2 = A[22]
     DIR = np.empty((3, TILE))
     RA = np.empty((REG_ROWS, TILE))
     RB = np.empty((REG_ROWS, TILE))
-    nA = RA[3]
-    W0A = RA[4]
-    StxA = RA[5]
-    StyA = RA[6]
-    StzA = RA[7]
-    WsA = RA[8]
-    WssA = RA[9]
-    SxA = RA[10]
-    SyA = RA[11]
-    SzA = RA[12]
-    nB = RB[3]
-    W0B = RB[4]
-    StxB = RB[5]
-    StyB = RB[6]
-    StzB = RB[7]
-    WsB = RB[8]
-    WssB = RB[9]
-    SxB = RB[10]
-    SyB = RB[11]
-    SzB = RB[12]
     qo = np.empty(na)
     j = 0
     for dp in range(-m, m + 1):
@@ -541,20 +517,13 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
         # row_tangents) of the matched neighbours
         for cs in range(k, C - k, TILE):
             L = min(TILE, C - k - cs)
-            for i in range(L):
-                cx[i] = 0.0
-                cy[i] = 0.0
-                cz[i] = 0.0
-                cnt[i] = 1.0
+            _fit_start(A, L)
             for j in range(na):
                 off = qo[j]
                 for i in range(L):
                     q = np.uintp(cs + i)
                     ok = Q[7, j, q] > 0.0
-                    cx[i] += off * Q[4, j, q] if ok else 0.0
-                    cy[i] += off * Q[5, j, q] if ok else 0.0
-                    cz[i] += off * Q[6, j, q] if ok else 0.0
-                    cnt[i] += 1.0 if ok else 0.0
+                    _fit_first(A, i, ok, off, Q[4, j, q], Q[5, j, q], Q[6, j, q])
             _fit_frame(A, L, gx, gy, gz, False)
             for j in range(na):
                 for i in range(L):
@@ -563,20 +532,7 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                     ex = Q[4, j, q]
                     ey = Q[5, j, q]
                     ez = Q[6, j, q]
-                    s = (ex * tx[i] + ey * ty[i] + ez * tz[i]) * iL
-                    ss = s * s
-                    h = (ex * m1x[i] + ey * m1y[i] + ez * m1z[i]) * iL
-                    g = (ex * m2x[i] + ey * m2y[i] + ez * m2z[i]) * iL
-                    S1[i] += s if ok else 0.0
-                    S2[i] += ss if ok else 0.0
-                    S3[i] += ss * s if ok else 0.0
-                    S4[i] += ss * ss if ok else 0.0
-                    a0[i] += h if ok else 0.0
-                    a1[i] += h * s if ok else 0.0
-                    a2[i] += h * ss if ok else 0.0
-                    b0[i] += g if ok else 0.0
-                    b1[i] += g * s if ok else 0.0
-                    b2[i] += g * ss if ok else 0.0
+                    _fit_moments(A, i, ok, ex, ey, ez, iL)
             _fit_solve(A, L, False, 3.0)
             for i in range(L):
                 c = cs + i
@@ -603,10 +559,8 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                 for i in range(L):
                     c = np.uintp(cs + i)
                     q = np.uintp(cs + i + dc)
-                    ex = Xr[q] - Xr[c]
-                    ey = Yr[q] - Yr[c]
-                    ez = Zr[q] - Zr[c]
-                    wr = 1.0 if (Er[q] & (ex * ex + ey * ey + ez * ez <= md2)) else 0.0
+                    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
+                    wr = 1.0 if ok else 0.0
                     wj = wr * WC[q]
                     dx_[i] += TC[0, q] * wj
                     dy_[i] += TC[1, q] * wj
@@ -619,20 +573,7 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                     wj = Q[3, j, q]
                     ok = wj > 0.0
                     s = Q[4, j, q] * dx_[i] + Q[5, j, q] * dy_[i] + Q[6, j, q] * dz_[i]
-                    ws = wj * s
-                    nx = Q[0, j, q]
-                    ny = Q[1, j, q]
-                    nz = Q[2, j, q]
-                    nA[i] += 1.0 if ok else 0.0
-                    W0A[i] += wj if ok else 0.0
-                    StxA[i] += wj * nx if ok else 0.0
-                    StyA[i] += wj * ny if ok else 0.0
-                    StzA[i] += wj * nz if ok else 0.0
-                    WsA[i] += ws if ok else 0.0
-                    WssA[i] += ws * s if ok else 0.0
-                    SxA[i] += ws * nx if ok else 0.0
-                    SyA[i] += ws * ny if ok else 0.0
-                    SzA[i] += ws * nz if ok else 0.0
+                    _regress_add(RA, i, ok, wj, s, Q[0, j, q], Q[1, j, q], Q[2, j, q])
             _regress_end(RA, L)
             # regression B: the row neighbours' across tangents, along the regressed A
             for i in range(L):
@@ -646,27 +587,12 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                 for i in range(L):
                     c = np.uintp(cs + i)
                     q = np.uintp(cs + i + dc)
-                    ex = Xr[q] - Xr[c]
-                    ey = Yr[q] - Yr[c]
-                    ez = Zr[q] - Zr[c]
-                    wr = 1.0 if (Er[q] & (ex * ex + ey * ey + ez * ez <= md2)) else 0.0
+                    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
+                    wr = 1.0 if ok else 0.0
                     wj = wr * WC[q]
                     ok = wj > 0.0
                     s = (ex * wr) * dx_[i] + (ey * wr) * dy_[i] + (ez * wr) * dz_[i]
-                    ws = wj * s
-                    nx = TC[0, q]
-                    ny = TC[1, q]
-                    nz = TC[2, q]
-                    nB[i] += 1.0 if ok else 0.0
-                    W0B[i] += wj if ok else 0.0
-                    StxB[i] += wj * nx if ok else 0.0
-                    StyB[i] += wj * ny if ok else 0.0
-                    StzB[i] += wj * nz if ok else 0.0
-                    WsB[i] += ws if ok else 0.0
-                    WssB[i] += ws * s if ok else 0.0
-                    SxB[i] += ws * nx if ok else 0.0
-                    SyB[i] += ws * ny if ok else 0.0
-                    SzB[i] += ws * nz if ok else 0.0
+                    _regress_add(RB, i, ok, wj, s, TC[0, q], TC[1, q], TC[2, q])
             _regress_end(RB, L)
             for i in range(L):
                 c = cs + i

@@ -55,6 +55,20 @@ def test_compiled_normals_match_the_numpy_reference(monkeypatch, name, dropout):
     assert np.all(np.einsum("ij,ij->i", nj, V - P) > 0)
 
 
+@pytest.mark.parametrize("n_pixels", [40, 77])
+def test_compiled_normals_match_the_numpy_reference_on_narrow_scans(monkeypatch, n_pixels):
+    """The kernels run over tiles of ``normals_jit.TILE`` columns: a scan narrower than one
+    tile (40 + 2k columns) and one just over it (77 + 2k) agree with the reference too."""
+    s, P, V = _scan("sphere", n_pixels=n_pixels, n_prof=60)
+    out = _both(monkeypatch, s, P, V)
+    (nj, ij), (nn, inn) = out[True], out[False]
+    assert ij["n_nan"] == 0 and inn["n_nan"] == 0
+    ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", nj, nn)), 0, 1)))
+    assert abs(ij["n_separable"] - inn["n_separable"]) <= 0.01 * s.n
+    assert np.median(ang) < 1e-4
+    assert np.mean(ang > 0.01) < 0.02
+
+
 def test_compiled_threads_are_bit_identical(monkeypatch):
     """The kernels release the GIL; row spans in 2 threads give the same bits as one."""
     s, P, V = _scan("cylinder", n_pixels=800, n_prof=120)
