@@ -6,10 +6,10 @@
 
 Starts ``compensation_node`` as a subprocess, publishes synthetic laser profiles (a gently
 curved surface under an ``--pixels``-pixel sensor sweeping at 20 mm/s across its laser
-line, as a planned scan does; every 10th pixel invalid) and encoder samples at ``--rate`` Hz in real time from this process (each
-profile is stamped 0.5 ms before the encoder sample published with it, as a triggered
-sensor would be), reads the node's ``~/status`` every second, then stops the node with
-SIGINT (its exit status must be 0) and prints:
+line, as a planned scan does; every 10th pixel invalid) and encoder samples at ``--rate``
+Hz in real time from this process (each profile is stamped 0.5 ms before the encoder
+sample published with it, as a triggered sensor would be), reads the node's ``~/status``
+every second, then stops the node with SIGINT (its exit status must be 0) and prints:
 
 * the machine (cpu model, cores, load average: with load > 1.5 on 2 cores the figures are
   pessimistic);
@@ -394,7 +394,7 @@ def tidy_tmp(tmp: Path, ok: bool) -> None:
     if ok:
         shutil.rmtree(tmp, ignore_errors=True)
     else:
-        print(f"kept {tmp} (the node's log is there)")
+        print(f"kept {tmp} (the node's log, unless --node-log was given)")
 
 
 if __name__ == "__main__":
