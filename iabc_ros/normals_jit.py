@@ -232,7 +232,6 @@ def row_tangents(G, E, r0, r1, k, md2, gx, gy, gz, planar, iL, T, PR):
                     T[2, r, c] = A[25, i]
 
 
-
 #: rows of a tile's regression sums (``_regress_*``): the tangent (3), the number of
 #: contributions, W0, St (3), Ws, Wss, S (3)
 REG_ROWS = 13
