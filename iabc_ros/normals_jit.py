@@ -14,7 +14,8 @@ branch-free loop over contiguous columns per neighbour (selects instead of ``if`
 LLVM turns into SIMD, and unsigned column indices (a signed index costs a negative-index
 test on every load, which kept these loops scalar). Each cell's sums are formed in the same
 order as the cell-by-cell form they replaced, so the results are the same bits. Only the
-across neighbours' matching stays cell by cell (data-dependent columns).
+across matches beyond half a pixel (Newton steps on data-dependent columns) run cell by
+cell.
 
 Grid layout (``normals._dense_grid``): ``G`` (3, rows + 2m, cols + 2k) float32 coordinates
 relative to the scan's mean, ``E`` (rows + 2m, cols + 2k) bool, True where a point exists;
@@ -65,6 +66,24 @@ def _row_diff(Xr, Yr, Zr, Er, c, q, md2):
     ey = Yr[q] - Yr[c]
     ez = Zr[q] - Zr[c]
     return ex, ey, ez, Er[q] & (ex * ex + ey * ey + ez * ez <= md2)
+
+
+@njit(inline="always", **_JIT)
+def _row_weight(Xr, Yr, Zr, Er, WC, c, q, md2):
+    """:func:`_row_diff` of pixels c, q (as float64), its validity ``wr`` (1/0) and the
+    weight ``wr · WC[q]`` of pixel q's across tangent (``separable_rows``' pass 2)."""
+    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
+    wr = 1.0 if ok else 0.0
+    return ex * wr, ey * wr, ez * wr, wr * WC[q]
+
+
+@njit(inline="always", **_JIT)
+def _lerp_side(row, c, cp, cm, up, f):
+    """row[c] + (row[c ± 1] − row[c])·f, the side ``up`` (+1) or not (−1); both sides are
+    loaded, then one selected: a load inside a conditional expression is a branch, which
+    keeps a column-wise loop scalar."""
+    a, b, v = row[cp], row[cm], row[c]
+    return v + ((a if up else b) - v) * f
 
 
 @njit(**_JIT)
@@ -466,15 +485,10 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                     z0 = Zr[c]
                     delta = Q[8, j, c]
                     f = abs(delta)
-                    # both sides loaded, then selected: a load inside a conditional
-                    # expression is a branch, which keeps the loop scalar
                     up = delta >= 0.0
-                    xa, xb, xc = Xp[cp], Xp[cm], Xp[c]
-                    ya, yb, yc = Yp[cp], Yp[cm], Yp[c]
-                    za, zb, zc = Zp[cp], Zp[cm], Zp[c]
-                    ex = xc + ((xa if up else xb) - xc) * f - x0
-                    ey = yc + ((ya if up else yb) - yc) * f - y0
-                    ez = zc + ((za if up else zb) - zc) * f - z0
+                    ex = _lerp_side(Xp, c, cp, cm, up, f) - x0
+                    ey = _lerp_side(Yp, c, cp, cm, up, f) - y0
+                    ez = _lerp_side(Zp, c, cp, cm, up, f) - z0
                     hit = (Q[7, j, c] > 0.0) & (ex * ex + ey * ey + ez * ez <= md2)
                     Q[4, j, c] = ex if hit else 0.0
                     Q[5, j, c] = ey if hit else 0.0
@@ -492,12 +506,9 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                     p0, pa, pb = Pp[c], Pp[cp], Pp[cm]
                     p1 = pa if up else pb
                     qp = p0 + (p1 - p0) * f if (p0 > 0.0) & (p1 > 0.0) else 0.0
-                    t0, ta, tb = Tp0[c], Tp0[cp], Tp0[cm]
-                    mx = t0 + ((ta if up else tb) - t0) * f
-                    t0, ta, tb = Tp1[c], Tp1[cp], Tp1[cm]
-                    my = t0 + ((ta if up else tb) - t0) * f
-                    t0, ta, tb = Tp2[c], Tp2[cp], Tp2[cm]
-                    mz = t0 + ((ta if up else tb) - t0) * f
+                    mx = _lerp_side(Tp0, c, cp, cm, up, f)
+                    my = _lerp_side(Tp1, c, cp, cm, up, f)
+                    mz = _lerp_side(Tp2, c, cp, cm, up, f)
                     Q[0, j, c] = mx if hit else 0.0
                     Q[1, j, c] = my if hit else 0.0
                     Q[2, j, c] = mz if hit else 0.0
@@ -558,9 +569,7 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                 for i in range(L):
                     c = np.uintp(cs + i)
                     q = np.uintp(cs + i + dc)
-                    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
-                    wr = 1.0 if ok else 0.0
-                    wj = wr * WC[q]
+                    _, _, _, wj = _row_weight(Xr, Yr, Zr, Er, WC, c, q, md2)
                     dx_[i] += TC[0, q] * wj
                     dy_[i] += TC[1, q] * wj
                     dz_[i] += TC[2, q] * wj
@@ -586,11 +595,9 @@ def separable_rows(G, E, r0, r1, m, k, md2, gx, gy, gz, iL, T, PR, N, OK):
                 for i in range(L):
                     c = np.uintp(cs + i)
                     q = np.uintp(cs + i + dc)
-                    ex, ey, ez, ok = _row_diff(Xr, Yr, Zr, Er, c, q, md2)
-                    wr = 1.0 if ok else 0.0
-                    wj = wr * WC[q]
+                    ex, ey, ez, wj = _row_weight(Xr, Yr, Zr, Er, WC, c, q, md2)
+                    s = ex * dx_[i] + ey * dy_[i] + ez * dz_[i]
                     ok = wj > 0.0
-                    s = (ex * wr) * dx_[i] + (ey * wr) * dy_[i] + (ez * wr) * dz_[i]
                     _regress_add(RB, i, ok, wj, s, TC[0, q], TC[1, q], TC[2, q])
             _regress_end(RB, L)
             for i in range(L):
