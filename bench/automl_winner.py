@@ -29,9 +29,9 @@ sys.path.insert(0, os.path.join(HERE, ".."))
 def run(search: str, preset: str, out: str) -> dict:
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros import automl as am
-    from iabc_ros.iabc import IabcConfig, run_iabc
-    from iabc_ros.simulate import CALIBRATION_SPHERE_RADIUS as R
+    from iabc_ros.calibration import automl as am
+    from iabc_ros.calibration.iabc import IabcConfig, run_iabc
+    from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS as R
 
     sys.path.insert(0, HERE)
     from run_all import calibration_points, machine_lines

@@ -24,12 +24,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from iabc_ros.errorfield import DefaultField  # noqa: E402
-from iabc_ros.pipeline import (CalibrationSettings, compensate_cell_points, run_calibration,  # noqa: E402
+from iabc_ros.sim.errorfield import DefaultField  # noqa: E402
+from iabc_ros.app.pipeline import (CalibrationSettings, compensate_cell_points, run_calibration,  # noqa: E402
                                synchronise)
-from iabc_ros.simulate import calibration_scenario, default_hand_eye, verification_scenarios  # noqa: E402
-from iabc_ros.types import HandEye  # noqa: E402
-from iabc_ros.verify import ArtifactSpec, verify_points  # noqa: E402
+from iabc_ros.sim.scenarios import calibration_scenario, default_hand_eye, verification_scenarios  # noqa: E402
+from iabc_ros.core.types import HandEye  # noqa: E402
+from iabc_ros.quality.verify import ArtifactSpec, verify_points  # noqa: E402
 
 NOMINAL = {"big_sphere": ArtifactSpec("sphere", 12.7075), "pin_gauge": ArtifactSpec("cylinder", 9.0),
            "step_gauge": ArtifactSpec("step", 10.0)}

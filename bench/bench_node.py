@@ -21,7 +21,7 @@ every second, then stops the node with SIGINT (its exit status must be 0) and pr
   includes the last profiles of the stream, which wait for ``flush_timeout`` = 0.5 s
   because no later profile comes);
 * the compute capacity of Algorithm 2 alone (points/s of
-  :class:`iabc_ros.online.StreamCompensator` in this process, no DDS) for the same data.
+  :class:`iabc_ros.live.stream.StreamCompensator` in this process, no DDS) for the same data.
 
 Without ``--calibration`` a hand-eye-only calibration (the simulator's true hand-eye, no
 error model) is written to a temporary directory: that measures the streaming machinery.
@@ -69,8 +69,8 @@ def machine() -> dict:
 
 
 def hand_eye_only_calibration(out: Path) -> Path:
-    from iabc_ros.calibfile import Calibration, save_calibration
-    from iabc_ros.simulate import default_hand_eye
+    from iabc_ros.calibration.calibfile import Calibration, save_calibration
+    from iabc_ros.sim.scenarios import default_hand_eye
 
     he = default_hand_eye()
     return save_calibration(out, Calibration(hand_eye=he, traditional=he, sphere_radius=9.9969))
@@ -95,11 +95,11 @@ SWEEP_Z = 0.140
 
 def sweep_direction(calibration: Path) -> np.ndarray:
     """(3,) unit horizontal direction across the laser line of ``calibration``'s hand-eye
-    (:func:`iabc_ros.simulate.laser_axes_in_workpiece`), the direction planned scans sweep in.
+    (:func:`iabc_ros.sim.scenarios.laser_axes_in_workpiece`), the direction planned scans sweep in.
     A sweep along the line would lay successive profiles on top of each other, shifted along
     it by about a pixel: a degenerate scan, and the slowest case of the normals' matching."""
-    from iabc_ros.calibfile import load_calibration
-    from iabc_ros.simulate import laser_axes_in_workpiece
+    from iabc_ros.calibration.calibfile import load_calibration
+    from iabc_ros.sim.scenarios import laser_axes_in_workpiece
 
     return laser_axes_in_workpiece(load_calibration(calibration).hand_eye)[1]
 
@@ -126,7 +126,7 @@ class Publisher:
         from rclpy.serialization import serialize_message
         from sensor_msgs.msg import JointState, PointCloud2, PointField
 
-        from iabc_ros.bagio import joint_state_cdr_with_offset
+        from iabc_ros.io.bag import joint_state_cdr_with_offset
         from iabc_ros.nodes.qos import output_qos
 
         self.node = node
@@ -156,7 +156,7 @@ class Publisher:
         self.js_pos_offset = joint_state_cdr_with_offset(bytes(self.raw_js))[1]
 
     def _publish(self, k: int, t_ns: int, period: float) -> None:
-        from iabc_ros.pointcloud import ns_to_stamp
+        from iabc_ros.io.cloud import ns_to_stamp
 
         sec, nsec = ns_to_stamp(t_ns)
         pos = sweep_position(k * period, self.across)
@@ -180,7 +180,7 @@ class Publisher:
         return wait_matched(self.pub_p, self.pub_e, timeout)
 
     def run(self, rate: float, duration: float, stop: threading.Event) -> dict:
-        from iabc_ros.pointcloud import ns_to_stamp
+        from iabc_ros.io.cloud import ns_to_stamp
 
         period = 1.0 / rate
         n = int(round(rate * duration))
@@ -212,12 +212,12 @@ def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400, thre
     """Points/s of the live Algorithm 2 path alone (StreamCompensator, no DDS)."""
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.calibfile import load_calibration
-    from iabc_ros.online import StreamCompensator
-    from iabc_ros.pipeline import compensate_cell_points
-    from iabc_ros.pointcloud import ParsedProfile
+    from iabc_ros.calibration.calibfile import load_calibration
+    from iabc_ros.live.stream import StreamCompensator
+    from iabc_ros.app.pipeline import compensate_cell_points
+    from iabc_ros.io.cloud import ParsedProfile
 
-    from iabc_ros.compensate import warm_up_kernels
+    from iabc_ros.compensation.compensate import warm_up_kernels
 
     cal = load_calibration(calibration)
     across = sweep_direction(calibration)

@@ -40,13 +40,13 @@ def main(argv=None):
     a = ap.parse_args(argv)
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.calibfile import FEATURE_NAMES, load_calibration
-    from iabc_ros.compensate import compensate_points
-    from iabc_ros.normals import laser_emitter_positions, normals_organised
-    from iabc_ros.geometry import lds_to_workpiece
-    from iabc_ros.pipeline import synchronise
-    from iabc_ros.simulate import verification_scenarios
-    from iabc_ros.verify import ArtifactSpec, verify_points
+    from iabc_ros.calibration.calibfile import FEATURE_NAMES, load_calibration
+    from iabc_ros.compensation.compensate import compensate_points
+    from iabc_ros.compensation.normals import laser_emitter_positions, normals_organised
+    from iabc_ros.core.geometry import lds_to_workpiece
+    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.sim.scenarios import verification_scenarios
+    from iabc_ros.quality.verify import ArtifactSpec, verify_points
 
     specs = {"big_sphere_pos1": ArtifactSpec("sphere", 12.7075), "big_sphere_pos2": ArtifactSpec("sphere", 12.7075),
              "pin_gauge_pos1": ArtifactSpec("cylinder", 9.0), "pin_gauge_pos2": ArtifactSpec("cylinder", 9.0)}

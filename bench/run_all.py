@@ -98,8 +98,8 @@ def maxrss_mb() -> float:
 # ----------------------------------------------------------------------------- data
 def calibration_points(n_layers, seed: int = 0):
     """Synchronised points of a simulated calibration sphere scan."""
-    from iabc_ros.pipeline import synchronise
-    from iabc_ros.simulate import calibration_scenario
+    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.sim.scenarios import calibration_scenario
 
     scan, enc, _ = calibration_scenario(seed=seed, n_layers=n_layers).run()
     return synchronise(scan, enc)
@@ -125,11 +125,11 @@ def _k1_child(npz: str, n: int, mode: str, seed: int) -> dict:
     """Runs in a subprocess: one Kernel-1 solve, returns wall time and peak RSS."""
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.simulate import CALIBRATION_SPHERE_RADIUS as R
+    from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS as R
 
     d = np.load(npz)
     if mode == "ours":  # warm-up: lazy imports and first-call costs are not part of the figure
-        from iabc_ros.kernel1 import solve_hand_eye
+        from iabc_ros.calibration.kernel1 import solve_hand_eye
 
         solve_hand_eye(d["x_s"][:5000], d["z_s"][:5000], d["p"][:5000], radius=R)
     else:
@@ -140,7 +140,7 @@ def _k1_child(npz: str, n: int, mode: str, seed: int) -> dict:
     with threadpool_limits(1):
         t0 = time.perf_counter()
         if mode == "ours":
-            from iabc_ros.kernel1 import solve_hand_eye
+            from iabc_ros.calibration.kernel1 import solve_hand_eye
 
             res = solve_hand_eye(xs, zs, p, radius=R)
             out = {"rmse_mm": float(res.rmse), "nfev": int(res.nfev), "passes": int(res.stage2_passes),
@@ -157,8 +157,8 @@ def _paper_solve(xs, zs, p, R, seed) -> dict:
     """The paper's Kernel 1: TLS sphere residual, least_squares(trf, '2-point' Jacobian), random x0."""
     from scipy.optimize import least_squares
 
-    from iabc_ros.geometry import euler_xyz_to_matrix
-    from iabc_ros.simulate import default_hand_eye, nominal_hand_eye
+    from iabc_ros.core.geometry import euler_xyz_to_matrix
+    from iabc_ros.sim.scenarios import default_hand_eye, nominal_hand_eye
 
     nom = nominal_hand_eye(default_hand_eye())
     rng = np.random.default_rng(1000 + seed)
@@ -219,8 +219,8 @@ def section_kernel1(a, tmp: str, results: dict) -> None:
 def section_iabc(a, results: dict):
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.pipeline import CalibrationSettings, run_calibration
-    from iabc_ros.simulate import CALIBRATION_SPHERE_RADIUS as R
+    from iabc_ros.app.pipeline import CalibrationSettings, run_calibration
+    from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS as R
 
     header("iabc")
     pts = calibration_points((2, 2) if a.quick else None, seed=1)
@@ -272,15 +272,15 @@ def section_iabc(a, results: dict):
 def section_compensate(a, cal, results: dict) -> None:
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.calibfile import FEATURE_NAMES
-    from iabc_ros.compensate import compensate_points
-    from iabc_ros.pipeline import output_clouds, synchronise
-    from iabc_ros.simulate import verification_scenarios
-    from iabc_ros.verify import ArtifactSpec, verify_points
+    from iabc_ros.calibration.calibfile import FEATURE_NAMES
+    from iabc_ros.compensation.compensate import compensate_points
+    from iabc_ros.app.pipeline import output_clouds, synchronise
+    from iabc_ros.sim.scenarios import verification_scenarios
+    from iabc_ros.quality.verify import ArtifactSpec, verify_points
 
     header("compensate")
     import open3d  # noqa: F401  (import time is not part of the figure)
-    from iabc_ros.compensate import warm_up_kernels
+    from iabc_ros.compensation.compensate import warm_up_kernels
 
     print(f"  compiled kernels ready in {warm_up_kernels():.1f} s (Numba; not part of the figures)")
     specs = {"big_sphere_pos1": ArtifactSpec("sphere", 12.7075), "pin_gauge_pos1": ArtifactSpec("cylinder", 9.0)}
@@ -353,10 +353,10 @@ def section_compensate(a, cal, results: dict) -> None:
 def section_memory(a, results: dict) -> None:
     import tracemalloc
 
-    from iabc_ros.online import ProfileStore
-    from iabc_ros.pipeline import synchronise
-    from iabc_ros.pointcloud import ParsedProfile
-    from iabc_ros.simulate import calibration_scenario
+    from iabc_ros.live.stream import ProfileStore
+    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.io.cloud import ParsedProfile
+    from iabc_ros.sim.scenarios import calibration_scenario
 
     header("memory")
     scan, enc, _ = calibration_scenario(seed=2, n_layers=(2, 2) if a.quick else (3, 3),

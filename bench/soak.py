@@ -155,7 +155,7 @@ class Publisher:
         from rclpy.serialization import deserialize_message
         from sensor_msgs.msg import JointState, PointCloud2
 
-        from iabc_ros.nodes.cdr import encode_xyz_cloud
+        from iabc_ros.io.cdr import encode_xyz_cloud
         from iabc_ros.nodes.qos import output_qos
 
         self.node = node

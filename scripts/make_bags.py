@@ -5,7 +5,7 @@
     .venv/bin/python scripts/make_bags.py --out DIR  # somewhere else
 
 Writes bags/calibration (sqlite3), six verification bags (mcap) and bags/truth.yaml via
-``iabc_ros.simulate.write_simulation(..., bundled_scenarios(SEED))``, then checks the
+``iabc_ros.sim.scenarios.write_simulation(..., bundled_scenarios(SEED))``, then checks the
 total size against the repository budget and every file against the per-file limit.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from iabc_ros.simulate import bundled_scenarios, write_simulation  # noqa: E402
+from iabc_ros.sim.scenarios import bundled_scenarios, write_simulation  # noqa: E402
 
 SEED = 20230  # the bundled bags' seed (documented in bags/README.md)
 BUDGET_BYTES = 20_000_000

@@ -1,5 +1,5 @@
 """Small, independent ray-casting scanner for the tests of Kernel 1, features, IABC,
-normals and compensation (kept separate from ``iabc_ros.simulate`` on purpose: the tests
+normals and compensation (kept separate from ``iabc_ros.sim.scenarios`` on purpose: the tests
 cross-check the library against geometry written from scratch here).
 
 A laser fan from the virtual emission point L_S = (0, 0, z_L) is cast against a sphere,
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from iabc_ros.geometry import euler_xyz_to_matrix
-from iabc_ros.types import HandEye
+from iabc_ros.core.geometry import euler_xyz_to_matrix
+from iabc_ros.core.types import HandEye
 
 
 # ---------------------------------------------------------------- surfaces

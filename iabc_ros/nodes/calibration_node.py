@@ -3,8 +3,8 @@
 Buffers sphere-scan data between ``~/start_capture`` and ``~/stop_capture`` and runs IABC
 on it in a worker thread (``~/calibrate``), exactly as ``iabc calibrate`` does on a bag:
 the raw profiles and encoder samples are kept as they arrive
-(:class:`iabc_ros.online.CaptureBuffer`) and synchronised at calibrate time by
-:func:`iabc_ros.pipeline.synchronise`, so the same data gives the same numbers, and
+(:class:`iabc_ros.live.stream.CaptureBuffer`) and synchronised at calibrate time by
+:func:`iabc_ros.app.pipeline.synchronise`, so the same data gives the same numbers, and
 ``~/save_capture`` writes the buffer as a rosbag2 that ``iabc calibrate`` re-solves to the
 same result.
 
@@ -20,7 +20,7 @@ Services (std_srvs/Trigger)
 
 Capture spool: while capturing, every buffered profile and encoder sample is appended to
 ``<spool_dir>/<node name>.spool`` (default ``spool_dir`` = ``<output_dir>/spool``; see
-:mod:`iabc_ros.spool`). A node that was killed finds its capture there when it starts
+:mod:`iabc_ros.io.spool`). A node that was killed finds its capture there when it starts
 again (not capturing; ``~/status`` ``spool.recovered`` says what was recovered); a torn
 last record is dropped. The spool is emptied by ``~/clear`` and after a successful
 calibration (what was captured while the job ran is kept); ``spool:=false`` turns it off.
@@ -48,11 +48,11 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rcl_interfaces.msg import SetParametersResult
 
-from ..errors import CalibrationError, Cancelled, CloudError, IabcError, SyncError
-from ..online import AxisError, AxisMapper, CaptureBuffer
-from ..bagio import decode_joint_state_cdr
-from ..pointcloud import parse_profile
-from .cdr import decode_pointcloud2
+from ..core.errors import CalibrationError, Cancelled, CloudError, IabcError, SyncError
+from ..live.stream import AxisError, AxisMapper, CaptureBuffer
+from ..io.bag import decode_joint_state_cdr
+from ..io.cloud import parse_profile
+from ..io.cdr import decode_pointcloud2
 from .common import (
     ParamSpec,
     safe_callback,
@@ -213,7 +213,7 @@ def _utc_stamp() -> str:
 
 
 def _hand_eye_from_si(v: list[float]):
-    from ..types import HandEye
+    from ..core.types import HandEye
 
     return HandEye(np.array(v[:3], dtype=float) * 1000.0, np.array(v[3:6], dtype=float))
 
@@ -307,7 +307,7 @@ class CalibrationNode(Node):
 
     def _open_spool(self) -> None:
         """Recover a capture left in the spool by a previous run, then append to it."""
-        from ..spool import CaptureSpool, SpoolError, read_spool
+        from ..io.spool import CaptureSpool, SpoolError, read_spool
 
         if not self.p["spool"]:
             return
@@ -450,7 +450,7 @@ class CalibrationNode(Node):
 
     def _sync_counts(self) -> dict:
         """Synchronisation counts of the buffer (cached until it changes)."""
-        from ..sync import tool_positions
+        from ..core.sync import tool_positions
 
         key = (self.capture.profiles.n_profiles, len(self.capture.encoders),
                self.p["profile_time_offset"], self.p["max_encoder_gap"])
@@ -463,7 +463,7 @@ class CalibrationNode(Node):
         if n_prof and key[1]:
             stamps = self.capture.profiles.stamps()
             enc = self.capture.encoders
-            from ..types import EncoderTrack
+            from ..core.types import EncoderTrack
 
             track = EncoderTrack(enc.stamps(), enc.positions_m())
             try:
@@ -651,7 +651,7 @@ class CalibrationNode(Node):
             if reason:
                 return self._answer(response, False, reason)
             try:
-                from ..pipeline import run_calibration  # noqa: F401
+                from ..app.pipeline import run_calibration  # noqa: F401
             except ImportError as exc:
                 return self._answer(response, False, f"calibration is not available: {exc}")
             profiles, encoders = self.capture.frozen()
@@ -676,7 +676,7 @@ class CalibrationNode(Node):
 
     @safe_service
     def _srv_save(self, request: Any, response: Any) -> Any:
-        from ..bagio import write_cell_bag
+        from ..io.bag import write_cell_bag
 
         with self._lock:
             if self.capture.empty:
@@ -710,7 +710,7 @@ class CalibrationNode(Node):
         self.publish_status()
 
     def _settings(self, params: dict) -> Any:
-        from ..pipeline import CalibrationSettings
+        from ..app.pipeline import CalibrationSettings
 
         return CalibrationSettings(
             sphere_radius_mm=float(params["sphere_radius"]) * 1000.0,
@@ -733,7 +733,7 @@ class CalibrationNode(Node):
 
     def _run_job(self, profiles: Any, encoders: Any, params: dict, cancel: threading.Event,
                  capture_bag: str | None) -> None:
-        from ..pipeline import run_calibration, save_outcome, synchronise
+        from ..app.pipeline import run_calibration, save_outcome, synchronise
 
         t0 = time.monotonic()
         result: dict = {"success": False}
@@ -837,7 +837,7 @@ class CalibrationNode(Node):
 
     # ------------------------------------------------------------------ visual check
     def _publish_visual(self, P_mm: np.ndarray, params: dict, what: str) -> None:
-        from ..fitting import fit_sphere
+        from ..calibration.fitting import fit_sphere
         from visualization_msgs.msg import Marker
 
         good = np.isfinite(P_mm).all(axis=1)
@@ -884,8 +884,8 @@ class CalibrationNode(Node):
 
     def _preview(self, preview: list) -> None:
         """Marker + cloud of the buffer with the preview hand-eye (no compensation)."""
-        from ..geometry import lds_to_workpiece
-        from ..pipeline import synchronise
+        from ..core.geometry import lds_to_workpiece
+        from ..app.pipeline import synchronise
 
         try:
             with self._lock:
@@ -901,8 +901,8 @@ class CalibrationNode(Node):
 
     def _visualise_calibrated(self, points: Any, cal_dir: Path, params: dict) -> None:
         try:
-            from ..calibfile import load_calibration
-            from ..pipeline import compensate_cell_points
+            from ..calibration.calibfile import load_calibration
+            from ..app.pipeline import compensate_cell_points
 
             calib = load_calibration(cal_dir)
             P = compensate_cell_points(points, calib)

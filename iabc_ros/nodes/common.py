@@ -184,7 +184,7 @@ def json_string(data: dict) -> Any:
 def stamp_msg(stamp_ns: int) -> Any:
     from builtin_interfaces.msg import Time
 
-    from ..pointcloud import ns_to_stamp
+    from ..io.cloud import ns_to_stamp
 
     sec, nsec = ns_to_stamp(int(stamp_ns))
     return Time(sec=sec, nanosec=nsec)
@@ -199,7 +199,7 @@ def xyz_cloud_msg(stamp_ns: int, frame_id: str, height: int, width: int,
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
 
-    from ..pointcloud import build_cloud_fields_xyz32, xyz_cloud_kwargs
+    from ..io.cloud import build_cloud_fields_xyz32, xyz_cloud_kwargs
 
     if not _FIELDS_CACHE:
         _FIELDS_CACHE.extend(build_cloud_fields_xyz32(PointField))

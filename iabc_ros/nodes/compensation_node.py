@@ -6,7 +6,7 @@ sensor_msgs/PointCloud2 per input profile whose pose can be interpolated, with t
 stamp and height × width, fields x, y, z float32 metres in ``workpiece_frame``, NaN where
 a point was invalid or dropped — the clouds ``iabc compensate`` writes for the same bag.
 
-The streaming engine is :class:`iabc_ros.online.StreamCompensator`: a profile is given its
+The streaming engine is :class:`iabc_ros.live.stream.StreamCompensator`: a profile is given its
 pose once an encoder sample newer than its stamp (+ ``profile_time_offset``) has arrived;
 Algorithm 2's normals need the neighbouring profiles, so a profile is published once
 ``context_profiles`` (default: the organised normals' ±half window, 2) later profiles have
@@ -46,8 +46,8 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rcl_interfaces.msg import SetParametersResult
 
-from ..errors import CloudError, IabcError
-from ..online import (
+from ..core.errors import CloudError, IabcError
+from ..live.stream import (
     PROFILE_UNITS_LIMIT_M,
     AxisError,
     AxisMapper,
@@ -56,7 +56,7 @@ from ..online import (
     StreamCompensator,
     default_context_profiles,
 )
-from .cdr import encode_xyz_cloud
+from ..io.cdr import encode_xyz_cloud
 from .common import (
     ParamSpec,
     safe_callback,
@@ -68,7 +68,7 @@ from .common import (
     param_values,
     run_node,
 )
-from .fastinput import EncoderDecoder, ProfileDecoder
+from ..io.fastinput import EncoderDecoder, ProfileDecoder
 from .qos import RELIABILITY_CHOICES, AdaptiveSubscription, DirectReader, output_qos, status_qos
 
 __all__ = ["CompensationNode", "main", "PARAMS", "validate_parameter"]
@@ -271,9 +271,9 @@ class CompensationNode(Node):
         self._pub_status = self.create_publisher(String, "~/status", status_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", status_qos())
         # compile the compensation's kernels before the first scan arrives (Numba; cached on disk)
-        from ..compensate import warm_up_kernels
+        from ..compensation.compensate import warm_up_kernels
 
-        from ..online import warm_up_kernels as warm_up_stream
+        from ..live.stream import warm_up_kernels as warm_up_stream
 
         t_jit = warm_up_kernels() + warm_up_stream()
         if t_jit > 1.0:
@@ -312,7 +312,7 @@ class CompensationNode(Node):
     # ------------------------------------------------------------------ calibration
     def _load(self, path: str, params: dict | None = None) -> _Active:
         """Load a calibration completely (model verified) into a new _Active."""
-        from ..calibfile import load_calibration
+        from ..calibration.calibfile import load_calibration
 
         p = self.p if params is None else params
         calib = load_calibration(Path(path).expanduser())
@@ -334,7 +334,7 @@ class CompensationNode(Node):
         act = self._active  # read once: the whole block uses one calibration
         if act is None:
             return np.full((points.n_points, 3), np.nan)
-        from ..pipeline import compensate_cell_points
+        from ..app.pipeline import compensate_cell_points
 
         return compensate_cell_points(points, act.calibration, traditional=act.traditional,
                                       normals=act.normals, use_error_model=act.use_model,

@@ -14,7 +14,7 @@ is false, 3 if the service is not available / does not answer within ``--timeout
 ``echo`` prints each std_msgs/String ``data`` on its own line (the nodes' status and
 result JSON); exit 3 when nothing arrives within ``--timeout``.
 
-Each handler is ``handler(args, progress) -> int`` (mounted by :mod:`iabc_ros.cli`).
+Each handler is ``handler(args, progress) -> int`` (mounted by :mod:`iabc_ros.cli.main`).
 """
 
 from __future__ import annotations

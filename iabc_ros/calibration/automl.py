@@ -1,0 +1,1059 @@
+"""Kernel 2 of IABC: the AutoML competition that models the sensor's systematic error.
+
+Every candidate is a scikit-learn estimator mapping the four local features
+``X = (x_s [mm], d_SZ [mm], alpha [rad], beta [rad])`` to the two compensation targets
+``Y = (dx_s, dz_s) [mm]`` (true point = measured point + Y). Candidates are scored by k-fold
+cross-validation where the score of a fold is **the sphere-fit RMSE of the compensated
+validation points** (computed by a caller-supplied ``scorer``), not the regression loss;
+the regression RMSE is recorded beside it for the leaderboard. The winner is refit on all
+data.
+
+Presets
+-------
+``paper``  the 108 candidates of the IABC paper / reference notebook (see
+           :func:`paper_candidates` for how the count is reached and where the published
+           notebook and the paper text disagree).
+``fast``   two ray-constrained polynomial-trend + boosted-residual models
+           (:class:`~iabc_ros.calibration.estimators.TrendBoostRegressor` in
+           :class:`RayConstrainedRegressor`): the trend extrapolates smoothly off the
+           sphere's part of the feature space, the trees take the local rest (benchmark
+           and the reason in :func:`fast_candidates`).
+
+Search
+------
+``search='exhaustive'`` cross-validates every candidate on all points (the paper's
+GridSearchCV); ``search='halving'`` is successive halving (:func:`run_automl`): all
+candidates on a small seeded subsample, functional duplicates dropped, the best third on a
+3x larger one, ..., the last few on all points with the exhaustive folds. ``'auto'`` (the
+default) = halving for the presets, exhaustive for candidate lists. Both are
+seeded and reproducible, and the leaderboard lists every candidate either way.
+
+Parallelism
+-----------
+``n_jobs=1`` runs everything in this process, in order. ``n_jobs != 1`` fits the
+candidate x fold tasks through :class:`joblib.Parallel`, so any joblib backend works
+(loky by default; ``with joblib.parallel_backend('dask'): ...`` for a Dask cluster). Only
+unfitted estimators, the data and fold indices are sent to workers; the validation
+predictions come back and **the scorer runs in the calling process** unless
+``score_in_workers=True``, in which case the scorer must be picklable (a module-level
+function or an instance of a module-level class; loky also handles closures through
+cloudpickle, other backends may not).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+import threading
+import time
+import warnings
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.ensemble import HistGradientBoostingRegressor
+from sklearn.linear_model import ElasticNet, LinearRegression
+from sklearn.model_selection import GroupKFold, KFold
+from sklearn.multioutput import MultiOutputRegressor
+from sklearn.neural_network import MLPRegressor
+from sklearn.pipeline import Pipeline
+from sklearn.preprocessing import PolynomialFeatures, StandardScaler
+from sklearn.svm import LinearSVR
+from sklearn.utils.validation import check_is_fitted
+
+from ..core.errors import CalibrationError, Cancelled
+
+__all__ = [
+    "FEATURES",
+    "TARGETS",
+    "Candidate",
+    "AutoMLResult",
+    "RayConstrainedRegressor",
+    "run_automl",
+    "paper_candidates",
+    "fast_candidates",
+    "get_preset",
+    "PRESETS",
+    "make_folds",
+    "halving_schedule",
+    "SEARCH_MODES",
+    "write_leaderboard_csv",
+    "SKOPS_TRUSTED_TYPES",
+    "finalists",
+    "refit_carried",
+    "LATER_CANDIDATES_MODES",
+    "LATER_CANDIDATES_DEFAULT",
+]
+
+#: Feature columns of X, in order, with their library units.
+FEATURES: tuple[tuple[str, str], ...] = (("x_s", "mm"), ("d_sz", "mm"), ("alpha", "rad"),
+                                         ("beta", "rad"))
+#: Target columns of Y, in order (library units: mm).
+TARGETS: tuple[tuple[str, str], ...] = (("dx_s", "mm"), ("dz_s", "mm"))
+
+#: random_state of every stochastic estimator (the paper: "all the random states were set as 1").
+RANDOM_STATE = 1
+
+#: Fully-qualified names of the non-default types a fitted candidate may contain, as
+#: ``skops.io.get_untrusted_types`` reports them. ``calibfile`` loads error models with
+#: exactly this allow-list and refuses a model file that contains anything else.
+SKOPS_TRUSTED_TYPES: tuple[str, ...] = (
+    "iabc_ros.calibration.automl.RayConstrainedRegressor",
+    "iabc_ros.calibration.estimators.TrendBoostRegressor",
+    "sklearn._loss.link.IdentityLink",
+    "sklearn._loss.link.Interval",
+    "sklearn._loss.loss.HalfSquaredError",
+    "sklearn.ensemble._hist_gradient_boosting.binning._BinMapper",
+    "sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor",
+    "sklearn.neural_network._stochastic_optimizers.AdamOptimizer",
+    "sklearn.svm._classes.LinearSVR",
+)
+
+
+# --------------------------------------------------------------------------------------
+# A physically constrained estimator
+# --------------------------------------------------------------------------------------
+class RayConstrainedRegressor(RegressorMixin, BaseEstimator):
+    """Predict dz_s with ``estimator`` and derive dx_s so that the correction lies on the ray.
+
+    A laser-triangulation point is measured somewhere along the ray from the virtual
+    emission point L_S = (0, 0, z_L) through the pixel's line of sight, so its error is
+    (to first order) along that ray: (dx_s, dz_s) = t * (x_s, z_s - z_L) = t * (x_s, -d_SZ),
+    hence ``dx_s = -x_s / d_SZ * dz_s``. The training targets of Algorithm 1 are exactly on
+    the ray (Q_S is the intersection of the line L_S -> P_S with the sphere), so this model
+    loses nothing on them and fits one target instead of two.
+
+    Parameters:
+        estimator: single-output regressor for dz_s (cloned at fit).
+        x_col, d_col: columns of X holding x_s and d_SZ (both mm).
+        standardize_target: fit the estimator on dz_s / std(dz_s) and scale back, which
+            makes tolerance-based stopping rules independent of the target's unit.
+
+    Attributes (after fit): ``estimator_``, ``target_scale_``, ``n_features_in_``.
+    """
+
+    def __init__(self, estimator=None, x_col: int = 0, d_col: int = 1,
+                 standardize_target: bool = True):
+        self.estimator = estimator
+        self.x_col = x_col
+        self.d_col = d_col
+        self.standardize_target = standardize_target
+
+    def fit(self, X, y):
+        X = np.asarray(X, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if X.ndim != 2 or y.ndim != 2 or y.shape[1] != 2 or y.shape[0] != X.shape[0]:
+            raise ValueError("RayConstrainedRegressor: need X (n, k) and y (n, 2) = (dx_s, dz_s)")
+        base = self.estimator if self.estimator is not None else HistGradientBoostingRegressor(
+            random_state=RANDOM_STATE)
+        dz = y[:, 1]
+        scale = float(np.std(dz)) if self.standardize_target else 1.0
+        if not np.isfinite(scale) or scale <= 0.0:
+            scale = 1.0
+        self.target_scale_ = scale
+        self.estimator_ = clone(base).fit(X, dz / scale)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, X):
+        check_is_fitted(self, "estimator_")
+        X = np.asarray(X, dtype=np.float64)
+        dz = np.asarray(self.estimator_.predict(X), dtype=np.float64).reshape(-1) * self.target_scale_
+        d = X[:, self.d_col]
+        dx = np.divide(-X[:, self.x_col] * dz, d, out=np.zeros_like(dz), where=d != 0.0)
+        return np.column_stack([dx, dz])
+
+
+# --------------------------------------------------------------------------------------
+# Candidates
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Candidate:
+    """One competitor: a name, a family and a factory for a fresh unfitted estimator.
+
+    ``make`` is called once per fold and once for the refit; the estimator it returns is
+    what gets sent to a worker (the factory itself never is, so a lambda is fine).
+    ``params`` (JSON-able) is what the leaderboard shows.
+    ``same_as``: the name of an EARLIER candidate of the same list that this one equals by
+    construction (bit-identical predictions on any data, e.g. PolynomialFeatures of degree 1
+    with and without ``interaction_only``). The halving search does not fit it at all (it
+    is listed as a duplicate with its twin's scores); the exhaustive search ignores it.
+    """
+
+    name: str
+    family: str
+    make: Callable[[], Any]
+    params: dict = field(default_factory=dict)
+    same_as: "str | None" = None
+
+
+def _poly(degree: int, interaction_only: bool, include_bias: bool) -> PolynomialFeatures:
+    return PolynomialFeatures(degree=degree, interaction_only=interaction_only,
+                              include_bias=include_bias)
+
+
+def _make_linear(degree, interaction_only, include_bias, fit_intercept):
+    return Pipeline([("poly", _poly(degree, interaction_only, include_bias)),
+                     ("scaler", StandardScaler()),
+                     ("reg", LinearRegression(fit_intercept=fit_intercept))])
+
+
+def _make_elasticnet(degree, interaction_only, include_bias, l1_ratio):
+    # sklearn's ElasticNet fits the two targets independently (same as MultiOutputRegressor)
+    return Pipeline([("poly", _poly(degree, interaction_only, include_bias)),
+                     ("scaler", StandardScaler()),
+                     ("reg", ElasticNet(l1_ratio=l1_ratio, random_state=RANDOM_STATE))])
+
+
+def _make_svr(C, epsilon):
+    return Pipeline([("scaler", StandardScaler()),
+                     ("reg", MultiOutputRegressor(LinearSVR(C=C, epsilon=epsilon,
+                                                            random_state=RANDOM_STATE)))])
+
+
+def _make_mlp(hidden, max_iter):
+    return Pipeline([("scaler", StandardScaler()),
+                     ("reg", MultiOutputRegressor(MLPRegressor(
+                         hidden_layer_sizes=(hidden,), max_iter=max_iter, activation="relu",
+                         solver="adam", learning_rate_init=0.001, alpha=0.0001,
+                         random_state=RANDOM_STATE)))])
+
+
+def _make_hgbm(degree, interaction_only, include_bias, l2_regularization):
+    # no scaler: tree splits are invariant to per-feature affine maps
+    return Pipeline([("poly", _poly(degree, interaction_only, include_bias)),
+                     ("reg", MultiOutputRegressor(HistGradientBoostingRegressor(
+                         l2_regularization=l2_regularization, random_state=RANDOM_STATE)))])
+
+
+def _fmt(v) -> str:
+    return str(int(v)) if isinstance(v, bool) else f"{v:g}"
+
+
+def paper_candidates() -> list[Candidate]:
+    """The paper's 108 candidates, in the reference notebook's grid order.
+
+    How the count is reached (grid of the authors' notebook ``main_of_IABC.ipynb``,
+    ``ens()``; PolynomialFeatures grid = degree {1,2,3} x interaction_only {T,F} x
+    include_bias {T,F} = 12 settings):
+
+    ====================  =========================================  =====
+    Linear                12 poly x fit_intercept {True, False}         24
+    ElasticNet            12 poly x l1_ratio {0.1, 0.5, 0.8}            36
+    LinearSVR             C {0.1, 1} x epsilon {0.01, 0.1}               4
+    MLP                   hidden {10, 50, 100, 200} x max_iter {500, 1000}  8
+    HistGradientBoosting  12 poly x l2_regularization {0, 0.01, 0.1}    36
+    ====================  =========================================  =====
+    total 108. The ``fit_intercept`` factor of the Linear family is not in the paper's
+    text but is what makes 108.
+
+    Readings where the sources disagree:
+    - MLP hidden sizes are 10/50/100/200 (notebook; the paper's "[10,50,20,200]" is a typo).
+    - MLP and SVR use the raw four features (paper text and DESIGN). The published
+      notebook's pipeline keeps a default ``PolynomialFeatures()`` step for them
+      (degree 2 with bias), which contradicts its own paper; we follow the text.
+    - random_state = 1 everywhere (paper); the notebook used 0 for ElasticNet, LinearSVR
+      and MLP.
+    - Scaling: StandardScaler after the polynomial features for Linear/ElasticNet and
+      before SVR/MLP (as the notebook); no scaler for HGBM (trees are invariant).
+    - Single-output regressors are fitted per target (MultiOutputRegressor), MLP too as in
+      the notebook; LinearRegression and ElasticNet fit both targets natively (same maths).
+    - Everything else is scikit-learn's default (ElasticNet alpha=1, LinearSVR
+      max_iter=1000, MLP adam/relu/lr 0.001/alpha 1e-4, HGBM max_iter=100 with early
+      stopping 'auto').
+    Note that the grid contains functional duplicates (degree 1 with and without
+    interaction_only; a bias column is constant and thus zeroed by the scaler / ignored
+    by trees): 108 distinct parameter sets, fewer distinct models.
+    """
+    # GridSearchCV order of the notebook (ParameterGrid sorts the keys: degree, include_bias,
+    # interaction_only, then the regressor's parameter), so ``params['paper_id']`` is the
+    # paper's "model Id" (Table A5); Id 107 = HGBM, degree 3, no interaction-only, no bias,
+    # l2 0.1, the paper's winner.
+    polys = [(d, io, b) for d in (1, 2, 3) for b in (True, False) for io in (True, False)]
+    out: list[Candidate] = []
+    twins: dict[str, str] = {}   # structural duplicates (Candidate.same_as), see below
+
+    def poly_params(d, io, b):
+        return {"degree": d, "interaction_only": io, "include_bias": b}
+
+    def poly_tag(d, io, b):
+        return f"d{d}_io{_fmt(io)}_b{_fmt(b)}"
+
+    # Structural duplicates, declared so that the halving search does not fit them at all
+    # (the exhaustive search still does, as GridSearchCV): (1) degree 1 with
+    # interaction_only=False produces exactly the columns of interaction_only=True (there
+    # are no powers to drop), in every family; (2) HistGradientBoosting ignores a constant
+    # column (one bin, never a split candidate; the other columns keep their order, bins
+    # and tie-breaking), so include_bias does not change its trees. Both were found as
+    # bitwise duplicates on fold 1 in every measured run and give identical fold scores in
+    # the exhaustive run (docs/PERFORMANCE.md); the fold-1 check still runs for the rest.
+    for d, io, b in polys:
+        for fi in (True, False):
+            out.append(Candidate(f"linear_{poly_tag(d, io, b)}_fi{_fmt(fi)}", "linear",
+                                 partial(_make_linear, d, io, b, fi),
+                                 {**poly_params(d, io, b), "fit_intercept": fi}))
+            if d == 1 and not io:
+                twins[out[-1].name] = f"linear_{poly_tag(d, True, b)}_fi{_fmt(fi)}"
+    for d, io, b in polys:
+        for l1 in (0.1, 0.5, 0.8):
+            out.append(Candidate(f"elasticnet_{poly_tag(d, io, b)}_l1r{_fmt(l1)}", "elasticnet",
+                                 partial(_make_elasticnet, d, io, b, l1),
+                                 {**poly_params(d, io, b), "l1_ratio": l1}))
+            if d == 1 and not io:
+                twins[out[-1].name] = f"elasticnet_{poly_tag(d, True, b)}_l1r{_fmt(l1)}"
+    for C in (0.1, 1.0):
+        for eps in (0.01, 0.1):
+            out.append(Candidate(f"svr_C{_fmt(C)}_eps{_fmt(eps)}", "svr",
+                                 partial(_make_svr, C, eps), {"C": C, "epsilon": eps}))
+    for h in (10, 50, 100, 200):
+        for it in (500, 1000):
+            out.append(Candidate(f"mlp_h{h}_it{it}", "mlp", partial(_make_mlp, h, it),
+                                 {"hidden_layer_sizes": [h], "max_iter": it}))
+    for d, io, b in polys:
+        for l2 in (0.0, 0.01, 0.1):
+            out.append(Candidate(f"hgbm_{poly_tag(d, io, b)}_l2_{_fmt(l2)}", "hgbm",
+                                 partial(_make_hgbm, d, io, b, l2),
+                                 {**poly_params(d, io, b), "l2_regularization": l2}))
+            io_twin = True if d == 1 else io      # the first of the group in grid order
+            if (io_twin, True) != (io, b):
+                twins[out[-1].name] = f"hgbm_{poly_tag(d, io_twin, True)}_l2_{_fmt(l2)}"
+    return [Candidate(c.name, c.family, c.make, {**c.params, "paper_id": i}, same_as=twins.get(c.name))
+            for i, c in enumerate(out)]
+
+
+def _make_fast_trend_ray(degree: int, max_iter: int, max_leaf_nodes: int, learning_rate: float,
+                         l2_regularization: float):
+    from .estimators import TrendBoostRegressor
+
+    return RayConstrainedRegressor(TrendBoostRegressor(
+        degree=degree, max_iter=max_iter, max_leaf_nodes=max_leaf_nodes,
+        learning_rate=learning_rate, l2_regularization=l2_regularization,
+        random_state=RANDOM_STATE))
+
+
+def fast_candidates() -> list[Candidate]:
+    """The ``fast`` preset: ray-constrained polynomial trend + boosted residual trees.
+
+    Each candidate is a :class:`~iabc_ros.calibration.estimators.TrendBoostRegressor` (ridge on the
+    degree-d polynomial of the standardised features, then HistGradientBoosting with early
+    stopping on the residual) inside :class:`RayConstrainedRegressor` (dz_s only, dx_s from
+    the ray, exact for Algorithm 1's targets; the target standardised).
+
+    Why a trend first (issue #3; module docstring of ``iabc_ros.calibration.estimators``): the sphere
+    cannot separate a rotation of the sensor about its X axis from a β·depth term of the
+    field, so the model must carry part of the hand-eye's error, and it must carry it
+    *smoothly* off the sphere's thin part of the feature space. Measured on the project's
+    simulator (fast preset alone, same calibration scan; deviation of the held-out step
+    gauge tilted 0.13 rad out of the laser plane, traditional −5.15 µm):
+
+    ==============================  ================  ==========================
+    error model                      sphere RMSE       step gauge pos2 deviation
+    ==============================  ================  ==========================
+    pure HGBM (previous fast)        2.644 um          −1.93 um (|ratio| 0.376)
+    HGBM 1000 it / 63 leaves resid.  2.611 um          +2.88 um (overfits)
+    trend-4 + HGBM 300 / 31 (this)   2.670 um          +0.19 um (0.04)
+    trend-5 alone                    2.766 um          −0.02 um
+    ==============================  ================  ==========================
+
+    With a real LJ-V7060 error table as the simulated field (a local experiment; the table
+    is not part of the project) trend-4 + trees gave 2.84 um against 2.88 um for pure
+    HGBM, while the trend alone underfit (5.6 um): the trees are needed for a real sensor,
+    the trend for extrapolation. The higher-capacity residual trees win the sphere CV and
+    lose on other surfaces, so they are not offered. The degree-2 candidate with small
+    trees is the fallback for small or noisy scans.
+    """
+    grid = [
+        # (trend degree, max_iter, max_leaf_nodes, learning_rate, l2)
+        (4, 300, 31, 0.1, 0.1),   # the default winner on a full scan
+        (2, 100, 15, 0.1, 1.0),   # small and smooth: the fallback for small or noisy data
+    ]
+    out = []
+    for d, it, leaves, lr, l2 in grid:
+        out.append(Candidate(f"trend{d}_hgbm_ray_it{it}_leaves{leaves}_lr{lr:g}", "trend_hgbm_ray",
+                             partial(_make_fast_trend_ray, d, it, leaves, lr, l2),
+                             {"trend_degree": d, "max_iter": it, "max_leaf_nodes": leaves,
+                              "learning_rate": lr, "l2_regularization": l2,
+                              "early_stopping": True, "ray_constrained": True}))
+    return out
+
+
+PRESETS: dict[str, Callable[[], list[Candidate]]] = {"paper": paper_candidates,
+                                                     "fast": fast_candidates}
+
+
+def get_preset(preset: "str | Sequence[Candidate]") -> list[Candidate]:
+    """Resolve a preset name or a list of candidates; names must be unique."""
+    if isinstance(preset, str):
+        try:
+            cands = PRESETS[preset]()
+        except KeyError:
+            raise ValueError(f"unknown AutoML preset {preset!r} (known: {', '.join(PRESETS)})") from None
+    else:
+        cands = list(preset)
+        if not all(isinstance(c, Candidate) for c in cands):
+            raise TypeError("preset must be a preset name or a list of Candidate")
+    if not cands:
+        raise ValueError("no AutoML candidates")
+    names = [c.name for c in cands]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"duplicate candidate names: {', '.join(dup)}")
+    return cands
+
+
+# --------------------------------------------------------------------------------------
+# Folds
+# --------------------------------------------------------------------------------------
+def make_folds(n: int, cv_folds: int = 3, seed: int = 0,
+               groups: "np.ndarray | None" = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(train_idx, val_idx) pairs: KFold(shuffle, seed), or GroupKFold(shuffle, seed).
+
+    With ``groups`` (e.g. the profile index of each point, or profile blocks) all points of
+    a group land in the same fold, so a model cannot score well by memorising errors that
+    are shared by neighbouring points (per-profile pose jitter, spikes) rather than being
+    a function of the features.
+    """
+    if cv_folds < 2:
+        raise ValueError("cv_folds must be >= 2")
+    idx = np.arange(n)
+    if groups is None:
+        splitter = KFold(n_splits=cv_folds, shuffle=True, random_state=seed)
+        it = splitter.split(idx)
+    else:
+        groups = np.asarray(groups)
+        if groups.shape != (n,):
+            raise ValueError("groups must be (N,)")
+        if np.unique(groups).size < cv_folds:
+            raise CalibrationError(f"need at least {cv_folds} groups for {cv_folds}-fold CV")
+        splitter = GroupKFold(n_splits=cv_folds, shuffle=True, random_state=seed)
+        it = splitter.split(idx, groups=groups)
+    return [(np.sort(tr).astype(np.int64), np.sort(va).astype(np.int64)) for tr, va in it]
+
+
+# --------------------------------------------------------------------------------------
+# The competition
+# --------------------------------------------------------------------------------------
+@dataclass
+class AutoMLResult:
+    """Outcome of :func:`run_automl`.
+
+    Attributes:
+        best_estimator: the winner refit on all (X, Y); ``predict(X) -> (N, 2)`` mm.
+        best_name: its candidate name.
+        leaderboard: one dict per candidate, best first: rank, name, family, params,
+            mean_rmse, std_rmse, fold_rmse (mm; inf for a failed fold),
+            mean_regression_rmse (mm, RMS length of the 2-D residual), fit_time_s and
+            score_time_s (mean per fold), n_warnings, warnings ({category: count}), note.
+        total_time_s: wall time of the whole run (incl. the refit).
+        n_points, cv_folds, seed: what was run.
+        warnings: {category: count} over all fits (suppressed, counted).
+        search: 'exhaustive' or 'halving' (the mode that ran).
+        rounds: per search round {round, n_points, n_candidates, time_s}, then the refit
+            ({round: 'refit', ...}); one round for the exhaustive search.
+        finalists: names of the candidates that reached the last round, best first (every
+            candidate for the exhaustive search; the single finalist of a halving search
+            that refits it at once). What IABC carries into its later iterations
+            (``iabc.IabcConfig.later_candidates``).
+    """
+
+    best_estimator: Any
+    best_name: str
+    leaderboard: list[dict]
+    total_time_s: float
+    n_points: int = 0
+    cv_folds: int = 3
+    seed: int = 0
+    warnings: dict = field(default_factory=dict)
+    search: str = "exhaustive"
+    rounds: list = field(default_factory=list)
+    finalists: list = field(default_factory=list)
+
+    @property
+    def best(self) -> dict:
+        return self.leaderboard[0]
+
+    def leaderboard_csv(self, path: "str | os.PathLike", units: str = "m") -> None:
+        """Write the leaderboard as CSV atomically (lengths in metres unless units='mm')."""
+        write_leaderboard_csv(self.leaderboard, path, units=units)
+
+
+_CSV_COLUMNS = ("rank", "name", "family", "mean_rmse", "std_rmse", "fold_rmse",
+                "mean_regression_rmse", "fit_time_s", "score_time_s", "n_warnings", "note",
+                "params", "search_round", "n_points_scored")
+_LENGTH_COLUMNS = {"mean_rmse", "std_rmse", "fold_rmse", "mean_regression_rmse"}
+
+
+def write_leaderboard_csv(rows: Iterable[dict], path: "str | os.PathLike", units: str = "m") -> None:
+    """Leaderboard rows -> CSV (temp file + fsync + os.replace). Lengths in ``units``."""
+    if units not in ("m", "mm"):
+        raise ValueError("units must be 'm' or 'mm'")
+    f = 1e-3 if units == "m" else 1.0
+
+    def conv(v):
+        if isinstance(v, (list, tuple)):
+            return json.dumps([float(x) * f if math.isfinite(x) else str(float(x)) for x in v])
+        return repr(float(v) * f) if v is not None else ""
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([f"{c}_{units}" if c in _LENGTH_COLUMNS else c for c in _CSV_COLUMNS])
+    for r in rows:
+        out = []
+        for c in _CSV_COLUMNS:
+            v = r.get(c)
+            if c in _LENGTH_COLUMNS:
+                out.append(conv(v))
+            elif c == "params":
+                out.append(json.dumps(v, sort_keys=True))
+            else:
+                out.append("" if v is None else v)
+        w.writerow(out)
+    _atomic_write_text(os.fspath(path), buf.getvalue())
+
+
+def _atomic_write_text(path: str, text: str) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _fit_fold(est, X, Y, train_idx, val_idx, scorer=None, threads=None) -> dict:
+    """Worker task: fit on the train fold, predict the validation fold (optionally score).
+
+    Never raises: an exception becomes ``error``; warnings are recorded and counted.
+    """
+    with _limits(threads):
+        return _fit_fold_inner(est, X, Y, train_idx, val_idx, scorer)
+
+
+def _fit_fold_inner(est, X, Y, train_idx, val_idx, scorer) -> dict:
+    out: dict[str, Any] = {"pred": None, "error": None, "fit_time": 0.0, "warnings": {},
+                           "score": None, "score_time": 0.0}
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        t0 = time.perf_counter()
+        try:
+            est.fit(X[train_idx], Y[train_idx])
+            pred = np.asarray(est.predict(X[val_idx]), dtype=np.float64)
+            if pred.shape != (len(val_idx), 2):
+                raise ValueError(f"predict returned shape {pred.shape}, expected ({len(val_idx)}, 2)")
+            out["pred"] = pred
+        except Exception as e:  # noqa: BLE001 - a failing candidate must not end the run
+            out["error"] = f"{type(e).__name__}: {e}".splitlines()[0][:300]
+        out["fit_time"] = time.perf_counter() - t0
+        if scorer is not None and out["pred"] is not None:
+            out["score"], out["score_time"], err = _score(scorer, val_idx, out["pred"])
+            if err:
+                out["error"] = err
+    out["warnings"] = dict(Counter(r.category.__name__ for r in rec))
+    return out
+
+
+def _score(scorer, val_idx, pred) -> tuple[float, float, "str | None"]:
+    t0 = time.perf_counter()
+    try:
+        s = float(scorer(val_idx, pred))
+        err = None if math.isfinite(s) else f"scorer returned {s}"
+    except Cancelled:
+        raise
+    except Exception as e:  # noqa: BLE001
+        s, err = math.inf, f"scorer failed: {type(e).__name__}: {e}".splitlines()[0][:300]
+    if not math.isfinite(s):
+        s = math.inf
+    return s, time.perf_counter() - t0, err
+
+
+def _check_inputs(X, Y) -> tuple[np.ndarray, np.ndarray]:
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    Y = np.ascontiguousarray(Y, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != len(FEATURES):
+        raise ValueError(f"X must be (N, {len(FEATURES)}) = x_s, d_sz, alpha, beta; got {X.shape}")
+    if Y.shape != (X.shape[0], len(TARGETS)):
+        raise ValueError(f"Y must be (N, 2) = dx_s, dz_s; got {Y.shape} for N={X.shape[0]}")
+    if not (np.isfinite(X).all() and np.isfinite(Y).all()):
+        raise ValueError("X and Y must be finite (drop NaN rows first)")
+    return X, Y
+
+
+#: Search modes of :func:`run_automl`; 'auto' = the preset's default (``DEFAULT_SEARCH``).
+SEARCH_MODES = ("auto", "exhaustive", "halving")
+#: Default search per preset name ('exhaustive' for a list of candidates).
+DEFAULT_SEARCH = {"paper": "halving", "fast": "halving"}
+#: Default halving parameters (factor, min_points, final candidates) per preset name.
+#: (factor, min_points, final candidates, cross-validate a single finalist on all points)
+HALVING_DEFAULTS = {"paper": (3, 8000, 4, True), "fast": (27, 8000, 1, False)}
+#: ... for a list of candidates.
+HALVING_DEFAULT = (3, 8000, 4, True)
+
+
+def halving_schedule(n: int, n_candidates: int, factor: int = 3, min_points: int = 8000,
+                     final_candidates: int = 4) -> list[tuple[int, int]]:
+    """Rounds of the successive-halving search → [(points, candidates), ...].
+
+    The candidate count shrinks by ``factor`` per round (never below
+    ``final_candidates``) and the point count grows geometrically from
+    ``max(min_points, n / factor**R)`` to ``n`` in the last round (R = rounds − 1). A
+    single round (= the exhaustive search) when there are no more candidates than
+    ``final_candidates`` or too few points to subsample."""
+    if factor < 2:
+        raise ValueError("halving factor must be >= 2")
+    if final_candidates < 1:
+        raise ValueError("halving final_candidates must be >= 1")
+    if n_candidates <= final_candidates:
+        return [(n, n_candidates)]
+    R = max(1, math.ceil(math.log(n_candidates / final_candidates) / math.log(factor) - 1e-9))
+    ks = [n_candidates]
+    for _ in range(R):
+        ks.append(max(final_candidates, math.ceil(ks[-1] / factor)))
+    n0 = max(int(min_points), math.ceil(n / factor ** R))
+    if n0 >= n:
+        return [(n, n_candidates)]
+    ns = [int(round(n0 * (n / n0) ** (r / R))) for r in range(R)] + [n]
+    return list(zip(ns, ks))
+
+
+def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
+               preset: "str | Sequence[Candidate]" = "fast", cv_folds: int = 3, seed: int = 0,
+               n_jobs: int = 1, progress: "Callable[[float, str], None] | None" = None,
+               cancel: "threading.Event | None" = None, groups: "np.ndarray | None" = None,
+               score_in_workers: bool = False, threads: "int | None" = None,
+               min_points: int = 30, search: str = "auto", halving_factor: "int | None" = None,
+               halving_min_points: "int | None" = None,
+               halving_final: "int | None" = None,
+               halving_final_cv: "bool | None" = None) -> AutoMLResult:
+    """Run the Kernel-2 competition and refit the winner on all data.
+
+    Args:
+        X: (N, 4) float64 features (x_s mm, d_SZ mm, alpha rad, beta rad).
+        Y: (N, 2) float64 targets (dx_s, dz_s) mm.
+        scorer: ``scorer(val_idx (n,) int64, Y_pred (n, 2) mm) -> float``: the compensated
+            sphere-fit RMSE (mm) of the validation points ``X[val_idx]``; lower is better.
+            A non-finite value or an exception marks that fold as failed (inf).
+        preset: 'fast', 'paper', or a list of :class:`Candidate`.
+        cv_folds: k of the k-fold CV.
+        seed: seeds the folds (estimators use random_state=1); same seed -> same leaderboard.
+        n_jobs: 1 = serial in this process; otherwise joblib workers over candidate x fold.
+        progress: called as ``progress(fraction in [0, 1], message)`` after each
+            candidate x fold and after the refit.
+        cancel: a ``threading.Event``; checked between fits, raises ``Cancelled``.
+        groups: optional (N,) group labels (e.g. profile blocks) for GroupKFold.
+        score_in_workers: evaluate the scorer in the workers (needs a picklable scorer).
+        threads: cap on the OpenMP/BLAS threads of each fit (threadpoolctl). None = the
+            library default (all cores in this process; loky workers get cores // n_jobs).
+            On a busy shared machine 1 avoids OpenMP spin-wait oversubscription, which
+            can make HistGradientBoosting fits 5-10x slower.
+        min_points: fewer points than this is a CalibrationError.
+        search: 'exhaustive' (every candidate, k-fold CV on all points), 'halving'
+            (successive halving, below) or 'auto' (``DEFAULT_SEARCH`` of the preset:
+            halving for the 'paper' and 'fast' presets, exhaustive for a candidate list).
+        halving_factor, halving_min_points, halving_final: the halving schedule (None =
+            ``HALVING_DEFAULTS`` of the preset: 3 / 8000 / 4 for 'paper', 27 / 8000 / 1 for
+            'fast'; :func:`halving_schedule` gives the nested subsample sizes): every candidate is
+            cross-validated on a seeded subsample of ~max(``halving_min_points``,
+            N / factor^R) points; fold 1 of every candidate runs first, and a candidate
+            whose fold-1 validation predictions equal an earlier candidate's bit for bit is
+            a functional duplicate (the paper grid has many: a bias column that the scaler
+            zeroes or the trees ignore, interaction_only at degree 1, ElasticNet's alpha=1
+            shrinking every coefficient to 0) and is not fitted further; a candidate
+            declared ``same_as`` an earlier one (:class:`Candidate`; 31 of the paper grid)
+            is not fitted at all. The best
+            max(``halving_final``, ceil(distinct / factor)) go on to the next, factor-times
+            larger nested subsample, ...; as soon as at most ``halving_final`` are left (or
+            when another subsampled round would cost more point-fits than cross-validating
+            the extra survivors on all points, i.e. (keep − final)·N < keep·n_next) they
+            are cross-validated on **all** points with exactly the folds of the
+            exhaustive search, so their leaderboard rows equal the exhaustive ones and the
+            winner is the exhaustive winner whenever it survives the earlier rounds (checked
+            by ``bench/automl_winner.py``). Ties are broken by grid order in every round, as
+            in the exhaustive leaderboard, so an earlier duplicate is the one kept.
+        halving_final_cv: with a single finalist, still cross-validate it on all points
+            (True) or refit it at once (False: its leaderboard scores stay those of its last
+            subsampled round, noted in the row; the choice is the same either way). None =
+            the preset's default (True for 'paper' and lists, False for 'fast').
+    Returns:
+        AutoMLResult (``search``, ``rounds``: per round points, candidates, seconds).
+        With halving the leaderboard holds every candidate: the finalists first (scored on
+        all points), then those eliminated in each earlier round, their scores from the
+        subsample of their last round (``n_points_scored``, ``search_round``, and a note).
+    Raises:
+        Cancelled, CalibrationError (too few points, every candidate failed), ValueError.
+    """
+    t_start = time.perf_counter()
+    X, Y = _check_inputs(X, Y)
+    cands = get_preset(preset)
+    n = X.shape[0]
+    if n < max(min_points, 2 * cv_folds):
+        raise CalibrationError(f"AutoML needs at least {max(min_points, 2 * cv_folds)} points, got {n}")
+    if search not in SEARCH_MODES:
+        raise ValueError(f"search must be one of {', '.join(SEARCH_MODES)}, got {search!r}")
+    if search == "auto":
+        search = DEFAULT_SEARCH.get(preset, "exhaustive") if isinstance(preset, str) else "exhaustive"
+    hd = HALVING_DEFAULTS.get(preset, HALVING_DEFAULT) if isinstance(preset, str) else HALVING_DEFAULT
+    halving_factor = hd[0] if halving_factor is None else int(halving_factor)
+    halving_min_points = hd[1] if halving_min_points is None else int(halving_min_points)
+    halving_final = hd[2] if halving_final is None else int(halving_final)
+    halving_final_cv = hd[3] if halving_final_cv is None else bool(halving_final_cv)
+    if search == "halving":
+        schedule = halving_schedule(n, len(cands), halving_factor, halving_min_points, halving_final)
+    else:
+        schedule = [(n, len(cands))]
+    folds = make_folds(n, cv_folds, seed, groups)
+    total_steps = sum(k for _, k in schedule) * cv_folds + 1
+    n_done = [0]
+    results: dict[tuple[int, int], dict] = {}   # results of each candidate's last round
+    warn_total: Counter = Counter()
+    rounds: list[dict] = []
+    perm = np.random.default_rng(seed).permutation(n) if len(schedule) > 1 else None
+
+    def check_cancel():
+        if cancel is not None and cancel.is_set():
+            raise Cancelled("AutoML cancelled")
+
+    def run_tasks(r: int, tasks: list[tuple[int, int]], rfolds, n_r: int) -> None:
+        tag = f" [round {r}, {n_r} points]" if len(schedule) > 1 else ""
+
+        def finish(ci: int, k: int, res: dict) -> None:
+            val_idx = rfolds[k][1]
+            if res["pred"] is not None and res["error"] is None and res["score"] is None:
+                res["score"], res["score_time"], err = _score(scorer, val_idx, res["pred"])
+                if err:
+                    res["error"] = err
+            if res["pred"] is not None:
+                rr = Y[val_idx] - res["pred"]
+                res["reg_rmse"] = float(np.sqrt(np.mean(np.sum(rr * rr, axis=1))))
+                res["pred_hash"] = hashlib.blake2b(np.ascontiguousarray(res["pred"]).tobytes(),
+                                                   digest_size=16).hexdigest()
+            else:
+                res["reg_rmse"] = math.inf
+            if res["error"] is not None or res["score"] is None:
+                res["score"] = math.inf
+            res["pred"] = None  # free memory
+            results[(ci, k)] = res
+            warn_total.update(res["warnings"])
+            n_done[0] += 1
+            if progress is not None:
+                msg = (f"{cands[ci].name} fold {k + 1}/{cv_folds}{tag}: "
+                       + (f"rmse {res['score'] * 1e3:.2f} um" if math.isfinite(res["score"])
+                          else f"failed ({res['error']})"))
+                progress(min(n_done[0] / total_steps, 0.999), msg)
+
+        worker_scorer = scorer if score_in_workers else None
+        if n_jobs == 1:
+            for ci, k in tasks:
+                check_cancel()
+                tr, va = rfolds[k]
+                finish(ci, k, _fit_fold(cands[ci].make(), X, Y, tr, va, worker_scorer, threads))
+            return
+        from joblib import Parallel, delayed
+
+        check_cancel()
+
+        def jobs():
+            return (delayed(_indexed)(ci, k, _fit_fold, cands[ci].make(), X, Y, rfolds[k][0],
+                                      rfolds[k][1], worker_scorer, threads) for ci, k in tasks)
+
+        try:
+            gen = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(jobs())
+        except ValueError:  # a backend without result generators (multiprocessing): all at once
+            gen = iter(Parallel(n_jobs=n_jobs)(jobs()))
+        try:
+            for ci, k, res in gen:
+                finish(ci, k, res)
+                check_cancel()
+        finally:
+            if hasattr(gen, "close"):
+                with warnings.catch_warnings():  # joblib warns about the tasks it cancels
+                    warnings.simplefilter("ignore")
+                    gen.close()  # aborts the tasks still queued / running when we leave early
+
+    alive = list(range(len(cands)))
+    index = {c.name: i for i, c in enumerate(cands)}
+    eliminated: list[list[dict]] = []   # rows of the candidates dropped after each round
+    r = 0
+    while True:
+        n_r = schedule[r][0] if len(alive) > halving_final else n
+        final = n_r >= n
+        rn = len(rounds) + 1    # rounds are numbered as run (a skipped schedule entry is not)
+        t_r = time.perf_counter()
+        if final:
+            rfolds = folds
+        else:
+            sub = np.sort(perm[:n_r]).astype(np.int64)
+            local = make_folds(n_r, cv_folds, seed, None if groups is None else np.asarray(groups)[sub])
+            rfolds = [(sub[tr], sub[va]) for tr, va in local]
+        dups: dict[int, int] = {}
+        declared: dict[int, int] = {}   # structural duplicates (Candidate.same_as): not fitted
+        if final:
+            run_tasks(rn, [(ci, k) for ci in alive for k in range(cv_folds)], rfolds, n_r)
+        else:
+            alive_set = set(alive)
+            for ci in alive:
+                tw = index.get(cands[ci].same_as) if cands[ci].same_as else None
+                if tw is not None and tw < ci and tw in alive_set and not cands[tw].same_as:
+                    declared[ci] = tw
+            # fold 1 of every candidate first: bitwise-identical validation predictions mark a
+            # functional duplicate of an earlier candidate (e.g. a bias column that the
+            # scaler zeroes), which is not fitted further
+            run_tasks(rn, [(ci, 0) for ci in alive if ci not in declared], rfolds, n_r)
+            first: dict[str, int] = {}
+            for ci in alive:
+                if ci in declared:
+                    continue
+                h = results[(ci, 0)].get("pred_hash")
+                if h is None or not math.isfinite(results[(ci, 0)]["score"]):
+                    continue
+                if h in first:
+                    dups[ci] = first[h]
+                else:
+                    first[h] = ci
+            for ci, tw in declared.items():
+                dups[ci] = dups.get(tw, tw)     # the twin's representative
+            run_tasks(rn, [(ci, k) for ci in alive if ci not in dups for k in range(1, cv_folds)],
+                      rfolds, n_r)
+        distinct = [ci for ci in alive if ci not in dups]
+        rows = _build_leaderboard(cands, results, cv_folds, distinct)
+        for row in rows:
+            row["search_round"] = rn
+            row["n_points_scored"] = int(n_r)
+        by_name = {row["name"]: row for row in rows}
+        dup_rows = []
+        for ci, rep in dups.items():
+            row = json.loads(json.dumps(by_name[cands[rep].name]))
+            if ci in declared:
+                why = (f"structural duplicate of {cands[ci].same_as}, declared by the candidate list); "
+                       f"not fitted in round {rn}")
+                fit_t = 0.0
+            else:
+                why = (f"bitwise-identical validation predictions on fold 1 of round {rn}, {n_r} "
+                       f"points); not fitted further")
+                fit_t = float(results[(ci, 0)]["fit_time"])
+            row.update(name=cands[ci].name, family=cands[ci].family, params=_jsonable(cands[ci].params),
+                       fit_time_s=fit_t, score_time_s=0.0 if ci in declared else row["score_time_s"],
+                       note=(f"halving: duplicate of {cands[rep].name} ({why}, "
+                             f"scores are those of {cands[rep].name}"))
+            dup_rows.append(row)
+        rounds.append({"round": rn, "n_points": int(n_r), "n_candidates": len(alive),
+                       "n_duplicates": len(dups), "time_s": time.perf_counter() - t_r})
+        if final:
+            final_rows = rows
+            break
+        keep = max(halving_final, math.ceil(len(distinct) / halving_factor))
+        r_next = min(r + 1, len(schedule) - 1)
+        n_next = schedule[r_next][0]
+        if n_next < n and (keep - halving_final) * n < keep * n_next:
+            # one more subsampled round would cost more than cross-validating the few extra
+            # candidates on all points: go to the final round with all `keep` of them
+            r_next = len(schedule) - 1
+        survivors = rows[:keep]
+        out = rows[keep:]
+        single = (not halving_final_cv and len(survivors) == 1
+                  and math.isfinite(survivors[0]["mean_rmse"]))
+        for row in out:
+            row["note"] = (f"halving: eliminated after round {rn} (scored on {n_r} points)"
+                           + ("; " + row["note"] if row["note"] else ""))
+        gone = out + dup_rows
+        gone.sort(key=lambda row: (row["mean_rmse"], row["std_rmse"], index[row["name"]]))
+        eliminated.append(gone)
+        if single:
+            survivors[0]["note"] = (f"halving: single finalist, refit on all points without a "
+                                    f"full-data CV (scores from round {rn}, {n_r} points)"
+                                    + ("; " + survivors[0]["note"] if survivors[0]["note"] else ""))
+            final_rows = survivors
+            break
+        alive = sorted(index[row["name"]] for row in survivors)
+        r = r_next
+    finalist_names = [row["name"] for row in final_rows if math.isfinite(row["mean_rmse"])]
+    leaderboard = final_rows + [row for rows_r in reversed(eliminated) for row in rows_r]
+    for i, row in enumerate(leaderboard):
+        row["rank"] = i + 1
+    all_warn: Counter = Counter(warn_total)
+
+    # refit the winner on all data (next best if the refit itself fails)
+    t_refit = time.perf_counter()
+    best_est, best_name = None, None
+    for row in leaderboard:
+        if not math.isfinite(row["mean_rmse"]):
+            break
+        check_cancel()
+        cand = next(c for c in cands if c.name == row["name"])
+        est = cand.make()
+        e, rec = _fit_counting_warnings(est, X, Y, threads)
+        if e is not None:
+            row["note"] = (row["note"] + "; " if row["note"] else "") + f"refit failed: {type(e).__name__}: {e}"
+            continue
+        all_warn.update(rec)
+        best_est, best_name = est, cand.name
+        break
+    if best_est is None:
+        notes = "; ".join(f"{r['name']}: {r['note']}" for r in leaderboard[:3])
+        raise CalibrationError(f"every AutoML candidate failed ({notes})")
+    # the refit winner must be rank 1
+    if leaderboard[0]["name"] != best_name:
+        i = next(j for j, r in enumerate(leaderboard) if r["name"] == best_name)
+        leaderboard.insert(0, leaderboard.pop(i))
+        for j, r in enumerate(leaderboard):
+            r["rank"] = j + 1
+    if progress is not None:
+        progress(1.0, f"refit {best_name} on {n} points")
+    rounds.append({"round": "refit", "n_points": int(n), "n_candidates": 1,
+                   "time_s": time.perf_counter() - t_refit})
+    return AutoMLResult(best_estimator=best_est, best_name=best_name, leaderboard=leaderboard,
+                        total_time_s=time.perf_counter() - t_start, n_points=n,
+                        cv_folds=cv_folds, seed=seed, warnings=dict(all_warn), search=search,
+                        rounds=rounds, finalists=finalist_names)
+
+
+
+def _fit_counting_warnings(est, X, Y, threads) -> tuple[Exception | None, Counter]:
+    """Fit ``est`` with ``threads`` BLAS/OpenMP threads; (the exception or None, the warnings
+    raised, counted by category)."""
+    with warnings.catch_warnings(record=True) as rec, _limits(threads):
+        warnings.simplefilter("always")
+        try:
+            est.fit(X, Y)
+            err = None
+        except Exception as e:  # noqa: BLE001
+            err = e
+    return err, Counter(r.category.__name__ for r in rec)
+
+
+def _limits(threads):
+    if threads is None:
+        import contextlib
+
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=threads)
+
+
+def _indexed(ci, k, fn, *args):
+    return ci, k, fn(*args)
+
+
+def _build_leaderboard(cands: list[Candidate], results: dict, cv_folds: int,
+                       which: "Sequence[int] | None" = None) -> list[dict]:
+    rows = []
+    for ci in (range(len(cands)) if which is None else which):
+        c = cands[ci]
+        rs = [results[(ci, k)] for k in range(cv_folds)]
+        fold = [float(r["score"]) for r in rs]
+        reg = [float(r["reg_rmse"]) for r in rs]
+        ok = all(math.isfinite(v) for v in fold)
+        w = Counter()
+        for r in rs:
+            w.update(r["warnings"])
+        errs = sorted({r["error"] for r in rs if r["error"]})
+        note = "; ".join(errs)
+        if w:
+            note = (note + "; " if note else "") + ", ".join(f"{v} {k}" for k, v in sorted(w.items()))
+        rows.append({
+            "rank": 0,
+            "name": c.name,
+            "family": c.family,
+            "params": _jsonable(c.params),
+            "mean_rmse": float(np.mean(fold)) if ok else math.inf,
+            "std_rmse": float(np.std(fold)) if ok else math.inf,
+            "fold_rmse": fold,
+            "mean_regression_rmse": float(np.mean(reg)) if all(map(math.isfinite, reg)) else math.inf,
+            "fold_regression_rmse": reg,
+            "fit_time_s": float(np.mean([r["fit_time"] for r in rs])),
+            "score_time_s": float(np.mean([r["score_time"] for r in rs])),
+            "n_warnings": int(sum(w.values())),
+            "warnings": dict(w),
+            "note": note,
+            "_order": ci,
+        })
+    rows.sort(key=lambda r: (r["mean_rmse"], r["std_rmse"], r["_order"]))
+    for i, r in enumerate(rows):
+        r["rank"] = i + 1
+        del r["_order"]
+    return rows
+
+
+def _jsonable(obj):
+    """Params -> plain JSON types (raises TypeError for anything else)."""
+    return json.loads(json.dumps(obj, default=lambda o: o.item() if hasattr(o, "item") else repr(o)))
+
+
+# --------------------------------------------------------------------------------------
+# Carrying finalists into the later IABC iterations
+# --------------------------------------------------------------------------------------
+#: Kernel-2 candidates of IABC iterations >= 2 (``iabc.IabcConfig.later_candidates``):
+#: 'all' = the whole preset again, 'finalists' = only the previous iteration's finalists,
+#: 'auto' = ``LATER_CANDIDATES_DEFAULT`` of the preset.
+LATER_CANDIDATES_MODES = ("auto", "all", "finalists")
+#: ... per preset name ('all' for a candidate list). 'paper': its 108-candidate halving
+#: search costs ~300-400 s per iteration on 2 cores and its later iterations only confirm
+#: (or swap near-ties among) the finalists of iteration 1, whose features move by
+#: micrometres; 'fast' has two candidates and refits its single finalist at once anyway.
+LATER_CANDIDATES_DEFAULT = {"paper": "finalists", "fast": "all"}
+
+
+def finalists(result, max_n: "int | None" = None) -> list[str]:
+    """Names of a Kernel-2 result's finalists, best first (at most ``max_n``).
+
+    ``result.finalists`` when the result has it (:class:`AutoMLResult`); otherwise (any
+    Kernel-2 callable of the IABC contract) every leaderboard row with a finite score."""
+    names = list(getattr(result, "finalists", None) or [])
+    if not names:
+        names = [r["name"] for r in (getattr(result, "leaderboard", None) or [])
+                 if math.isfinite(float(r.get("mean_rmse", math.inf)))]
+    if max_n is not None:
+        if int(max_n) < 1:
+            raise ValueError(f"max_n must be >= 1, got {max_n!r}")
+        names = names[:int(max_n)]
+    return names
+
+
+def refit_carried(X, Y, candidate: Candidate, row: "dict | None" = None, *,
+                  threads: "int | None" = None, cancel: "threading.Event | None" = None,
+                  note: str = "") -> AutoMLResult:
+    """A competition of one: refit ``candidate`` on all (X, Y) without cross-validation.
+
+    What an IABC iteration that carries a single finalist runs (there is nothing to
+    choose, so a CV would only re-measure a score nobody uses). The leaderboard row is a
+    copy of ``row`` (the candidate's row of the previous iteration, scores included) with
+    ``note`` prepended; ``search`` = 'carried'."""
+    t0 = time.perf_counter()
+    X, Y = _check_inputs(X, Y)
+    if cancel is not None and cancel.is_set():
+        raise Cancelled("AutoML cancelled")
+    est = candidate.make()
+    e, rec = _fit_counting_warnings(est, X, Y, threads)
+    if e is not None:
+        raise CalibrationError(f"refit of the carried candidate {candidate.name} failed: "
+                               f"{type(e).__name__}: {e}".splitlines()[0][:300]) from None
+    warn = dict(rec)
+    base = json.loads(json.dumps(row, default=float)) if row is not None else {
+        "name": candidate.name, "family": candidate.family, "params": _jsonable(candidate.params),
+        "mean_rmse": math.nan, "std_rmse": math.nan, "fold_rmse": [], "mean_regression_rmse": math.nan,
+        "fold_regression_rmse": [], "fit_time_s": 0.0, "score_time_s": 0.0, "n_warnings": 0,
+        "warnings": {}, "note": ""}
+    base.update(rank=1, name=candidate.name, family=candidate.family,
+                note=note + ("; " + base["note"] if base.get("note") else ""))
+    t = time.perf_counter() - t0
+    return AutoMLResult(best_estimator=est, best_name=candidate.name, leaderboard=[base],
+                        total_time_s=t, n_points=X.shape[0], warnings=warn, search="carried",
+                        rounds=[{"round": "refit", "n_points": int(X.shape[0]), "n_candidates": 1,
+                                 "time_s": t}],
+                        finalists=[candidate.name])

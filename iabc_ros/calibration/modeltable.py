@@ -1,0 +1,265 @@
+"""The error model tabulated on a regular 4-D grid, interpolated multilinearly (fast Algorithm 2).
+
+After calibration the Kernel-2 winner (any estimator: ``predict((N, 4)) -> (N, 2)`` mm) is
+evaluated once on a regular grid over its trained feature ranges ``(x_s, d_SZ, α, β)``;
+at run time :meth:`ModelTable.predict` interpolates the grid multilinearly (16 table
+values per point, vectorised numpy in float32, chunked to stay in cache). Prediction then
+costs ~0.1 µs per point whatever the winning model is (a 300-tree HistGradientBoosting
+model costs ~20 µs per point on one thread).
+
+Ray-constrained models (:class:`iabc_ros.calibration.automl.RayConstrainedRegressor`, the ``fast``
+winners) predict dz_s and derive ``dx_s = −x_s / d_SZ · dz_s``; their table holds dz_s only
+and the same formula is applied to the interpolated dz_s, so the table keeps the model's
+physics exactly (one table instead of two). Other models get one table per target.
+
+Out of range: the grid spans exactly the trained ranges; :meth:`predict` clamps features
+to the grid (flat extrapolation). The out-of-range *policy* (clip / zero / nan,
+``max_angle``) is applied by :func:`iabc_ros.compensation.compensate.compensate_points` before any
+prediction, so it is identical for the table and the raw model.
+
+Accuracy (``tabulation_error``): table vs model on the training features; the default
+grid (:data:`DEFAULT_SHAPE`) was chosen by measurement (docs/PERFORMANCE.md).
+
+File format (``error_table.npz`` in the calibration directory, plain arrays, loaded with
+``allow_pickle=False``; its sha256 is stored in ``calibration.yaml`` like the model's):
+``schema`` (int), ``lo`` / ``hi`` (4,) float64 grid bounds (library units: mm, mm, rad,
+rad), ``values`` (n0, n1, n2, n3, T) float32 (T = 1 ray / 2 generic, mm), ``ray`` (bool),
+``x_col`` / ``d_col`` (int).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ModelTable", "tabulate_model", "tabulation_error", "DEFAULT_SHAPE", "TABLE_SCHEMA",
+           "TableError"]
+
+#: grid points per feature (x_s, d_SZ, α, β); chosen by measurement (docs/PERFORMANCE.md)
+DEFAULT_SHAPE = (64, 32, 24, 24)
+TABLE_SCHEMA = 1
+_CHUNK = 32768
+
+
+class TableError(ValueError):
+    """A table file or array that is not a valid model table."""
+
+
+def _is_ray(model) -> tuple[bool, int, int]:
+    try:
+        from .automl import RayConstrainedRegressor
+    except ImportError:  # pragma: no cover
+        return False, 0, 1
+    if isinstance(model, RayConstrainedRegressor):
+        return True, int(model.x_col), int(model.d_col)
+    return False, 0, 1
+
+
+@dataclass
+class ModelTable:
+    """A tabulated error model; ``predict(X (N, 4)) -> (N, 2)`` mm like the model itself.
+
+    Attributes:
+        lo, hi: (4,) grid bounds per feature (library units).
+        values: (n0, n1, n2, n3, T) float32 grid values, mm (T = 1: dz_s of a ray model).
+        ray: dx_s = −x_s / d_SZ · dz_s (columns ``x_col`` / ``d_col`` of X).
+        info: free metadata (e.g. the measured tabulation error), not used for predicting.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    values: np.ndarray
+    ray: bool = False
+    x_col: int = 0
+    d_col: int = 1
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.lo = np.asarray(self.lo, dtype=np.float64).reshape(-1)
+        self.hi = np.asarray(self.hi, dtype=np.float64).reshape(-1)
+        v = np.asarray(self.values)
+        if v.ndim == 4:
+            v = v[..., None]
+        if (v.ndim != 5 or self.lo.shape != (4,) or self.hi.shape != (4,)
+                or v.shape[4] != (1 if self.ray else 2) or min(v.shape[:4]) < 2):
+            raise TableError(f"model table: bad shapes (lo {self.lo.shape}, hi {self.hi.shape}, "
+                             f"values {v.shape}, ray {self.ray})")
+        if not (np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))
+                and np.all(self.hi > self.lo)):
+            raise TableError("model table: bounds must be finite with hi > lo")
+        v = np.ascontiguousarray(v, dtype=np.float32)
+        if not np.all(np.isfinite(v)):
+            raise TableError("model table: non-finite values")
+        self.values = v
+        self._prepare()
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return tuple(int(s) for s in self.values.shape[:4])
+
+    @property
+    def n_targets(self) -> int:
+        return int(self.values.shape[4])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.values.nbytes + sum(p.nbytes for p in self._pairs))
+
+    def _prepare(self) -> None:
+        n = self.shape
+        self._scale = ((np.asarray(n, dtype=np.float64) - 1.0) / (self.hi - self.lo))
+        # pairs along the last axis packed into one 8-byte element (complex64 = 2 x float32):
+        # one gather fetches both values of a corner pair -> 8 gathers per point, not 16
+        self._pairs = []
+        for t in range(self.n_targets):
+            v = self.values[..., t]
+            pr = np.empty(n[:3] + (n[3], 2), dtype=np.float32)
+            pr[..., 0] = v
+            pr[..., :-1, 1] = v[..., 1:]
+            pr[..., -1, 1] = v[..., -1]
+            self._pairs.append(pr.reshape(-1).view(np.complex64))
+        self._strides = np.array([n[1] * n[2] * n[3], n[2] * n[3], n[3], 1], dtype=np.int64)
+
+    # ------------------------------------------------------------------ predict
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Δ (N, 2) = (dx_s, dz_s) mm at the features X (N, 4), clamped to the grid."""
+        X = np.asarray(X)
+        if X.ndim != 2 or X.shape[1] != 4:
+            raise ValueError(f"ModelTable.predict: X must be (N, 4), got {X.shape}")
+        n = X.shape[0]
+        out = np.empty((n, 2), dtype=np.float64)
+        for s in range(0, n, _CHUNK):
+            out[s:s + _CHUNK] = self._predict_chunk(X[s:s + _CHUNK])
+        return out
+
+    def _predict_chunk(self, X: np.ndarray) -> np.ndarray:
+        m = X.shape[0]
+        f32 = np.float32
+        nmax = np.asarray(self.shape, dtype=np.float64) - 1.0
+        base = np.zeros(m, dtype=np.int64)
+        fr = []
+        for d in range(4):
+            t = (X[:, d] - self.lo[d]) * self._scale[d]
+            np.clip(t, 0.0, nmax[d], out=t)
+            i = np.minimum(t.astype(np.int64), int(nmax[d]) - 1 if d < 3 else int(nmax[d]))
+            # (the last axis is read as (v[i], v[i+1]) pairs, so i = n-1 with w = 0 is fine)
+            w = (t - i).astype(f32)
+            base += i * self._strides[d]
+            fr.append(w)
+        w0, w1, w2, w3 = fr
+        res = []
+        offs = [(a * self._strides[0] + b * self._strides[1] + c * self._strides[2])
+                for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+        for pr in self._pairs:
+            acc = []
+            for o in offs:
+                g = pr[base + o] if o else pr[base]
+                lo_, hi_ = g.real, g.imag
+                acc.append(lo_ + w3 * (hi_ - lo_))          # along β
+            # along α, d_SZ, x_s
+            c = [acc[k] + w2 * (acc[k + 1] - acc[k]) for k in range(0, 8, 2)]
+            c = [c[k] + w1 * (c[k + 1] - c[k]) for k in range(0, 4, 2)]
+            res.append(c[0] + w0 * (c[1] - c[0]))
+        out = np.empty((m, 2), dtype=np.float64)
+        if self.ray:
+            dz = res[0].astype(np.float64)
+            d = np.asarray(X[:, self.d_col], dtype=np.float64)
+            xs = np.asarray(X[:, self.x_col], dtype=np.float64)
+            out[:, 0] = np.divide(-xs * dz, d, out=np.zeros_like(dz), where=d != 0.0)
+            out[:, 1] = dz
+        else:
+            out[:, 0] = res[0]
+            out[:, 1] = res[1]
+        return out
+
+    # ------------------------------------------------------------------ I/O
+    def to_arrays(self) -> dict:
+        return {"schema": np.int64(TABLE_SCHEMA), "lo": self.lo, "hi": self.hi,
+                "values": self.values, "ray": np.bool_(self.ray), "x_col": np.int64(self.x_col),
+                "d_col": np.int64(self.d_col)}
+
+    def save(self, path: "str | os.PathLike") -> None:
+        """Write the plain arrays (``np.savez``, no pickle) to ``path`` (fsync'ed)."""
+        with open(path, "wb") as f:
+            np.savez(f, **self.to_arrays())
+            f.flush()
+            os.fsync(f.fileno())
+
+    @classmethod
+    def load(cls, path: "str | os.PathLike") -> "ModelTable":
+        """Read a table written by :meth:`save` (``allow_pickle=False``)."""
+        try:
+            with np.load(path, allow_pickle=False) as d:
+                keys = set(d.files)
+                need = {"schema", "lo", "hi", "values", "ray"}
+                if not need <= keys:
+                    raise TableError(f"model table {path}: missing arrays {sorted(need - keys)}")
+                schema = int(d["schema"])
+                if schema > TABLE_SCHEMA or schema < 1:
+                    raise TableError(f"model table {path}: unsupported schema {schema}")
+                return cls(d["lo"], d["hi"], d["values"], ray=bool(d["ray"]),
+                           x_col=int(d["x_col"]) if "x_col" in keys else 0,
+                           d_col=int(d["d_col"]) if "d_col" in keys else 1)
+        except TableError:
+            raise
+        except Exception as e:  # noqa: BLE001 - zip / npy errors, object arrays refused
+            raise TableError(f"model table {path} cannot be read ({type(e).__name__}: {e})"
+                             .splitlines()[0]) from None
+
+
+def tabulate_model(model: Any, ranges: np.ndarray, shape=DEFAULT_SHAPE, *,
+                   chunk: int = 262144) -> ModelTable:
+    """Evaluate ``model`` on a regular grid over ``ranges`` (4, 2) [min, max] per feature.
+
+    A degenerate range (min == max) is widened by a tiny amount so the grid stays valid
+    (the table is then constant along that feature, like the clipped model).
+    """
+    r = np.asarray(ranges, dtype=np.float64).reshape(4, 2)
+    if not np.all(np.isfinite(r)):
+        raise TableError("tabulate_model: ranges must be finite")
+    lo = r[:, 0].copy()
+    hi = r[:, 1].copy()
+    flat = ~(hi > lo)
+    hi[flat] = lo[flat] + np.maximum(1e-9, 1e-9 * np.abs(lo[flat]))
+    shape = tuple(int(s) for s in shape)
+    if len(shape) != 4 or min(shape) < 2:
+        raise TableError(f"tabulate_model: shape must be 4 sizes >= 2, got {shape}")
+    axes = [np.linspace(lo[d], hi[d], shape[d]) for d in range(4)]
+    ray, xc, dc = _is_ray(model)
+    n_cells = int(np.prod(shape))
+    T = 1 if ray else 2
+    vals = np.empty((n_cells, T), dtype=np.float32)
+    # grid points in C order, generated chunk by chunk (no (n_cells, 4) float64 array)
+    idx = np.arange(n_cells, dtype=np.int64)
+    strides = [shape[1] * shape[2] * shape[3], shape[2] * shape[3], shape[3], 1]
+    for s in range(0, n_cells, chunk):
+        ii = idx[s:s + chunk]
+        G = np.empty((ii.size, 4))
+        for d in range(4):
+            G[:, d] = axes[d][(ii // strides[d]) % shape[d]]
+        if ray:
+            dz = model.estimator_.predict(G)
+            vals[s:s + ii.size, 0] = np.asarray(dz, dtype=np.float64).reshape(-1) * model.target_scale_
+        else:
+            vals[s:s + ii.size] = np.asarray(model.predict(G), dtype=np.float64).reshape(-1, 2)
+    return ModelTable(lo, hi, vals.reshape(shape + (T,)), ray=ray, x_col=xc, d_col=dc,
+                      info={"shape": list(shape)})
+
+
+def tabulation_error(table: ModelTable, model: Any, X: np.ndarray) -> dict:
+    """Table vs model at the features X (N, 4), clipped to the table's box: RMS and max of
+    the 2-D difference, mm, and the RMS of each target."""
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 4)
+    X = X[np.all(np.isfinite(X), axis=1)]
+    Xc = np.clip(X, table.lo, table.hi)
+    d = table.predict(Xc) - np.asarray(model.predict(Xc), dtype=np.float64).reshape(-1, 2)
+    e = np.sqrt(np.sum(d * d, axis=1))
+    return {"n": int(X.shape[0]), "rms_mm": float(np.sqrt(np.mean(e * e))) if e.size else 0.0,
+            "max_mm": float(e.max()) if e.size else 0.0,
+            "p99_mm": float(np.percentile(e, 99)) if e.size else 0.0,
+            "rms_dx_mm": float(np.sqrt(np.mean(d[:, 0] ** 2))) if e.size else 0.0,
+            "rms_dz_mm": float(np.sqrt(np.mean(d[:, 1] ** 2))) if e.size else 0.0}
