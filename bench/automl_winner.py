@@ -31,7 +31,7 @@ def run(search: str, preset: str, out: str) -> dict:
 
     from iabc_ros.calibration import automl as am
     from iabc_ros.calibration.iabc import IabcConfig, run_iabc
-    from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS as R
+    from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS as R
 
     sys.path.insert(0, HERE)
     from run_all import calibration_points, machine_lines

@@ -70,7 +70,7 @@ def machine() -> dict:
 
 def hand_eye_only_calibration(out: Path) -> Path:
     from iabc_ros.calibration.calibfile import Calibration, save_calibration
-    from iabc_ros.sim.scenarios import default_hand_eye
+    from iabc_ros.sim import default_hand_eye
 
     he = default_hand_eye()
     return save_calibration(out, Calibration(hand_eye=he, traditional=he, sphere_radius=9.9969))
@@ -99,7 +99,7 @@ def sweep_direction(calibration: Path) -> np.ndarray:
     A sweep along the line would lay successive profiles on top of each other, shifted along
     it by about a pixel: a degenerate scan, and the slowest case of the normals' matching."""
     from iabc_ros.calibration.calibfile import load_calibration
-    from iabc_ros.sim.scenarios import laser_axes_in_workpiece
+    from iabc_ros.plan import laser_axes_in_workpiece
 
     return laser_axes_in_workpiece(load_calibration(calibration).hand_eye)[1]
 

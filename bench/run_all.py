@@ -125,7 +125,7 @@ def _k1_child(npz: str, n: int, mode: str, seed: int) -> dict:
     """Runs in a subprocess: one Kernel-1 solve, returns wall time and peak RSS."""
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS as R
+    from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS as R
 
     d = np.load(npz)
     if mode == "ours":  # warm-up: lazy imports and first-call costs are not part of the figure
@@ -158,7 +158,7 @@ def _paper_solve(xs, zs, p, R, seed) -> dict:
     from scipy.optimize import least_squares
 
     from iabc_ros.core.geometry import euler_xyz_to_matrix
-    from iabc_ros.sim.scenarios import default_hand_eye, nominal_hand_eye
+    from iabc_ros.sim import default_hand_eye, nominal_hand_eye
 
     nom = nominal_hand_eye(default_hand_eye())
     rng = np.random.default_rng(1000 + seed)
@@ -220,7 +220,7 @@ def section_iabc(a, results: dict):
     from threadpoolctl import threadpool_limits
 
     from iabc_ros.app.pipeline import CalibrationSettings, run_calibration
-    from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS as R
+    from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS as R
 
     header("iabc")
     pts = calibration_points((2, 2) if a.quick else None, seed=1)

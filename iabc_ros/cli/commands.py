@@ -231,7 +231,7 @@ def _atomic_json(path: Path, doc) -> None:
 
 # ----------------------------------------------------------------------------- simulate / report
 def cmd_simulate(args, progress) -> int:
-    from ..sim.scenarios import run_simulate
+    from .simulate import run_simulate
 
     return int(run_simulate(args) or 0)
 

@@ -165,19 +165,16 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Ray-cast the laser fan against the calibration sphere and the "
                                    "verification artifacts, apply an error field, noise and dropouts, "
                                    "and write rosbag2 files with a truth.yaml.")
-    try:
-        from ..sim.scenarios import add_simulate_arguments
+    from .simulate import add_simulate_arguments
 
-        add_simulate_arguments(p)
-    except ImportError:  # pragma: no cover
-        pass
+    add_simulate_arguments(p)
 
     # report ------------------------------------------------------------------------
     p = sub.add_parser("report", help="plots for a calibration directory (HTML + PNG)",
                        description="Write report.html (RMSE per iteration, leaderboard, residuals, "
                                    "coverage, PDP/ICE of the error model) for a calibration directory.")
     from ..quality import coverage as _coverage, report as _report
-    from ..plan import planning as _planning
+    from . import plan as _plan_cli
 
     _report.add_arguments(p)
     p.set_defaults(func=_report.run)
@@ -191,8 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plan-path", help="calibration path (paper Fig. 7) as waypoints and G-code",
                        description="Plan the sphere calibration path from the sensor range, the sphere "
                                    "and the hand-eye guess; write CSV/YAML waypoints (metres) and G-code.")
-    _planning.add_arguments(p)
-    p.set_defaults(func=_planning.run)
+    _plan_cli.add_arguments(p)
+    p.set_defaults(func=_plan_cli.run)
 
     # demo --------------------------------------------------------------------------
     p = sub.add_parser("demo", help="end to end on the bundled bags: calibrate, compensate, verify",

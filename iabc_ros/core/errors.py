@@ -11,6 +11,7 @@ __all__ = [
     "CalibrationFileError",
     "InputUnitsError",
     "Cancelled",
+    "SimulationError",
 ]
 
 
@@ -44,3 +45,7 @@ class CalibrationFileError(IabcError):
 
 class Cancelled(IabcError):
     """A long-running job was cancelled by the user."""
+
+
+class SimulationError(IabcError):
+    """Bad simulator or path input (a path that sees nothing, an unknown scenario, ...)."""

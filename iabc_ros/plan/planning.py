@@ -1,4 +1,5 @@
-"""Calibration path planning (paper Fig. 7): ``iabc plan-path``.
+"""Calibration path planning (paper Fig. 7): the planner behind ``iabc plan-path``
+(:mod:`iabc_ros.cli.plan`).
 
 From the sensor's range, the sphere and a guess of the mounting, plan the path that makes
 every pixel of the laser line see the sphere crown at many depths and angles, and export
@@ -15,9 +16,9 @@ Steps (paper §3.3, Fig. 7)
        sensor keeps a nearly constant distance from the crown while the normal sweeps β;
        serpentine order (or ``unidirectional``, lifted returns).
 
-The geometry is :func:`iabc_ros.sim.scenarios.calibration_path` — the very path the bundled
+The geometry is :func:`iabc_ros.plan.paths.calibration_path` — the very path the bundled
 calibration bag was simulated on; this module derives its parameters from the sensor's
-range and exports the :class:`~iabc_ros.sim.scenarios.Trajectory` as waypoints / G-code. The
+range and exports the :class:`~iabc_ros.plan.paths.Trajectory` as waypoints / G-code. The
 path is planned for the sensor frame origin (centre of the measuring range) and converted
 to the tool position with the translation guess: ``p_T = S origin − t_guess``. The angles
 of the guess only choose the directions u and v (the operator's guess, e.g. k·90°); a
@@ -54,23 +55,23 @@ Exports (SI at the interface; library units mm inside)
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
+import yaml
 
 from .. import __version__
 from ..core.errors import IabcError
-from ..sim.scenarios import (CALIBRATION_SPHERE_RADIUS, PathBuilder, Trajectory, calibration_path,
-                       laser_axes_in_workpiece)
+from ..core.fsutil import atomic_write_text
 from ..core.types import HandEye
+from .paths import (CALIBRATION_SPHERE_RADIUS, PathBuilder, Trajectory, calibration_path,
+                    laser_axes_in_workpiece)
 
 __all__ = [
     "PlanningError",
@@ -84,8 +85,7 @@ __all__ = [
     "write_waypoints_yaml",
     "write_gcode",
     "load_waypoints",
-    "add_arguments",
-    "run",
+    "gcode_text",
     "PATH_SCHEMA",
 ]
 
@@ -181,7 +181,7 @@ class CalibrationPlan:
     """A planned calibration path.
 
     Attributes:
-        trajectory: the continuous path (arcs exact), :class:`~iabc_ros.sim.scenarios.Trajectory`.
+        trajectory: the continuous path (arcs exact), :class:`~iabc_ros.plan.paths.Trajectory`.
         waypoints: the exported polyline (arcs as chords).
         parameters: the resolved parameters (library units), see :func:`plan_calibration_path`.
     """
@@ -189,9 +189,6 @@ class CalibrationPlan:
     trajectory: Trajectory
     waypoints: Waypoints
     parameters: dict = field(default_factory=dict)
-
-    def to_yaml_dict(self) -> dict:
-        return _yaml_doc(self)
 
     def write(self, out_dir: "str | os.PathLike", stem: str = "calibration_path",
               overwrite: bool = False, trigger_on: str | None = None,
@@ -375,21 +372,6 @@ def waypoints_to_trajectory(wp: Waypoints, dwell_s: float = 0.1, name: str = "ca
 _COLUMNS = ("x_m", "y_m", "z_m", "feed_m_s", "record", "sweep")
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _rows_si(wp: Waypoints) -> list[list]:
     return [[float(f"{p[0] * 1e-3:.10g}"), float(f"{p[1] * 1e-3:.10g}"), float(f"{p[2] * 1e-3:.10g}"),
              float(f"{f * 1e-3:.10g}"), int(r), int(s)]
@@ -404,7 +386,7 @@ def write_waypoints_csv(wp: Waypoints, path: "str | os.PathLike") -> None:
     w.writerow(_COLUMNS)
     for row in _rows_si(wp):
         w.writerow(row)
-    _atomic_write_text(Path(path), buf.getvalue())
+    atomic_write_text(Path(path), buf.getvalue())
 
 
 def _yaml_doc(plan: CalibrationPlan) -> dict:
@@ -449,14 +431,12 @@ def _yaml_doc(plan: CalibrationPlan) -> dict:
 
 def write_waypoints_yaml(plan: CalibrationPlan, path: "str | os.PathLike") -> None:
     """YAML: schema, parameters (SI), summary, ``columns`` and ``waypoints`` rows."""
-    import yaml
-
     doc = _yaml_doc(plan)
     rows = doc.pop("waypoints")
     head = yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100)
     body = "waypoints:\n" + "".join(f"- [{r[0]!r}, {r[1]!r}, {r[2]!r}, {r[3]!r}, {r[4]}, {r[5]}]\n"
                                     for r in rows)
-    _atomic_write_text(Path(path), head + body)
+    atomic_write_text(Path(path), head + body)
 
 
 def load_waypoints(path: "str | os.PathLike") -> Waypoints:
@@ -467,8 +447,6 @@ def load_waypoints(path: "str | os.PathLike") -> Waypoints:
     except OSError as e:
         raise PlanningError(f"cannot read {p}: {e.strerror}") from None
     if p.suffix.lower() in (".yaml", ".yml"):
-        import yaml
-
         doc = yaml.safe_load(text)
         if not isinstance(doc, dict) or doc.get("schema") != PATH_SCHEMA:
             raise PlanningError(f"{p} is not an iabc_ros calibration path ({PATH_SCHEMA})")
@@ -560,142 +538,4 @@ def gcode_text(plan: CalibrationPlan, trigger_on: str | None = None, trigger_off
 
 def write_gcode(plan: CalibrationPlan, path: "str | os.PathLike", trigger_on: str | None = None,
                 trigger_off: str | None = None, approach_clearance: float = 20.0) -> None:
-    _atomic_write_text(Path(path), gcode_text(plan, trigger_on, trigger_off, approach_clearance))
-
-
-# --------------------------------------------------------------------------------------
-# CLI: iabc plan-path
-# --------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``iabc plan-path`` (lengths in metres, angles in radians)."""
-    parser.add_argument("--sphere-radius", type=float, required=True, metavar="R",
-                        help="calibration sphere radius, metres (e.g. 0.0099969)")
-    parser.add_argument("--sphere-center", type=float, nargs=3, default=[0.0, 0.0, 0.0],
-                        metavar=("X", "Y", "Z"), help="sphere centre in the workpiece frame, m (default: origin)")
-    parser.add_argument("--translation", type=float, nargs=3, required=True, metavar=("TX", "TY", "TZ"),
-                        help="hand-eye translation guess t_TS (tool_T_lds), metres, e.g. 0.002 -0.001 -0.130")
-    parser.add_argument("--angles", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("A", "B", "C"),
-                        help="hand-eye orientation guess, XYZ Euler rad (R = Rx(a) Ry(b) Rz(c)); "
-                             "the sensor must look down (default: 0 0 0)")
-    g = parser.add_argument_group("sensor (default: Keyence LJ-V7060)")
-    g.add_argument("--fov-width", type=float, default=0.015, metavar="W",
-                   help="laser line width at the reference distance, m (default: %(default)s)")
-    g.add_argument("--measuring-range", type=float, nargs=2, default=[0.072, 0.088],
-                   metavar=("DMIN", "DMAX"),
-                   help="measuring range as distance d_SZ from the emission point, m (default: 0.072 0.088)")
-    g.add_argument("--emitter-z", type=float, default=0.080, metavar="Z",
-                   help="virtual emission point z_L in the sensor frame, m (default: %(default)s)")
-    g = parser.add_argument_group("path (defaults derived from the sensor and the sphere)")
-    g.add_argument("--layers", type=int, nargs=2, default=[10, 10], metavar=("NX", "NZ"),
-                   help="offsets along the laser line x depth layers (default: 10 10, the paper's)")
-    g.add_argument("--x-span", type=float, default=None, metavar="M",
-                   help="extent of the offsets along the laser line, m (default: fov + 2 r sin(max-angle))")
-    g.add_argument("--y-span", type=float, default=None, metavar="M",
-                   help="chord of each arc across the laser line, m (default: 2 r)")
-    g.add_argument("--arc-radius", type=float, default=None, metavar="M",
-                   help="radius of the sweep arcs, m (default: 1.25 r)")
-    g.add_argument("--crown-depths", type=float, nargs=2, default=None, metavar=("ZFIRST", "ZLAST"),
-                   help="z_s of the sphere crown at the first / last layer, m "
-                        "(default: range top - 1/16 range, range bottom + 1/8 range)")
-    g.add_argument("--max-angle", type=float, default=0.7, metavar="RAD",
-                   help="in-plane angle reached at the line ends by the outermost offsets (default: 0.7)")
-    g.add_argument("--speed", type=float, default=0.020, metavar="M_S",
-                   help="sweep speed, m/s (default: %(default)s)")
-    g.add_argument("--transit-speed", type=float, default=None, metavar="M_S",
-                   help="speed between sweeps, m/s (default: 2 x speed)")
-    g.add_argument("--unidirectional", action="store_true",
-                   help="every sweep in the same direction (lifted returns)")
-    g.add_argument("--record-half-width", type=float, default=None, metavar="M",
-                   help="record only while the laser plane is within this distance of the sphere "
-                        "centre, m (default: whole arcs)")
-    g.add_argument("--chord-tolerance", type=float, default=5e-6, metavar="M",
-                   help="largest chord sagitta replacing the arcs, m (default: %(default)s)")
-    g = parser.add_argument_group("output")
-    g.add_argument("--out", type=Path, required=True,
-                   help="directory for calibration_path.csv / .yaml / .ngc")
-    g.add_argument("--trigger-on", default=None, metavar="BLOCK",
-                   help="G-code block that starts recording, e.g. 'M62 P0' (with --trigger-off)")
-    g.add_argument("--trigger-off", default=None, metavar="BLOCK", help="block that stops recording")
-    g.add_argument("--approach-clearance", type=float, default=0.020, metavar="M",
-                   help="lift before the rapid approach to the start, m (default: %(default)s)")
-    g.add_argument("--check", action="store_true",
-                   help="simulate the path with the project's synthetic cell (guess = truth) and "
-                        "run the coverage check on the simulated scan; exit status 1 if it does not pass")
-    g.add_argument("--overwrite", action="store_true", help="replace existing files")
-    return parser
-
-
-def _mm(v):
-    return None if v is None else float(v) * 1e3
-
-
-def plan_from_args(args: argparse.Namespace) -> CalibrationPlan:
-    if args.sphere_radius > 1.0 or (args.sphere_radius < 1e-4):
-        raise PlanningError(f"--sphere-radius {args.sphere_radius} m looks wrong (metres expected, "
-                            "e.g. 0.0099969)")
-    sensor = SensorRange(_mm(args.fov_width), (_mm(args.measuring_range[0]), _mm(args.measuring_range[1])),
-                         _mm(args.emitter_z))
-    he = HandEye(np.asarray(args.translation, float) * 1e3, np.asarray(args.angles, float))
-    return plan_calibration_path(
-        _mm(args.sphere_radius), np.asarray(args.sphere_center, float) * 1e3, he, sensor,
-        n_x=args.layers[0], n_z=args.layers[1], x_span=_mm(args.x_span), y_span=_mm(args.y_span),
-        arc_radius=_mm(args.arc_radius),
-        crown_depths=None if args.crown_depths is None else tuple(_mm(v) for v in args.crown_depths),
-        max_angle=args.max_angle, speed=_mm(args.speed), transit_speed=_mm(args.transit_speed),
-        unidirectional=args.unidirectional, record_half_width=_mm(args.record_half_width),
-        chord_tolerance=_mm(args.chord_tolerance))
-
-
-def simulate_plan(plan: CalibrationPlan, *, n_pixels: int = 128, profile_rate_hz: float = 200.0,
-                  encoder_rate_hz: float = 500.0, seed: int = 0, **config_overrides):
-    """Drive the synthetic cell along the plan's waypoints with the guess as the truth.
-
-    Returns (scan, encoders, truth) of :func:`iabc_ros.sim.scenarios.simulate_scan`.
-    """
-    from ..sim.scenarios import SimConfig, Sphere, simulate_scan
-
-    p = plan.parameters
-    he = HandEye(p["hand_eye_guess"]["translation"], p["hand_eye_guess"]["angles"])
-    cfg = SimConfig(hand_eye=he, z_L=p["sensor"]["z_l"], n_pixels=n_pixels,
-                    half_width_ref=0.5 * p["sensor"]["fov_width"],
-                    z_range=(p["sensor"]["z_l"] - p["sensor"]["d_sz_range"][1],
-                             p["sensor"]["z_l"] - p["sensor"]["d_sz_range"][0]),
-                    profile_rate_hz=profile_rate_hz, encoder_rate_hz=encoder_rate_hz, seed=seed)
-    for k, v in config_overrides.items():
-        setattr(cfg, k, v)
-    sphere = Sphere(p["sphere_center"], p["sphere_radius"], "calibration_sphere")
-    return simulate_scan([sphere], plan.simulation_trajectory(), cfg)
-
-
-def run(args: argparse.Namespace, progress: Callable[[str, float, str], None] | None = None) -> int:
-    """``iabc plan-path``: plan, write CSV / YAML / G-code, optionally check by simulation."""
-    prog = progress or (lambda *a, **k: None)
-    plan = plan_from_args(args)
-    prog("planning", 1.0, f"{plan.waypoints.n_sweeps} sweeps, {len(plan.waypoints)} waypoints")
-    paths = plan.write(args.out, overwrite=args.overwrite, trigger_on=args.trigger_on,
-                       trigger_off=args.trigger_off, approach_clearance=_mm(args.approach_clearance))
-    wp = plan.waypoints
-    p = plan.parameters
-    print(f"calibration path: {p['n_x']} x {p['n_z']} arcs, {len(wp)} waypoints, "
-          f"{wp.length / 1000:.3f} m, {wp.duration:.1f} s at the programmed feeds")
-    print(f"  volume {p['x_span']:.2f} x {p['y_span']:.2f} mm (along x across the laser line), "
-          f"crown z_s {p['crown_depths'][0]:.2f} .. {p['crown_depths'][1]:.2f} mm, "
-          f"arc radius {p['arc_radius']:.2f} mm")
-    for q in paths:
-        print(f"  wrote {q}")
-    if getattr(args, "check", False):
-        from ..quality.coverage import check_coverage
-        from ..app.pipeline import synchronise
-
-        prog("simulating", 0.0, "synthetic cell along the planned path")
-        scan, enc, _ = simulate_plan(plan)
-        pts = synchronise(scan, enc)
-        prog("coverage", 0.0, f"{pts.n_points} simulated points")
-        rep = check_coverage(pts.x_s, pts.z_s, pts.tool_position, sphere_radius=p["sphere_radius"],
-                             sphere_center=p["sphere_center"], emitter_z=p["sensor"]["z_l"],
-                             fov_half_width=0.5 * p["sensor"]["fov_width"],
-                             d_sz_range=tuple(p["sensor"]["d_sz_range"]))
-        print("simulated check (guess = truth, 128 px, 200 Hz):")
-        print(rep.format(indent="  "))
-        return 0 if rep.verdict == "ok" else 1
-    return 0
+    atomic_write_text(Path(path), gcode_text(plan, trigger_on, trigger_off, approach_clearance))

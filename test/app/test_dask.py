@@ -16,7 +16,7 @@ import pytest
 
 distributed = pytest.importorskip("distributed")
 
-from iabc_ros.sim import scenarios as sim
+from iabc_ros import sim
 from iabc_ros.calibration.automl import run_automl  # noqa: E402
 from iabc_ros.calibration.features import sphere_features_targets  # noqa: E402
 from iabc_ros.calibration.iabc import make_sphere_scorer  # noqa: E402

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from iabc_ros.sim import scenarios as sim
+from iabc_ros import sim
 from iabc_ros.sim.errorfield import DefaultField
 from iabc_ros.core.errors import CalibrationError
 from iabc_ros.calibration.features import apply_delta, feature_ranges, features_from_normals, sphere_features_targets

@@ -105,7 +105,7 @@ def test_iabc_beats_traditional_by_more_than_60_percent(field_scan):
 
 def test_iabc_on_the_simulated_cell():
     """The project's simulator: arc sweeps, dropouts, spikes, DefaultField (range errors)."""
-    from iabc_ros.sim import scenarios as sim
+    from iabc_ros import sim
 
     sc = sim.calibration_scenario(seed=2, n_layers=(3, 3))
     scan_, _, truth = sc.run()
@@ -166,7 +166,7 @@ def test_bad_input_is_a_calibration_error(field_scan):
 def test_calibrate_then_compensate_a_verification_artifact():
     """End to end on the simulated cell: IABC on the sphere, then Algorithm 2 on the pin
     gauge (absolute distance to the true cylinder in W, not a refit)."""
-    from iabc_ros.sim import scenarios as sim
+    from iabc_ros import sim
     from iabc_ros.compensation.compensate import compensate_points
 
     sc = sim.calibration_scenario(seed=2, n_layers=(3, 4))

@@ -4,7 +4,7 @@ import time
 import numpy as np
 import pytest
 
-from iabc_ros.sim import scenarios as sim
+from iabc_ros import sim
 from iabc_ros.sim.errorfield import NoError
 from iabc_ros.core.errors import CalibrationError
 from iabc_ros.core.geometry import euler_xyz_to_matrix, wrap_angle

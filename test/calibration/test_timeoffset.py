@@ -16,7 +16,7 @@ import pytest
 from sklearn.ensemble import HistGradientBoostingRegressor
 from threadpoolctl import threadpool_limits
 
-from iabc_ros.sim import scenarios as sim
+from iabc_ros import sim
 from iabc_ros.calibration import timeoffset
 from iabc_ros.compensation.compensate import compensate_points
 from iabc_ros.sim.errorfield import NoError

@@ -138,7 +138,7 @@ def test_malformed_clouds_are_refused_one_by_one_compensation_node(ros, tmp_path
     from iabc_ros.calibration.calibfile import Calibration, save_calibration
     from iabc_ros.io.cdr import encode_xyz_cloud
     from iabc_ros.nodes.compensation_node import CompensationNode
-    from iabc_ros.sim.scenarios import default_hand_eye
+    from iabc_ros.sim import default_hand_eye
 
     he = default_hand_eye()
     cal = save_calibration(tmp_path / "cal", Calibration(hand_eye=he, traditional=he,
@@ -359,7 +359,7 @@ def test_compensation_reload_and_switch_under_load_keep_serving(ros, tmp_path, s
 
     from iabc_ros.calibration.calibfile import Calibration, save_calibration
     from iabc_ros.nodes.compensation_node import CompensationNode
-    from iabc_ros.sim.scenarios import default_hand_eye
+    from iabc_ros.sim import default_hand_eye
 
     he = default_hand_eye()
     he2 = type(he)(he.translation + np.array([0.01, 0.0, 0.0]), he.angles.copy())
@@ -440,7 +440,7 @@ def test_compensation_late_encoders_wait_flush_and_max_age(ros, sim_bag, tmp_pat
     from iabc_ros.calibration.calibfile import Calibration, save_calibration
     from iabc_ros.nodes.compensation_node import CompensationNode
     from iabc_ros.app.pipeline import synchronise
-    from iabc_ros.sim.scenarios import default_hand_eye
+    from iabc_ros.sim import default_hand_eye
 
     he = default_hand_eye()
     cal = save_calibration(tmp_path / "cal", Calibration(hand_eye=he, traditional=he,

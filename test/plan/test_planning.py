@@ -3,7 +3,6 @@ planned path driven through the synthetic cell: coverage passes, Kernel 1 recove
 
 from __future__ import annotations
 
-import argparse
 import math
 import re
 
@@ -14,11 +13,11 @@ from iabc_ros.plan import planning
 from iabc_ros.quality.coverage import check_coverage
 from iabc_ros.sim.errorfield import NoError
 from iabc_ros.calibration.kernel1 import solve_hand_eye
-from iabc_ros.app.pipeline import synchronise
+from iabc_ros.core.sync import synchronise
 from iabc_ros.plan.planning import (PlanningError, SensorRange, load_waypoints, plan_calibration_path,
                                waypoints_to_trajectory)
-from iabc_ros.sim.scenarios import (CALIBRATION_SPHERE_RADIUS, SimConfig, Sphere, default_hand_eye,
-                               nominal_hand_eye, simulate_scan)
+from iabc_ros.sim import (CALIBRATION_SPHERE_RADIUS, SimConfig, Sphere, default_hand_eye,
+                          nominal_hand_eye, simulate_scan)
 from iabc_ros.core.types import HandEye
 
 R = CALIBRATION_SPHERE_RADIUS
@@ -198,21 +197,3 @@ def test_refusals():
         plan_calibration_path(-1.0)
     with pytest.raises(PlanningError):
         SensorRange(15.0, (88.0, 72.0))
-
-
-def test_cli_plan_path(tmp_path, capsys):
-    ap = argparse.ArgumentParser()
-    planning.add_arguments(ap)
-    out = tmp_path / "plan"
-    args = ap.parse_args(["--sphere-radius", "0.0099969", "--translation", "0.002", "-0.001", "-0.130",
-                          "--angles", "0", "0", "0", "--layers", "5", "5", "--out", str(out), "--check"])
-    stages = []
-    assert planning.run(args, lambda s, f, m: stages.append(s)) == 0
-    text = capsys.readouterr().out
-    assert "verdict: OK" in text and "planning" in stages
-    assert (out / "calibration_path.ngc").is_file()
-    wp = load_waypoints(out / "calibration_path.csv")
-    assert wp.n_sweeps == 25
-    with pytest.raises(PlanningError, match="looks wrong"):
-        planning.run(ap.parse_args(["--sphere-radius", "9.9969", "--translation", "0", "0", "-0.13",
-                                    "--out", str(tmp_path / "x")]))

@@ -13,7 +13,7 @@ import pytest
 from iabc_ros.quality import coverage
 from iabc_ros.quality.coverage import CoverageConfig, check_coverage, coverage_report
 from iabc_ros.app.pipeline import load_cell_points, synchronise
-from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS, calibration_scenario, default_hand_eye
+from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS, calibration_scenario, default_hand_eye
 
 R = CALIBRATION_SPHERE_RADIUS
 BAG = Path(__file__).resolve().parents[2] / "bags" / "calibration"

@@ -26,7 +26,7 @@ from iabc_ros.calibration.kernel1 import solve_hand_eye
 from iabc_ros.app.pipeline import synchronise
 from iabc_ros.quality.report import (Residuals, load_residuals, partial_dependence_ice, write_report,
                              write_residuals)
-from iabc_ros.sim.scenarios import CALIBRATION_SPHERE_RADIUS, calibration_scenario
+from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS, calibration_scenario
 from iabc_ros.core.types import HandEye
 
 R = CALIBRATION_SPHERE_RADIUS

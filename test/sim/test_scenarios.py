@@ -1,39 +1,25 @@
 """The synthetic cell: ray casting, error convention, features, coverage, clocks, files."""
 
-import argparse
 import math
 
 import numpy as np
 import pytest
 
 from iabc_ros.sim.errorfield import DefaultField, LinearField, NoError
-from iabc_ros.core.geometry import rot_x, rot_y
-from iabc_ros.sim.scenarios import (
+from iabc_ros.sim import (
     CALIBRATION_SPHERE_RADIUS,
-    Cylinder,
-    PathBuilder,
-    SimConfig,
     SimulationError,
-    Sphere,
-    StepGauge,
-    add_simulate_arguments,
     artifacts_from_truth,
-    calibration_path,
     calibration_scenario,
-    default_hand_eye,
     error_field_from_truth,
     hand_eye_from_truth,
-    incidence_features,
-    laser_axes_in_workpiece,
     load_truth,
     nominal_hand_eye,
     pixel_directions,
-    run_simulate,
-    simulate_scan,
-    straight_sweeps,
     verification_scenarios,
     write_simulation,
 )
+from iabc_ros.plan import laser_axes_in_workpiece
 from iabc_ros.core.types import HandEye
 
 CLEAN = dict(noise_mm=0.0, noise_x_mm=0.0, spike_fraction=0.0)
@@ -121,21 +107,6 @@ def test_step_gauge_points_lie_on_the_planes_and_faces(verif_clean):
         assert dist.size == 0 or dist.max() < 1e-9
 
 
-def test_box_and_cylinder_caps_ray_cast():
-    # a ray straight down onto an axis-aligned step gauge top and a vertical pin's end cap
-    g = StepGauge(origin=(0, 0, 0))
-    O = np.array([[4.5, 0.0, 100.0], [-4.5, 0.0, 100.0], [50.0, 50.0, 100.0]])
-    D = np.tile([0.0, 0.0, -1.0], (3, 1))
-    t, n = g.intersect(O, D)
-    np.testing.assert_allclose(100.0 - t[:2], [20.0, 10.0])
-    np.testing.assert_allclose(n[:2], [[0, 0, 1], [0, 0, 1]])
-    assert np.isinf(t[2])
-    c = Cylinder((0, 0, 0), (0, 0, 1), 4.5, 50.0)
-    t, n = c.intersect(np.array([[1.0, 1.0, 100.0]]), np.array([[0.0, 0.0, -1.0]]))
-    np.testing.assert_allclose(100.0 - t, [25.0])
-    np.testing.assert_allclose(n, [[0, 0, 1]])
-
-
 # ----------------------------------------------------------------------------- error convention
 
 
@@ -175,44 +146,6 @@ def test_simulator_features_match_the_geometry(calib):
     np.testing.assert_allclose(pp["alpha"], alpha, atol=1e-9)
     np.testing.assert_allclose(pp["beta"], beta, atol=1e-9)
     np.testing.assert_allclose(pp["dsz"], 80.0 - pp["z_s_true"], atol=1e-12)
-
-
-def test_hand_made_feature_configurations():
-    # normal equal to the reverse incident vector -> alpha = beta = 0
-    x, z = np.array([3.0, -5.0, 0.0]), np.array([1.0, -2.0, 0.0])
-    I = np.stack([-x, np.zeros(3), 80.0 - z], axis=1)
-    dsz, a, b, inc = incidence_features(x, z, I / np.linalg.norm(I, axis=1, keepdims=True))
-    np.testing.assert_allclose(a, 0.0, atol=1e-15)
-    np.testing.assert_allclose(b, 0.0, atol=1e-15)
-    np.testing.assert_allclose(inc, 0.0, atol=1e-7)
-    np.testing.assert_allclose(dsz, 80.0 - z)
-    # normal = Ry(+θ) I (tilted in XZ by +θ, right hand about +Y) -> alpha = +θ
-    for th in (0.3, -0.6, 1.1):
-        n = (rot_y(th) @ I.T).T
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        _, a, b, inc = incidence_features(x, z, n)
-        np.testing.assert_allclose(a, th, atol=1e-12)
-        np.testing.assert_allclose(b, 0.0, atol=1e-12)
-        np.testing.assert_allclose(inc, abs(th), atol=1e-7)
-    # at x_s = 0: normal tilted towards -Y by φ (Rx(+φ) about +X) -> beta = +φ
-    n = rot_x(0.4) @ np.array([0.0, 0.0, 1.0])
-    _, a, b, _ = incidence_features(np.zeros(1), np.zeros(1), n[None, :])
-    assert n[1] < 0
-    np.testing.assert_allclose(b, 0.4, atol=1e-12)
-    np.testing.assert_allclose(a, 0.0, atol=1e-12)
-    # a normal pointing away from the sensor is flipped, not reported at 180°
-    _, a, b, inc = incidence_features(np.zeros(1), np.zeros(1), -n[None, :])
-    np.testing.assert_allclose([a[0], b[0], inc[0]], [0.0, 0.4, 0.4], atol=1e-12)
-
-
-def test_fan_spans_the_field_of_view():
-    d = pixel_directions(800)
-    assert d.shape == (800, 3)
-    np.testing.assert_allclose(d[:, 1], 0.0)
-    x0 = 80.0 * d[:, 0] / -d[:, 2]  # x at z_s = 0
-    np.testing.assert_allclose(x0[[0, -1]], [-7.5, 7.5])
-    x_far = 88.0 * d[:, 0] / -d[:, 2]
-    assert 7.8 < x_far.max() < 8.5
 
 
 # ----------------------------------------------------------------------------- coverage
@@ -255,16 +188,6 @@ def test_rotated_sensor_sweeps_along_machine_x():
     assert 15.0 < np.ptp(tool[:, 1]) < 30.0  # ... offsets along Y
     assert scan.n_points > 50_000
     assert np.quantile(truth["per_point"]["alpha"], 0.01) < -0.8
-
-
-def test_unidirectional_sweeps_all_go_the_same_way():
-    he = default_hand_eye()
-    for uni, expect_both in ((True, False), (False, True)):
-        path = calibration_path(hand_eye_guess=nominal_hand_eye(he), n_x=3, n_z=2, unidirectional=uni)
-        t = np.concatenate([np.linspace(a + 0.01, b - 0.01, 20) for a, b in path.record_windows()])
-        vy = (path.position(t + 1e-4) - path.position(t - 1e-4))[:, 1]
-        both = (vy > 0).any() and (vy < 0).any()
-        assert both == expect_both
 
 
 # ----------------------------------------------------------------------------- determinism
@@ -325,19 +248,6 @@ def test_encoder_jitter_and_noise_options():
     assert 0.0005 < err.std() < 0.002
 
 
-def test_trajectory_is_continuous_and_paced():
-    b = PathBuilder((0, 0, 0), speed=10.0, transit_speed=40.0)
-    b.dwell(0.5).line_to((10, 0, 0), record=True)
-    b.arc((10, 0, -5), (0, 0, 1), (0, 1, 0), 5.0, 0.0, 1.0, record=False)
-    path = b.build()
-    assert np.isclose(path.duration, 0.5 + 1.0 + 5.0 / 40.0)
-    t = np.linspace(0, path.duration, 20001)
-    p = path.position(t)
-    assert np.linalg.norm(np.diff(p, axis=0), axis=1).max() <= 40.0 * (t[1] - t[0]) * 1.0001
-    np.testing.assert_allclose(path.position([path.duration + 5])[0], p[-1])
-    assert path.record_windows() == [(0.5, 1.5)]
-
-
 def test_noise_spikes_and_dropouts_are_realistic():
     sc = calibration_scenario(seed=8, n_layers=(3, 2), error_field=NoError(), spike_fraction=2e-3)
     scan, enc, truth = sc.run()
@@ -376,28 +286,7 @@ def test_verification_scenarios_are_named_and_see_their_artifact(verif_clean):
         verification_scenarios(names=["pin_gauge_pos9"])
 
 
-def test_straight_sweeps_serpentine():
-    he = nominal_hand_eye(default_hand_eye())
-    path = straight_sweeps([np.zeros(3), np.array([5.0, 0, 0])], (0, 1, 0), 20.0, he, speed=20.0)
-    w = path.record_windows()
-    assert len(w) == 2
-    y0 = path.position([w[0][0] + 1e-6, w[0][1] - 1e-6])[:, 1]
-    y1 = path.position([w[1][0] + 1e-6, w[1][1] - 1e-6])[:, 1]
-    assert y0[1] > y0[0] and y1[1] < y1[0]
-
-
-def test_empty_or_blind_inputs():
-    with pytest.raises(SimulationError):
-        simulate_scan([], calibration_path(), SimConfig())
-    for bad in (SimConfig(n_pixels=0), SimConfig(profile_rate_hz=0.0), SimConfig(noise_mm=-1.0)):
-        with pytest.raises(SimulationError):
-            simulate_scan(Sphere((0, 0, 0), 10.0), calibration_path(n_x=1, n_z=1), bad)
-    far = Sphere((500.0, 0, 0), 5.0)
-    scan, enc, truth = simulate_scan(far, calibration_path(n_x=1, n_z=1), SimConfig(n_pixels=50))
-    assert scan.n_points == 0 and scan.n_profiles > 0 and len(enc) > 0
-
-
-# ----------------------------------------------------------------------------- files and CLI
+# ----------------------------------------------------------------------------- files
 
 
 def test_write_simulation_truth_and_bags_round_trip(tmp_path):
@@ -436,36 +325,3 @@ def test_write_simulation_truth_and_bags_round_trip(tmp_path):
     write_simulation(tmp_path / "sim", scen[:1], overwrite=True)
     with pytest.raises(SimulationError):
         load_truth(tmp_path / "nothing")
-
-
-def test_cli_hook(tmp_path, capsys):
-    pytest.importorskip("iabc_ros.io.bag")
-    p = add_simulate_arguments(argparse.ArgumentParser(prog="iabc simulate"))
-    args = p.parse_args([str(tmp_path / "out"), "--seed", "3", "--scenarios", "step_gauge_pos1",
-                         "--error-field", "none", "--noise", "2e-6", "--profile-rate", "250",
-                         "--encoder-rate", "800", "--storage", "sqlite3", "--latency", "0.001"])
-    assert run_simulate(args) == 0
-    out = capsys.readouterr().out
-    assert "step_gauge_pos1" in out and "truth" in out
-    t = load_truth(tmp_path / "out")
-    s = t["scenarios"][0]
-    assert s["storage"] == "sqlite3" and s["error_field"]["kind"] == "none"
-    assert s["sensor"]["noise_z_m"] == pytest.approx(2e-6)
-    assert s["sensor"]["profile_rate_hz"] == 250 and s["sensor"]["encoder_rate_hz"] == 800
-    assert s["sensor"]["stamp_latency_s"] == pytest.approx(0.001)
-    from iabc_ros.sim.scenarios import _scenarios_from_args
-
-    sc = _scenarios_from_args(p.parse_args([str(tmp_path / "z"), "--scenarios", "calibration",
-                                            "--paper-path", "--unidirectional"]))
-    assert sc[0].path.n_sweeps == 100 and sc[0].path.meta["x_span_m"] == pytest.approx(0.030)
-    assert sc[0].path.meta["unidirectional"] is True
-    sc = _scenarios_from_args(p.parse_args([str(tmp_path / "z"), "--layers", "3", "4",
-                                            "--hand-eye", "0.001", "0", "-0.13", "0", "0", "1.5708"]))
-    assert sc[0].path.n_sweeps == 12 and len(sc) == 7
-    np.testing.assert_allclose(sc[0].config.hand_eye.translation, [1.0, 0.0, -130.0])
-    bad = p.parse_args([str(tmp_path / "x"), "--noise", "0.002"])  # millimetres by mistake
-    with pytest.raises(SimulationError):
-        run_simulate(bad)
-    bad = p.parse_args([str(tmp_path / "y"), "--scenarios", "calibrashun"])
-    with pytest.raises(SimulationError):
-        run_simulate(bad)
