@@ -69,15 +69,12 @@ def calibrate_bags(bags, settings, *, input_kwargs: dict, out: Path, overwrite: 
 
 def _write_report_files(path: Path, points, outcome, progress) -> None:
     """Residual sample + HTML report beside the calibration; failures only warn."""
+    from ..quality.report import write_report
+    from ..quality.residuals import write_residuals_from_points
+
     try:
-        from ..quality import report as report_mod
-    except ImportError:
-        return
-    try:
-        if hasattr(report_mod, "write_residuals_from_points"):
-            report_mod.write_residuals_from_points(path, points, outcome)
-        if hasattr(report_mod, "write_report"):
-            report_mod.write_report(path)
+        write_residuals_from_points(path, points, outcome)
+        write_report(path)
     except Exception as exc:  # the calibration itself is complete and saved
         print(f"iabc: warning: report not written: {exc}", file=sys.stderr)
 

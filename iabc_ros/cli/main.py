@@ -173,17 +173,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="plots for a calibration directory (HTML + PNG)",
                        description="Write report.html (RMSE per iteration, leaderboard, residuals, "
                                    "coverage, PDP/ICE of the error model) for a calibration directory.")
-    from ..quality import coverage as _coverage, report as _report
+    from . import quality as _quality
     from . import plan as _plan_cli
 
-    _report.add_arguments(p)
-    p.set_defaults(func=_report.run)
+    _quality.add_report_arguments(p)
+    p.set_defaults(func=_quality.cmd_report)
 
     p = sub.add_parser("coverage", help="how well a sphere scan covers x_s, d_SZ, alpha, beta",
                        description="Check a calibration scan's feature coverage before calibrating "
                                    "(exit 1 when it is too thin for a reliable error model).")
-    _coverage.add_arguments(p)
-    p.set_defaults(func=_coverage.run)
+    _quality.add_coverage_arguments(p)
+    p.set_defaults(func=_quality.cmd_coverage)
 
     p = sub.add_parser("plan-path", help="calibration path (paper Fig. 7) as waypoints and G-code",
                        description="Plan the sphere calibration path from the sensor range, the sphere "

@@ -30,19 +30,20 @@ Checks and thresholds (:class:`CoverageConfig`, all adjustable)
 Verdict: ``ok`` (calibrate), ``warn`` (the hand-eye will be fine but the error model may
 be unreliable — each reason says what to add to the path), ``fail`` (cannot calibrate:
 too few points, or Kernel 1 cannot solve the hand-eye from this motion).
+
+The command line (``iabc coverage``) is :mod:`iabc_ros.cli.quality`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 from dataclasses import dataclass, field, fields
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
+from ..calibration.features import sphere_features_targets
+from ..calibration.kernel1 import solve_hand_eye
 from ..core.errors import CalibrationError
 from ..core.types import HandEye
 
@@ -52,8 +53,6 @@ __all__ = [
     "coverage_report",
     "check_coverage",
     "plot_coverage",
-    "add_arguments",
-    "run",
 ]
 
 FEATURE_LABELS = ("x_s", "d_SZ", "α", "β")
@@ -309,9 +308,6 @@ def check_coverage(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
     a seeded subsample of ``max_solve_points``), Algorithm-1 features of every point, then
     :func:`coverage_report`. Never raises for bad data: a failed solve is a 'fail' verdict
     with Kernel 1's reason."""
-    from ..calibration.features import sphere_features_targets
-    from ..calibration.kernel1 import solve_hand_eye
-
     cfg = config if config is not None else CoverageConfig()
     if overrides:
         cfg = CoverageConfig(**{**cfg.__dict__, **overrides})
@@ -351,6 +347,7 @@ def check_coverage(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, 
 # --------------------------------------------------------------------------------------
 def plot_coverage(rep: CoverageReport, ax_xd=None, ax_ab=None, fig=None):
     """Two occupancy heat maps (log colour; bins below min_count hatched). Returns the figure."""
+    # deferred: matplotlib is heavy and only the plots need it
     from matplotlib.colors import LogNorm
     from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
@@ -385,98 +382,3 @@ def plot_coverage(rep: CoverageReport, ax_xd=None, ax_ab=None, fig=None):
         cb = fig.colorbar(m, ax=ax)
         cb.set_label("points per bin")
     return fig
-
-
-# --------------------------------------------------------------------------------------
-# CLI: iabc coverage BAG...
-# --------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``iabc coverage BAG... --sphere-radius R`` (metres, radians)."""
-    parser.add_argument("bags", nargs="+", type=Path, help="rosbag2 sphere scans (directories or files)")
-    parser.add_argument("--sphere-radius", type=float, required=True, metavar="R",
-                        help="calibration sphere radius, metres (e.g. 0.0099969)")
-    parser.add_argument("--sphere-center", type=float, nargs=3, default=[0.0, 0.0, 0.0],
-                        metavar=("X", "Y", "Z"), help="sphere centre in the workpiece frame, m (default: origin)")
-    parser.add_argument("--emitter-z", type=float, default=0.080, metavar="Z",
-                        help="virtual emission point z_L, m (default: %(default)s, LJ-V7060)")
-    g = parser.add_argument_group("bins and thresholds")
-    g.add_argument("--fov-half-width", type=float, default=0.0075, metavar="M",
-                   help="x_s bins over ±this, m (default: %(default)s)")
-    g.add_argument("--measuring-range", type=float, nargs=2, default=[0.072, 0.088], metavar=("DMIN", "DMAX"),
-                   help="d_SZ bins over this range, m (default: 0.072 0.088)")
-    g.add_argument("--angle-range", type=float, default=1.0, metavar="RAD",
-                   help="α, β bins over ±this (default: %(default)s)")
-    g.add_argument("--bins", type=int, default=10, help="bins per axis (default: %(default)s)")
-    g.add_argument("--min-count", type=int, default=20, help="points for a bin to count as occupied (default: %(default)s)")
-    g.add_argument("--min-occupied", type=float, default=0.8,
-                   help="fraction of occupied bins needed (default: %(default)s)")
-    g.add_argument("--angle-extent", type=float, default=0.7, metavar="RAD",
-                   help="α and β must reach ±this (default: %(default)s)")
-    g = parser.add_argument_group("input topics and synchronisation")
-    g.add_argument("--profile-topic", default="/lds/profile", help="(default: %(default)s)")
-    g.add_argument("--encoder-topic", default="/axes/joint_states", help="(default: %(default)s)")
-    g.add_argument("--axis-names", nargs=3, metavar=("X", "Y", "Z"), default=["x", "y", "z"],
-                   help="joint names of the X, Y, Z axes (default: x y z)")
-    g.add_argument("--time-offset", type=float, default=0.0, metavar="S",
-                   help="seconds added to every profile stamp for the pose lookup (default: 0)")
-    g.add_argument("--max-encoder-gap", type=float, default=0.02, metavar="S",
-                   help="drop profiles across larger encoder gaps (default: %(default)s s)")
-    g = parser.add_argument_group("output")
-    g.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
-    g.add_argument("--png", type=Path, default=None, help="also write the occupancy heat maps here")
-    g.add_argument("--seed", type=int, default=0, help="subsample seed of the hand-eye solve (default: 0)")
-    return parser
-
-
-def config_from_args(args: argparse.Namespace) -> CoverageConfig:
-    return CoverageConfig(fov_half_width=args.fov_half_width * 1e3,
-                          d_sz_range=(args.measuring_range[0] * 1e3, args.measuring_range[1] * 1e3),
-                          angle_range=args.angle_range, bins_xd=(args.bins, args.bins),
-                          bins_ab=(args.bins, args.bins), min_count=args.min_count,
-                          min_occupied=args.min_occupied, angle_extent=args.angle_extent)
-
-
-def run(args: argparse.Namespace, progress: Callable[[str, float, str], None] | None = None) -> int:
-    """``iabc coverage``: prints the verdict; exit 0 = ok, 1 = warn or fail."""
-    from ..core.errors import IabcError
-    from ..app.pipeline import load_cell_points
-
-    prog = progress or (lambda *a, **k: None)
-    if not 1e-4 < args.sphere_radius < 1.0:
-        raise IabcError(f"--sphere-radius {args.sphere_radius} m looks wrong (metres expected, e.g. 0.0099969)")
-    cfg = config_from_args(args)
-    pts, _ = load_cell_points(args.bags, profile_topic=args.profile_topic, encoder_topic=args.encoder_topic,
-                              axis_names=args.axis_names, time_offset_s=args.time_offset,
-                              max_encoder_gap_s=args.max_encoder_gap,
-                              progress=lambda d, t: prog("reading", d / max(t, 1), f"{d}/{t} messages"))
-    prog("coverage", 0.0, pts.summary())
-    rep = check_coverage(pts.x_s, pts.z_s, pts.tool_position, sphere_radius=args.sphere_radius * 1e3,
-                         sphere_center=np.asarray(args.sphere_center) * 1e3, emitter_z=args.emitter_z * 1e3,
-                         config=cfg, seed=args.seed)
-    prog("coverage", 1.0, rep.verdict)
-    print(rep.format())
-    if args.json is not None:
-        from ..plan.planning import _atomic_write_text
-
-        _atomic_write_text(args.json, json.dumps(rep.to_dict(), indent=1) + "\n")
-    if args.png is not None:
-        fig = plot_coverage(rep)
-        fig.suptitle(f"calibration data coverage: {rep.verdict}")
-        _save_fig(fig, args.png)
-    return 0 if rep.verdict == "ok" else 1
-
-
-def _save_fig(fig, path: Path, dpi: int = 110) -> None:
-    import os
-    import tempfile
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

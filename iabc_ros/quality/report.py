@@ -1,55 +1,32 @@
-"""The human report of a calibration: ``iabc report DIR`` / :func:`write_report`.
+"""The human report of a calibration: :func:`write_report` (figures + HTML).
 
 Writes ``DIR/report.html`` — one self-contained page (PNGs embedded as base64 data URIs,
 no external resources: it opens offline, attached to an e-mail, in a ticket) — and the same
-PNGs in ``DIR/report/``. Everything on the page comes from the calibration directory:
+PNGs in ``DIR/report/`` (the HTML atomically through :mod:`iabc_ros.core.fsutil`, the PNG
+folder staged and swapped in whole). Everything on the page comes from the calibration
+directory:
 
 * ``calibration.yaml`` — hand-eye, RMSE traditional vs final, the iteration table (paper
   Fig. 9 / Table 4), the error model's trained ranges;
 * ``leaderboard.csv`` — AutoML leaderboard: best / median RMSE per model family and the
-  top N candidates (paper Table 3 / Table A5);
-* ``residuals.npz`` — a seeded subsample of the calibration points with their residuals
-  before / after (format below; written by ``iabc calibrate`` through
-  :func:`write_residuals_from_points` or :func:`write_residuals`): residual histograms, the
-  sphere points coloured by residual,
-  the feature coverage (x_s × d_SZ and α × β occupancy, :mod:`iabc_ros.quality.coverage`);
+  top N candidates (paper Table 3 / Table A5), read by :func:`read_leaderboard`;
+* ``residuals.npz`` (:mod:`iabc_ros.quality.residuals`) — a seeded subsample of the
+  calibration points with their residuals before / after: residual histograms, the sphere
+  points coloured by residual, the feature coverage (x_s × d_SZ and α × β occupancy,
+  :mod:`iabc_ros.quality.coverage`);
 * ``error_model.skops`` (loaded through :func:`iabc_ros.calibration.calibfile.load_calibration`, so
   sha256 and trusted types are checked) — single-feature PDP + ICE plots for Δx_s and Δz_s
-  over each feature (paper Fig. 10) and two-feature PDPs (Figs. 11–12), computed here by
-  sweeping one or two features over a grid on a seeded subsample (works for any
-  estimator with ``predict(X) -> (n, 2)``; sklearn's ``partial_dependence`` refuses
-  estimators that are not recognised regressors/classifiers).
+  over each feature (paper Fig. 10) and two-feature PDPs (Figs. 11–12), computed by
+  :mod:`iabc_ros.quality.pdp`.
 
 A missing piece (no model, no leaderboard, no residuals file, an unreadable file) is said
 on the page; the rest of the report is still written. Only a missing / unreadable
-``calibration.yaml`` is an error.
-
-``residuals.npz`` (schema ``iabc_ros/residuals/1``; ``numpy.load(..., allow_pickle=False)``;
-SI like ``calibration.yaml``; N ≤ 50 000 rows, a seeded uniform subsample without
-replacement, rows in the original order)::
-
-    schema                  ()      str   "iabc_ros/residuals/1"
-    x_s_m, z_s_m            (N,)    f8    RAW measured sensor coordinates, m
-    tool_position_m         (N, 3)  f8    p_T of each point, m
-    residual_traditional_m  (N,)    f8    ‖P_W − c‖ − r, c = the known-radius sphere fitted to
-                                          P_W (free centre, as the RMSE in calibration.yaml),
-                                          iteration-0 hand-eye, raw points
-    residual_final_m        (N,)    f8    the same with the final hand-eye and the error model
-                                          applied (NaN where the point was not compensated)
-    features                (N, 4)  f8    the Algorithm-1 features the error model was applied
-                                          to: [x_s m, d_SZ m, α rad, β rad]   (optional key)
-    feature_names           (4,)    str   x_s, d_sz, alpha, beta
-    feature_units           (4,)    str   m, m, rad, rad
-    index                   (N,)    i8    row of each point in the full calibration point set
-    n_total                 ()      i8    points before subsampling
-    seed                    ()      i8    subsample seed
-
-:func:`load_residuals` returns library units (mm, rad), like ``load_calibration``.
+``calibration.yaml`` is an error. The command line (``iabc report DIR``) is
+:mod:`iabc_ros.cli.quality`.
 """
 
 from __future__ import annotations
 
-import argparse
 import base64
 import csv
 import html
@@ -59,271 +36,37 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import yaml
 
+from ..calibration.calibfile import CALIBRATION_YAML, LEADERBOARD_FILE, load_calibration
+from ..calibration.features import FEATURE_NAMES, sphere_features_targets
 from ..core.errors import CalibrationFileError
+from ..core.fsutil import atomic_write_text
+from .coverage import coverage_report, plot_coverage
+from .pdp import partial_dependence_2d, partial_dependence_ice
+from .residuals import RESIDUALS_FILE, Residuals, _subsample, compute_residuals, load_residuals
 
 __all__ = [
-    "RESIDUALS_FILE",
-    "RESIDUALS_SCHEMA",
     "REPORT_HTML",
     "REPORT_DIR",
-    "Residuals",
-    "write_residuals",
-    "load_residuals",
-    "compute_residuals",
-    "write_residuals_from_points",
     "read_leaderboard",
     "family_summary",
-    "partial_dependence_ice",
-    "partial_dependence_2d",
     "write_report",
-    "add_arguments",
-    "run",
 ]
 
-RESIDUALS_FILE = "residuals.npz"
-RESIDUALS_SCHEMA = "iabc_ros/residuals/1"
 REPORT_HTML = "report.html"
 REPORT_DIR = "report"
-MAX_RESIDUAL_POINTS = 50_000
 
-FEATURES = ("x_s", "d_sz", "alpha", "beta")
 FEATURE_TEX = (r"$x_s$", r"$d_{SZ}$", r"$\alpha$", r"$\beta$")
 FEATURE_UNIT = ("mm", "mm", "rad", "rad")
 TARGET_TEX = (r"$\Delta x_s$", r"$\Delta z_s$")
 _UM = "\u00b5m"
 
 Progress = Callable[[str, float, str], None]
-
-
-# ======================================================================================
-# residuals.npz
-# ======================================================================================
-@dataclass
-class Residuals:
-    """The calibration points of the report (library units: mm, rad).
-
-    Attributes:
-        x_s, z_s: (N,) raw measured sensor coordinates, mm.
-        tool_position: (N, 3) p_T, mm.
-        residual_traditional, residual_final: (N,) sphere residuals ‖P_W − c‖ − r, mm.
-        features: (N, 4) [x_s mm, d_SZ mm, α rad, β rad] or None.
-        index: (N,) rows in the full point set; n_total: its size; seed: subsample seed.
-    """
-
-    x_s: np.ndarray
-    z_s: np.ndarray
-    tool_position: np.ndarray
-    residual_traditional: np.ndarray
-    residual_final: np.ndarray
-    features: np.ndarray | None = None
-    index: np.ndarray | None = None
-    n_total: int | None = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.x_s = np.asarray(self.x_s, dtype=np.float64).ravel()
-        n = self.x_s.shape[0]
-        self.z_s = np.asarray(self.z_s, dtype=np.float64).ravel()
-        self.tool_position = np.asarray(self.tool_position, dtype=np.float64).reshape(-1, 3)
-        self.residual_traditional = np.asarray(self.residual_traditional, dtype=np.float64).ravel()
-        self.residual_final = np.asarray(self.residual_final, dtype=np.float64).ravel()
-        if self.features is not None:
-            self.features = np.asarray(self.features, dtype=np.float64).reshape(-1, 4)
-        if self.index is None:
-            self.index = np.arange(n, dtype=np.int64)
-        self.index = np.asarray(self.index, dtype=np.int64).ravel()
-        self.n_total = int(n if self.n_total is None else self.n_total)
-        shapes = [self.z_s.shape[0], self.tool_position.shape[0], self.residual_traditional.shape[0],
-                  self.residual_final.shape[0], self.index.shape[0]]
-        if self.features is not None:
-            shapes.append(self.features.shape[0])
-        if any(s != n for s in shapes):
-            raise ValueError("Residuals: arrays disagree in length")
-
-    @property
-    def n(self) -> int:
-        return int(self.x_s.shape[0])
-
-
-def _subsample(n: int, max_points: int, seed: int) -> np.ndarray:
-    if n <= max_points:
-        return np.arange(n, dtype=np.int64)
-    return np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False)).astype(np.int64)
-
-
-def write_residuals(cal_dir: "str | os.PathLike", x_s, z_s, tool_position, residual_traditional,
-                    residual_final, features=None, *, max_points: int = MAX_RESIDUAL_POINTS,
-                    seed: int = 0) -> Path:
-    """Write ``cal_dir/residuals.npz`` (format in the module docstring) atomically.
-
-    Inputs are library units (mm, rad), all N calibration points; a seeded uniform
-    subsample of at most ``max_points`` rows is stored. ``features`` (N, 4) is optional.
-    Returns the file's path.
-    """
-    x_s = np.asarray(x_s, dtype=np.float64).ravel()
-    n = x_s.shape[0]
-    z_s = np.asarray(z_s, dtype=np.float64).ravel()
-    p = np.asarray(tool_position, dtype=np.float64).reshape(-1, 3)
-    rt = np.asarray(residual_traditional, dtype=np.float64).ravel()
-    rf = np.asarray(residual_final, dtype=np.float64).ravel()
-    arrays = [z_s, p, rt, rf]
-    F = None
-    if features is not None:
-        F = np.asarray(features, dtype=np.float64).reshape(-1, 4)
-        arrays.append(F)
-    if n == 0 or any(a.shape[0] != n for a in arrays):
-        raise ValueError("write_residuals: need N > 0 points and arrays of equal length")
-    idx = _subsample(n, int(max_points), int(seed))
-    res = Residuals(x_s[idx], z_s[idx], p[idx], rt[idx], rf[idx], None if F is None else F[idx], idx, n,
-                    int(seed))
-    return _write_npz(cal_dir, res)
-
-
-def _write_npz(cal_dir: "str | os.PathLike", res: Residuals) -> Path:
-    data: dict[str, np.ndarray] = {
-        "schema": np.array(RESIDUALS_SCHEMA),
-        "x_s_m": res.x_s * 1e-3,
-        "z_s_m": res.z_s * 1e-3,
-        "tool_position_m": res.tool_position * 1e-3,
-        "residual_traditional_m": res.residual_traditional * 1e-3,
-        "residual_final_m": res.residual_final * 1e-3,
-        "feature_names": np.array(FEATURES),
-        "feature_units": np.array(["m", "m", "rad", "rad"]),
-        "index": res.index.astype(np.int64),
-        "n_total": np.array(res.n_total, dtype=np.int64),
-        "seed": np.array(int(res.seed), dtype=np.int64),
-    }
-    if res.features is not None:
-        data["features"] = res.features * np.array([1e-3, 1e-3, 1.0, 1.0])
-    out = Path(cal_dir) / RESIDUALS_FILE
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{RESIDUALS_FILE}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
-
-
-def load_residuals(cal_dir: "str | os.PathLike") -> Residuals | None:
-    """Read ``residuals.npz`` of a calibration directory (or the file itself).
-
-    Returns None when there is none. Raises CalibrationFileError when it is unreadable
-    or not in the documented format (never unpickles anything).
-    """
-    p = Path(cal_dir)
-    if p.is_dir():
-        p = p / RESIDUALS_FILE
-    if not p.exists():
-        return None
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - zip/format errors, object arrays
-        raise CalibrationFileError(f"{p} is not a readable residuals file ({type(e).__name__}: {e})"
-                                   .splitlines()[0]) from None
-    if str(d.get("schema", "")) != RESIDUALS_SCHEMA:
-        raise CalibrationFileError(f"{p}: schema {str(d.get('schema'))!r} is not {RESIDUALS_SCHEMA!r}")
-    need = ("x_s_m", "z_s_m", "tool_position_m", "residual_traditional_m", "residual_final_m")
-    for k in need:
-        if k not in d:
-            raise CalibrationFileError(f"{p}: missing array {k!r}")
-        if d[k].dtype.kind != "f":
-            raise CalibrationFileError(f"{p}: {k!r} must be floating point")
-    F = d.get("features")
-    if F is not None:
-        if F.dtype.kind != "f" or F.ndim != 2 or F.shape[1] != 4:
-            raise CalibrationFileError(f"{p}: 'features' must be (N, 4) floats")
-        F = F * np.array([1e3, 1e3, 1.0, 1.0])
-    try:
-        return Residuals(d["x_s_m"] * 1e3, d["z_s_m"] * 1e3, d["tool_position_m"] * 1e3,
-                         d["residual_traditional_m"] * 1e3, d["residual_final_m"] * 1e3, F,
-                         d.get("index"), int(d["n_total"]) if "n_total" in d else None,
-                         int(d["seed"]) if "seed" in d else 0)
-    except ValueError as e:
-        raise CalibrationFileError(f"{p}: {e}") from None
-
-
-def _feature_hand_eye(calib, result=None):
-    """The hand-eye the final error model was applied with: in :func:`iabc_ros.calibration.iabc.run_iabc`
-    the features of iteration k come from the best hand-eye before it, i.e. iteration k − 1."""
-    if result is not None and getattr(result, "best_iteration", 0) >= 1:
-        return result.iterations[result.best_iteration - 1].hand_eye
-    its = sorted(calib.iterations, key=lambda r: r.iteration)
-    if calib.model is not None and its and calib.rmse_final is not None:
-        best = min(its, key=lambda r: abs(r.rmse - calib.rmse_final))
-        prev = [r for r in its if r.iteration == best.iteration - 1]
-        if prev:
-            return prev[0].hand_eye
-    return calib.hand_eye
-
-
-def compute_residuals(calib, x_s, z_s, tool_position, *, max_points: int = MAX_RESIDUAL_POINTS,
-                      seed: int = 0, result=None) -> Residuals:
-    """Residuals of the calibration points as :func:`iabc_ros.calibration.iabc.run_iabc` defines the RMSE
-    in ``calibration.yaml``: distance to the known-radius sphere fitted (free centre) to
-    the points in W — traditional: iteration-0 hand-eye, raw points; final: the error model
-    applied to the Algorithm-1 features (computed with the hand-eye of the iteration
-    before the best, ``result`` or the iteration table tell which) and the final hand-eye.
-
-    Computed on a seeded subsample of ``max_points`` (mm in, :class:`Residuals` out).
-    """
-    from ..calibration.features import apply_delta, sphere_features_targets
-    from ..calibration.fitting import fit_sphere
-    from ..core.geometry import lds_to_workpiece
-
-    x_s = np.asarray(x_s, dtype=np.float64).ravel()
-    z_s = np.asarray(z_s, dtype=np.float64).ravel()
-    p = np.asarray(tool_position, dtype=np.float64).reshape(-1, 3)
-    idx = _subsample(x_s.shape[0], max_points, seed)
-    x, z, q = x_s[idx], z_s[idx], p[idx]
-    r = calib.sphere_radius
-
-    def resid(he, xx, zz):
-        return fit_sphere(lds_to_workpiece(xx, zz, q, he), radius=r).residuals
-
-    rt = resid(calib.traditional, x, z)
-    fs = sphere_features_targets(x, z, q, _feature_hand_eye(calib, result), radius=r, z_l=calib.emitter_z)
-    X = fs.X
-    if calib.model is not None:
-        ok = np.all(np.isfinite(X), axis=1)
-        delta = np.zeros((x.shape[0], 2))
-        if ok.any():
-            delta[ok] = _predict(calib.model, X[ok])
-        xc, zc = apply_delta(x, z, delta)
-        rf = np.full(x.shape[0], np.nan)
-        rf[ok] = fit_sphere(lds_to_workpiece(xc[ok], zc[ok], q[ok], calib.hand_eye), radius=r).residuals
-    else:
-        rf = resid(calib.hand_eye, x, z)
-    return Residuals(x, z, q, rt, rf, X, idx, x_s.shape[0], seed)
-
-
-def write_residuals_from_points(cal_dir: "str | os.PathLike", points, outcome=None, *,
-                                max_points: int = MAX_RESIDUAL_POINTS, seed: int = 0) -> Path:
-    """``iabc calibrate``'s hook: :func:`compute_residuals` on the calibration points
-    (anything with ``x_s``, ``z_s``, ``tool_position`` in mm, e.g. ``CellPoints``) and
-    :func:`write_residuals`. ``outcome`` (``pipeline.CalibrationOutcome``) supplies the
-    calibration and the IABC result; None = load the calibration from ``cal_dir``."""
-    from ..calibration.calibfile import load_calibration
-
-    if outcome is not None:
-        calib, result = outcome.calibration, getattr(outcome, "result", None)
-    else:
-        calib, result = load_calibration(cal_dir), None
-    res = compute_residuals(calib, points.x_s, points.z_s, points.tool_position, max_points=max_points,
-                            seed=seed, result=result)
-    return _write_npz(cal_dir, res)
 
 
 # ======================================================================================
@@ -382,90 +125,10 @@ def family_summary(rows: list[dict]) -> list[dict]:
 
 
 # ======================================================================================
-# Partial dependence (computed here: any estimator with predict -> (n, 2))
-# ======================================================================================
-def _sample_rows(X: np.ndarray, n: int, seed: int) -> np.ndarray:
-    X = X[np.all(np.isfinite(X), axis=1)]
-    if X.shape[0] > n:
-        X = X[np.random.default_rng(seed).choice(X.shape[0], size=n, replace=False)]
-    return X
-
-
-def _grid(col: np.ndarray, n: int, q: float = 0.01) -> np.ndarray:
-    lo, hi = np.quantile(col, [q, 1.0 - q])
-    if not hi > lo:
-        lo, hi = float(col.min()), float(col.max()) + 1e-9
-    return np.linspace(lo, hi, n)
-
-
-def _single_thread():
-    """Limit OpenMP / BLAS pools to one thread: HistGradientBoosting's OpenMP threads only
-    contend for these small batches (on a loaded 2-core machine, by an order of magnitude)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - a scikit-learn dependency
-        import contextlib
-
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1)
-
-
-def _predict(model, X: np.ndarray, chunk: int = 100_000) -> np.ndarray:
-    """model.predict in chunks, single-threaded; (n, 2) float64."""
-    parts = []
-    with _single_thread():
-        for i in range(0, X.shape[0], chunk):
-            parts.append(np.asarray(model.predict(X[i:i + chunk]), dtype=np.float64).reshape(-1, 2))
-    return np.concatenate(parts) if parts else np.zeros((0, 2))
-
-
-def partial_dependence_ice(model, X: np.ndarray, *, n_samples: int = 500, n_grid: int = 20,
-                           n_ice: int = 40, seed: int = 0) -> list[dict]:
-    """Single-feature PDP + ICE for each of the 4 features.
-
-    Each sample row is repeated over a grid of one feature (1 … 99 % quantiles of it), the
-    model predicts (Δx_s, Δz_s); the ICE curves are the per-row predictions, the PDP
-    their mean. Returns [{feature, grid (G,), pdp (G, 2), ice (G, n_ice, 2), deciles}] (mm).
-    """
-    Xs = _sample_rows(np.asarray(X, dtype=np.float64), n_samples, seed)
-    n = Xs.shape[0]
-    out = []
-    for j in range(4):
-        g = _grid(Xs[:, j], n_grid)
-        Xr = np.repeat(Xs[None, :, :], g.shape[0], axis=0)
-        Xr[:, :, j] = g[:, None]
-        pred = _predict(model, Xr.reshape(-1, 4)).reshape(g.shape[0], n, 2)
-        out.append({"feature": FEATURES[j], "grid": g, "pdp": pred.mean(axis=1),
-                    "ice": pred[:, :min(n_ice, n), :],
-                    "deciles": np.quantile(Xs[:, j], np.linspace(0.1, 0.9, 9))})
-    return out
-
-
-def partial_dependence_2d(model, X: np.ndarray, pairs=None, *, n_samples: int = 100, n_grid: int = 12,
-                          seed: int = 0) -> list[dict]:
-    """Two-feature PDPs (paper Figs. 11–12) for each pair (default: all six).
-    Returns [{pair (i, j), grid_i, grid_j, pdp (Gi, Gj, 2) mm}]."""
-    Xs = _sample_rows(np.asarray(X, dtype=np.float64), n_samples, seed)
-    n = Xs.shape[0]
-    pairs = pairs or [(i, j) for i in range(4) for j in range(i + 1, 4)]
-    out = []
-    for i, j in pairs:
-        gi, gj = _grid(Xs[:, i], n_grid), _grid(Xs[:, j], n_grid)
-        A, B = np.meshgrid(gi, gj, indexing="ij")
-        Xr = np.repeat(Xs[None, :, :], A.size, axis=0)
-        Xr[:, :, i] = A.reshape(-1)[:, None]
-        Xr[:, :, j] = B.reshape(-1)[:, None]
-        pred = _predict(model, Xr.reshape(-1, 4)).reshape(A.size, n, 2)
-        out.append({"pair": (i, j), "grid_i": gi, "grid_j": gj,
-                    "pdp": pred.mean(axis=1).reshape(gi.shape[0], gj.shape[0], 2)})
-    return out
-
-
-# ======================================================================================
 # Figures (matplotlib's object API with the Agg canvas: no pyplot, thread-safe)
 # ======================================================================================
 def _figure(w: float, h: float, layout: str | None = "constrained"):
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # deferred: matplotlib is heavy, the report's only user
 
     return Figure(figsize=(w, h), layout=layout)
 
@@ -605,8 +268,6 @@ def _fig_sphere(res: Residuals, calib, max_points: int = 20_000, seed: int = 0) 
 
 
 def _fig_coverage(rep) -> bytes:
-    from .coverage import plot_coverage
-
     fig = _figure(11, 4.6)
     ax1, ax2 = fig.subplots(1, 2)
     plot_coverage(rep, ax1, ax2, fig)
@@ -724,7 +385,7 @@ def _hand_eye_table(doc: dict, calib) -> str:
                    for i in range(3)]
         lab = "IABC (final)" if which == "final" else "traditional (iteration 0)"
         rows.append(f'<tr><td class="l">{lab}</td>' + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-        rows.append(f'<tr><td class="l muted">± std error</td>'
+        rows.append('<tr><td class="l muted">± std error</td>'
                     + "".join(f'<td class="muted">{c}</td>' for c in scells) + "</tr>")
     head = "".join(f"<th>{n} [{u}]</th>" for n, u in names)
     return (f'<table><tr><th class="l">tool_T_lds</th>{head}</tr>{"".join(rows)}</table>'
@@ -784,7 +445,7 @@ def _leaderboard_tables(fams, rows, top) -> str:
 def _ranges_table(doc: dict) -> str:
     tr = _get(doc, "error_model.trained_ranges") or {}
     out = ['<table><tr><th class="l">feature</th><th>min</th><th>max</th></tr>']
-    for name, tex, unit in zip(FEATURES, ("x_s", "d_SZ", "α", "β"), FEATURE_UNIT):
+    for name, tex, unit in zip(FEATURE_NAMES, ("x_s", "d_SZ", "α", "β"), FEATURE_UNIT):
         r = tr.get(name) or {}
         if unit == "mm":
             lo = _num(r.get("min_m"), f"error_model.trained_ranges.{name}.min_m", 1e3, "{:.3f}", "mm")
@@ -808,7 +469,7 @@ def write_report(cal_dir: "str | os.PathLike", points: Any = None, *, out: "str 
     Args:
         cal_dir: the calibration directory.
         points: the calibration points: a :class:`Residuals`, or anything with ``x_s``,
-            ``z_s``, ``tool_position`` in mm (e.g. :class:`iabc_ros.app.pipeline.CellPoints`;
+            ``z_s``, ``tool_position`` in mm (e.g. :class:`iabc_ros.core.types.CellPoints`;
             residuals are then recomputed with :func:`compute_residuals`); None = read
             ``residuals.npz`` from the directory.
         out: the HTML file (default ``cal_dir/report.html``); the PNGs go into
@@ -823,11 +484,6 @@ def write_report(cal_dir: "str | os.PathLike", points: Any = None, *, out: "str 
     Raises:
         CalibrationFileError: the directory or its calibration.yaml is missing / unreadable.
     """
-    import yaml
-
-    from ..calibration.calibfile import CALIBRATION_YAML, LEADERBOARD_FILE, load_calibration
-    from .coverage import coverage_report
-
     prog = progress or (lambda *a, **k: None)
     t0 = time.perf_counter()
     d = Path(cal_dir)
@@ -956,8 +612,6 @@ def write_report(cal_dir: "str | os.PathLike", points: Any = None, *, out: "str 
     if res is not None:
         X = res.features
         if X is None and res.n > 0:
-            from ..calibration.features import sphere_features_targets
-
             fs = sphere_features_targets(res.x_s, res.z_s, res.tool_position, calib.hand_eye,
                                          radius=calib.sphere_radius, z_l=calib.emitter_z,
                                          center=calib.sphere_center)
@@ -996,8 +650,8 @@ def write_report(cal_dir: "str | os.PathLike", points: Any = None, *, out: "str 
                 Xp = X
             elif calib.error_model is not None and calib.error_model.trained_ranges:
                 rng = np.random.default_rng(seed)
-                lo = np.array([calib.error_model.trained_ranges[f][0] for f in FEATURES])
-                hi = np.array([calib.error_model.trained_ranges[f][1] for f in FEATURES])
+                lo = np.array([calib.error_model.trained_ranges[f][0] for f in FEATURE_NAMES])
+                hi = np.array([calib.error_model.trained_ranges[f][1] for f in FEATURE_NAMES])
                 Xp = lo + (hi - lo) * rng.random((pdp_samples, 4))
                 src_note = ("No calibration points: the PDP / ICE rows are sampled uniformly in the "
                             "trained ranges (unrealistic feature combinations are included).")
@@ -1052,59 +706,6 @@ def write_report(cal_dir: "str | os.PathLike", points: Any = None, *, out: "str 
     except BaseException:
         shutil.rmtree(tmpd, ignore_errors=True)
         raise
-    fd, tmp = tempfile.mkstemp(prefix=f".{html_path.name}.", suffix=".tmp", dir=html_path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(page)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, html_path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(html_path, page, newline=None)
     prog("report", 1.0, f"{html_path} ({len(figs)} plots, {time.perf_counter() - t0:.1f} s)")
     return html_path
-
-
-# ======================================================================================
-# CLI: iabc report DIR
-# ======================================================================================
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``iabc report DIR``."""
-    parser.add_argument("calibration", type=Path, metavar="DIR", help="calibration directory")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="HTML file to write (default: DIR/report.html; PNGs in report/ beside it)")
-    parser.add_argument("--top", type=int, default=10, help="leaderboard rows shown (default: %(default)s)")
-    parser.add_argument("--no-pdp", action="store_true", help="skip the PDP / ICE plots")
-    parser.add_argument("--pdp-samples", type=int, default=500,
-                        help="rows sampled for the PDP / ICE plots (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="subsample seed (default: %(default)s)")
-    g = parser.add_argument_group("recompute the residuals from bags (when DIR has no residuals.npz)")
-    g.add_argument("--bags", type=Path, nargs="+", default=None, metavar="BAG",
-                   help="the calibration bags; topics, axis names and time offset default to the "
-                        "calibration's own")
-    g.add_argument("--profile-topic", default=None)
-    g.add_argument("--encoder-topic", default=None)
-    g.add_argument("--axis-names", nargs=3, default=None, metavar=("X", "Y", "Z"))
-    g.add_argument("--time-offset", type=float, default=None, metavar="S")
-    return parser
-
-
-def run(args: argparse.Namespace, progress: Progress | None = None) -> int:
-    """``iabc report DIR``: prints the HTML path; 0 on success."""
-    points = None
-    if getattr(args, "bags", None):
-        from ..calibration.calibfile import load_calibration
-        from ..app.pipeline import load_cell_points
-
-        cal = load_calibration(args.calibration, load_model=False)
-        src = cal.source
-        points, _ = load_cell_points(
-            args.bags, profile_topic=args.profile_topic or src.profile_topic,
-            encoder_topic=args.encoder_topic or src.encoder_topic,
-            axis_names=args.axis_names or src.axis_names,
-            time_offset_s=cal.time_offset_s if args.time_offset is None else args.time_offset)
-    path = write_report(args.calibration, points, out=args.out, top=args.top, pdp=not args.no_pdp,
-                        pdp_samples=args.pdp_samples, seed=args.seed, progress=progress)
-    print(path)
-    return 0

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from iabc_ros.quality import coverage
+from iabc_ros.cli import quality as cli_quality
 from iabc_ros.quality.coverage import CoverageConfig, check_coverage, coverage_report
 from iabc_ros.app.pipeline import load_cell_points, synchronise
 from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS, calibration_scenario, default_hand_eye
@@ -97,10 +97,10 @@ def test_coverage_report_on_features():
 
 def test_cli_coverage(tmp_path, capsys):
     ap = argparse.ArgumentParser()
-    coverage.add_arguments(ap)
+    cli_quality.add_coverage_arguments(ap)
     args = ap.parse_args([str(BAG), "--sphere-radius", "0.0099969", "--json", str(tmp_path / "c.json"),
                           "--png", str(tmp_path / "c.png")])
-    assert coverage.run(args, lambda *a: None) == 0
+    assert cli_quality.cmd_coverage(args, lambda *a: None) == 0
     assert "verdict: OK" in capsys.readouterr().out
     d = json.loads((tmp_path / "c.json").read_text())
     assert d["verdict"] == "ok" and d["n_valid"] > 100_000
@@ -110,6 +110,6 @@ def test_cli_coverage(tmp_path, capsys):
 
     scan, enc, _ = calibration_scenario(seed=5, n_layers=(5, 1)).run()
     bag = write_cell_bag(tmp_path / "thin", scan, enc, storage="mcap")
-    assert coverage.run(ap.parse_args([str(bag), "--sphere-radius", "0.0099969"])) == 1
+    assert cli_quality.cmd_coverage(ap.parse_args([str(bag), "--sphere-radius", "0.0099969"])) == 1
     out = capsys.readouterr().out
     assert "verdict: WARN" in out and "d_SZ only spans" in out
