@@ -25,8 +25,10 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from iabc_ros.sim.errorfield import DefaultField  # noqa: E402
-from iabc_ros.app.pipeline import (CalibrationSettings, compensate_cell_points, run_calibration,  # noqa: E402
-                               synchronise)
+from iabc_ros.app.settings import CalibrationSettings
+from iabc_ros.app.compensate import compensate_cell_points
+from iabc_ros.app.calibrate import run_calibration
+from iabc_ros.core.sync import synchronise
 from iabc_ros.sim import calibration_scenario, default_hand_eye, verification_scenarios  # noqa: E402
 from iabc_ros.core.types import HandEye  # noqa: E402
 from iabc_ros.quality.verify import ArtifactSpec, verify_points  # noqa: E402

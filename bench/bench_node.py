@@ -126,7 +126,7 @@ class Publisher:
         from rclpy.serialization import serialize_message
         from sensor_msgs.msg import JointState, PointCloud2, PointField
 
-        from iabc_ros.io.bag import joint_state_cdr_with_offset
+        from iabc_ros.io.cdr import joint_state_cdr_with_offset
         from iabc_ros.nodes.qos import output_qos
 
         self.node = node
@@ -214,7 +214,7 @@ def compute_capacity(calibration: Path, pixels: int, n_profiles: int = 400, thre
 
     from iabc_ros.calibration.calibfile import load_calibration
     from iabc_ros.live.stream import StreamCompensator
-    from iabc_ros.app.pipeline import compensate_cell_points
+    from iabc_ros.app.compensate import compensate_cell_points
     from iabc_ros.io.cloud import ParsedProfile
 
     from iabc_ros.compensation.compensate import warm_up_kernels

@@ -44,7 +44,7 @@ def main(argv=None):
     from iabc_ros.compensation.compensate import compensate_points
     from iabc_ros.compensation.normals import laser_emitter_positions, normals_organised
     from iabc_ros.core.geometry import lds_to_workpiece
-    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.core.sync import synchronise
     from iabc_ros.sim.scenarios import verification_scenarios
     from iabc_ros.quality.verify import ArtifactSpec, verify_points
 

@@ -98,7 +98,7 @@ def maxrss_mb() -> float:
 # ----------------------------------------------------------------------------- data
 def calibration_points(n_layers, seed: int = 0):
     """Synchronised points of a simulated calibration sphere scan."""
-    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.core.sync import synchronise
     from iabc_ros.sim.scenarios import calibration_scenario
 
     scan, enc, _ = calibration_scenario(seed=seed, n_layers=n_layers).run()
@@ -219,7 +219,8 @@ def section_kernel1(a, tmp: str, results: dict) -> None:
 def section_iabc(a, results: dict):
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.app.pipeline import CalibrationSettings, run_calibration
+    from iabc_ros.app.settings import CalibrationSettings
+    from iabc_ros.app.calibrate import run_calibration
     from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS as R
 
     header("iabc")
@@ -274,7 +275,8 @@ def section_compensate(a, cal, results: dict) -> None:
 
     from iabc_ros.calibration.calibfile import FEATURE_NAMES
     from iabc_ros.compensation.compensate import compensate_points
-    from iabc_ros.app.pipeline import output_clouds, synchronise
+    from iabc_ros.io.cloud import output_clouds
+    from iabc_ros.core.sync import synchronise
     from iabc_ros.sim.scenarios import verification_scenarios
     from iabc_ros.quality.verify import ArtifactSpec, verify_points
 
@@ -353,8 +355,8 @@ def section_compensate(a, cal, results: dict) -> None:
 def section_memory(a, results: dict) -> None:
     import tracemalloc
 
-    from iabc_ros.live.stream import ProfileStore
-    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.live.capture import ProfileStore
+    from iabc_ros.core.sync import synchronise
     from iabc_ros.io.cloud import ParsedProfile
     from iabc_ros.sim.scenarios import calibration_scenario
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+from iabc_ros.io.cdr import decode_joint_state_cdr
 from iabc_ros.io.bag import (
     _deserialize_cloud,
-    decode_joint_state_cdr,
     write_cell_bag,
 )
 from iabc_ros.io.cloud import parse_profile

@@ -46,7 +46,8 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
 def calibrate_bags(bags, settings, *, input_kwargs: dict, out: Path, overwrite: bool = False,
                    progress=None, write_report: bool = True):
     """Read bags → IABC → calibration directory. Returns (outcome, path)."""
-    from ..app.pipeline import load_cell_points, run_calibration, save_outcome
+    from ..app.inputs import load_cell_points
+    from ..app.calibrate import run_calibration, save_outcome
 
     settings.validate()
     _check_out_dir(out, overwrite)
@@ -80,7 +81,7 @@ def _write_report_files(path: Path, points, outcome, progress) -> None:
 
 
 def _settings_from_args(args):
-    from ..app.pipeline import CalibrationSettings
+    from ..app.settings import CalibrationSettings
 
     return CalibrationSettings(
         sphere_radius_mm=args.sphere_radius * M, sphere_center_mm=tuple(v * M for v in args.sphere_center),
@@ -130,7 +131,8 @@ def cmd_calibrate(args, progress) -> int:
 def compensate_bag(bag: Path, calibration, *, traditional: bool, input_kwargs: dict, normals=None,
                    progress=None, exact_model: bool = False, threads: int = 1):
     """(CellPoints, (N,3) mm points) of a bag compensated with a calibration."""
-    from ..app.pipeline import compensate_cell_points, load_cell_points
+    from ..app.compensate import compensate_cell_points
+    from ..app.inputs import load_cell_points
 
     points, _ = load_cell_points([bag], progress=getattr(progress, "bag", None), **input_kwargs)
     P = compensate_cell_points(points, calibration, traditional=traditional, normals=normals,
@@ -141,7 +143,7 @@ def compensate_bag(bag: Path, calibration, *, traditional: bool, input_kwargs: d
 def cmd_compensate(args, progress) -> int:
     from ..io.bag import write_points_bag
     from ..calibration.calibfile import load_calibration
-    from ..app.pipeline import output_clouds
+    from ..io.cloud import output_clouds
 
     if args.out.exists() and not args.overwrite:
         raise IabcError(f"{args.out} exists; choose another --out or pass --overwrite")
@@ -162,7 +164,8 @@ def cmd_compensate(args, progress) -> int:
 def verify_bag(bag: Path, calibration, spec, *, input_kwargs: dict, methods=("traditional", "iabc"),
                box_mm=None, progress=None, exact_model: bool = False, threads: int = 1) -> dict:
     """Fit ``spec`` to the bag compensated by each method; {method: ArtifactResult}."""
-    from ..app.pipeline import compensate_cell_points, load_cell_points
+    from ..app.compensate import compensate_cell_points
+    from ..app.inputs import load_cell_points
     from ..quality.verify import verify_points
 
     points, _ = load_cell_points([bag], progress=getattr(progress, "bag", None), **input_kwargs)
@@ -261,7 +264,7 @@ def load_manifest(bags_dir: Path) -> dict:
 def run_demo(bags_dir: Path, out: Path, *, preset: str = "fast", seed: int = 0, workers: int = 1,
              progress=None) -> dict:
     """The README's main job; returns the table as a dict (also used by the tests)."""
-    from ..app.pipeline import CalibrationSettings
+    from ..app.settings import CalibrationSettings
     from ..quality.verify import parse_artifact
 
     man = load_manifest(bags_dir)

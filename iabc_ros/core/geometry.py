@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from .types import HandEye
+if TYPE_CHECKING:  # types.HandEye uses these rotations; geometry needs only its interface
+    from .types import HandEye
 
 __all__ = [
     "rot_x",
@@ -15,7 +18,6 @@ __all__ = [
     "matrix_to_quaternion_xyzw",
     "quaternion_xyzw_to_matrix",
     "lds_to_workpiece",
-    "workpiece_to_lds",
     "wrap_angle",
 ]
 
@@ -109,7 +111,7 @@ def quaternion_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def lds_to_workpiece(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray,
-                     tool_T_lds: HandEye) -> np.ndarray:
+                     tool_T_lds: "HandEye") -> np.ndarray:
     """Ideal forward model (paper Eq. 1).
 
     Args:
@@ -122,9 +124,3 @@ def lds_to_workpiece(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray
     R = tool_T_lds.rotation
     return (np.asarray(tool_position, dtype=np.float64) + tool_T_lds.translation
             + np.outer(x_s, R[:, 0]) + np.outer(z_s, R[:, 2]))
-
-
-def workpiece_to_lds(P_W: np.ndarray, tool_position: np.ndarray, tool_T_lds: HandEye) -> np.ndarray:
-    """Inverse of the forward model for points: (N, 3) W -> (N, 3) S (y_s ~ 0 on the laser plane)."""
-    R = tool_T_lds.rotation
-    return (np.asarray(P_W) - tool_position - tool_T_lds.translation) @ R

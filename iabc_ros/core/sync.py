@@ -12,11 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SyncError
-from .types import EncoderTrack
+from .errors import CalibrationError, SyncError
+from .types import CellPoints, EncoderTrack, Scan
 
 __all__ = ["SyncResult", "tool_positions", "validate_encoders", "interpolate_positions",
-           "central_velocity"]
+           "interpolate_bracketed", "central_velocity", "synchronise", "require_points",
+           "DEFAULT_MAX_ENCODER_GAP_S"]
+
+#: Largest allowed gap between the two encoder samples bracketing a profile stamp, s.
+DEFAULT_MAX_ENCODER_GAP_S = 0.02
 
 
 @dataclass
@@ -127,24 +131,48 @@ def tool_positions(
     t0 = te_i[0]
     te = (te_i - t0).astype(np.float64)
     tp = (stamps - t0).astype(np.float64) + float(offset_s) * 1e9
+    pos, ok, gap = interpolate_bracketed(tp, te, encoders.position, float(max_gap_s) * 1e9)
+    n_gap = int(np.count_nonzero(gap))
+    return SyncResult(pos, ok, int(n - np.count_nonzero(ok)) - n_gap, n_gap)
+
+
+def interpolate_bracketed(tp: np.ndarray, te: np.ndarray, pe: np.ndarray,
+                          max_gap_ns: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The interpolation of :func:`tool_positions` on prepared float times (the live stream
+    calls it block by block with the same t0, so live and offline agree bit for bit).
+
+    Args:
+        tp: (n,) float64 profile times (stamp − t0 + offset), ns.
+        te: (m,) float64 encoder times (stamp − t0), strictly increasing, ns.
+        pe: (m, 3) encoder positions, mm.
+        max_gap_ns: largest bracketing interval, ns.
+
+    Returns:
+        (position (n, 3) NaN where not ok, ok (n,), gap (n,) bool: inside but across a gap;
+        a time exactly on a sample uses that sample even next to a gap).
+    """
+    n = tp.shape[0]
+    m = te.shape[0]
+    pos = np.full((n, 3), np.nan)
+    ok = np.zeros(n, dtype=bool)
+    gap = np.zeros(n, dtype=bool)
+    if m == 0 or n == 0:
+        return pos, ok, gap
     inside = (tp >= te[0]) & (tp <= te[-1])
-    n_outside = int(n - np.count_nonzero(inside))
     if m == 1:
-        pos[inside] = encoders.position[0]
-        return SyncResult(pos, inside, n_outside, 0)
+        pos[inside] = pe[0]
+        return pos, inside, gap
     idx = np.flatnonzero(inside)
     tpi = tp[idx]
     i = np.clip(np.searchsorted(te, tpi, side="right") - 1, 0, m - 2)
     span = te[i + 1] - te[i]
-    # a stamp exactly on a sample is known even next to a gap
-    good = (span <= float(max_gap_s) * 1e9) | (tpi == te[i]) | (tpi == te[i + 1])
-    n_gap = int(np.count_nonzero(~good))
+    good = (span <= max_gap_ns) | (tpi == te[i]) | (tpi == te[i + 1])
+    gap[idx[~good]] = True
     idx, i, span, tpi = idx[good], i[good], span[good], tpi[good]
     w = ((tpi - te[i]) / span)[:, None]
-    p = encoders.position
-    pos[idx] = p[i] + w * (p[i + 1] - p[i])
+    pos[idx] = pe[i] + w * (pe[i + 1] - pe[i])
     ok[idx] = True
-    return SyncResult(pos, ok, n_outside, n_gap)
+    return pos, ok, gap
 
 
 def _relative_times(profile_stamp_ns, encoders: EncoderTrack, offset_s: float):
@@ -218,3 +246,37 @@ def central_velocity(profile_stamp_ns: np.ndarray, encoders: EncoderTrack, *,
     with np.errstate(invalid="ignore", divide="ignore"):
         v = np.where(dt[:, None] > 0, dp / np.where(dt > 0, dt, 1.0)[:, None] * 1e9, 0.0)
     return v
+
+
+def synchronise(scan: Scan, encoders: EncoderTrack, *, time_offset_s: float = 0.0,
+                max_encoder_gap_s: float = DEFAULT_MAX_ENCODER_GAP_S) -> CellPoints:
+    """Interpolate the tool position of every profile; drop (and count) the rest.
+
+    ``time_offset_s`` is added to each profile stamp for the pose lookup only; the
+    profile's own stamp is kept (the output clouds carry the input stamps).
+    """
+    sync = tool_positions(scan.stamp_ns, encoders, offset_s=time_offset_s,
+                          max_gap_s=max_encoder_gap_s)
+    kept = scan.select_profiles(sync.ok)
+    prof_pos = sync.position[sync.ok]
+    tool = np.repeat(prof_pos, np.diff(kept.offsets), axis=0)
+    return CellPoints(kept, tool, prof_pos, scan.n_profiles, int(sync.n_outside), int(sync.n_gap),
+                      encoders=encoders)
+
+
+def require_points(points: CellPoints, max_encoder_gap_s: float,
+                   offset_hint: str = "--time-offset") -> CellPoints:
+    """``points`` if it holds at least one synchronised point, else the one-line reason.
+
+    Raises:
+        SyncError: no profile overlaps the encoder record.
+        CalibrationError: the synchronised profiles hold no valid point.
+    """
+    if points.scan.n_profiles == 0:
+        raise SyncError(
+            f"no profile overlaps the encoder record ({points.n_outside} outside, {points.n_gap} "
+            f"in gaps > {max_encoder_gap_s:g} s); check the encoder topic, the clocks and "
+            f"{offset_hint}")
+    if points.n_points == 0:
+        raise CalibrationError("the synchronised profiles contain no valid point")
+    return points

@@ -1,12 +1,42 @@
-"""Shared data types. Inside the library lengths are mm, angles rad, stamps int64 ns."""
+"""Shared data types and the package's plug-in interfaces.
+
+Inside the library lengths are mm, angles rad, stamps int64 ns.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Scan", "EncoderTrack", "HandEye"]
+from .geometry import euler_xyz_to_matrix
+
+__all__ = ["Scan", "EncoderTrack", "HandEye", "CellPoints", "ErrorModel", "PositionsAt",
+           "Progress"]
+
+
+@runtime_checkable
+class ErrorModel(Protocol):
+    """An error model: ``predict(X (N, 4) features) -> (N, 2) (Δx_s, Δz_s) mm``.
+
+    The features are (x_s, d_SZ, α, β) in mm and rad (Algorithm 1). Fitted scikit-learn
+    regressors and :class:`~iabc_ros.calibration.modeltable.ModelTable` satisfy it.
+    """
+
+    def predict(self, X: np.ndarray) -> np.ndarray: ...
+
+
+#: ``positions_at(time_offset_s) -> (N, 3)`` tool positions of every point, mm
+#: (:class:`~iabc_ros.calibration.timeoffset.PointMotion` is one).
+PositionsAt = Callable[[float], np.ndarray]
+
+
+class Progress(Protocol):
+    """``progress(stage, fraction, message)``: long work reports where it is (the CLI prints
+    a line, the nodes publish it on ``~/status``)."""
+
+    def __call__(self, stage: str, fraction: float = 0.0, message: str = "") -> None: ...
 
 
 @dataclass
@@ -78,6 +108,21 @@ class Scan:
             frame_id=self.frame_id,
         )
 
+    def sorted_by_stamp(self) -> "Scan":
+        """The profiles in stamp order (stable), each profile's points kept together; the
+        Scan itself when it is already sorted."""
+        if self.n_profiles < 2 or not np.any(np.diff(self.stamp_ns) < 0):
+            return self
+        order = np.argsort(self.stamp_ns, kind="stable")
+        counts = np.diff(self.offsets)[order]
+        starts = self.offsets[:-1][order]
+        offsets = np.zeros(order.shape[0] + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        # point gather index: for each new profile, its old start + 0..count-1
+        take = np.repeat(starts - offsets[:-1], counts) + np.arange(int(offsets[-1]))
+        return Scan(self.stamp_ns[order], offsets, self.x_s[take], self.z_s[take],
+                    self.pixel[take], self.height[order], self.width[order], self.frame_id)
+
     @staticmethod
     def empty(frame_id: str = "lds") -> "Scan":
         z = np.zeros(0)
@@ -145,15 +190,8 @@ class HandEye:
         """(6,) [tx, ty, tz, a, b, c] (mm, rad)."""
         return np.concatenate([self.translation, self.angles])
 
-    @staticmethod
-    def from_params(p: np.ndarray) -> "HandEye":
-        p = np.asarray(p, dtype=np.float64)
-        return HandEye(p[:3].copy(), p[3:6].copy())
-
     @property
     def rotation(self) -> np.ndarray:
-        from .geometry import euler_xyz_to_matrix
-
         return euler_xyz_to_matrix(self.angles)
 
     @property
@@ -163,3 +201,47 @@ class HandEye:
         m[:3, :3] = self.rotation
         m[:3, 3] = self.translation
         return m
+
+
+@dataclass
+class CellPoints:
+    """Synchronised measurement points of the profiles whose pose could be interpolated.
+
+    Attributes:
+        scan: the profiles kept (pose known), points in the sensor frame (mm).
+        tool_position: (N, 3) p_T of each point's profile, mm.
+        profile_position: (P, 3) p_T of each kept profile, mm.
+        n_profiles_in: profiles before synchronisation.
+        n_outside, n_gap: profiles dropped (outside the encoder record / across a gap).
+        encoders: the encoder track the positions were interpolated from (kept so the
+            time offset can be re-interpolated, ``timeoffset.PointMotion``); None if unknown.
+    """
+
+    scan: Scan
+    tool_position: np.ndarray
+    profile_position: np.ndarray
+    n_profiles_in: int
+    n_outside: int
+    n_gap: int
+    encoders: EncoderTrack | None = None
+
+    @property
+    def x_s(self) -> np.ndarray:
+        return self.scan.x_s
+
+    @property
+    def z_s(self) -> np.ndarray:
+        return self.scan.z_s
+
+    @property
+    def n_points(self) -> int:
+        return self.scan.n_points
+
+    @property
+    def n_dropped(self) -> int:
+        return self.n_outside + self.n_gap
+
+    def summary(self) -> str:
+        return (f"{self.scan.n_profiles} of {self.n_profiles_in} profiles synchronised "
+                f"({self.n_outside} outside the encoder record, {self.n_gap} across encoder gaps), "
+                f"{self.n_points} points")

@@ -28,11 +28,14 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
-from ..core.errors import BagError, CloudError, IabcError, InputUnitsError, SyncError
+from ..core.errors import BagError, CloudError, IabcError, SyncError
+from .cdr import decode_joint_state_cdr
+from .joints import AxisMapper, check_axis_names
+from .units import check_axis_units, check_profile_units
 from .cloud import (
     build_cloud_fields_xyz32,
     ns_to_stamp,
@@ -48,26 +51,17 @@ __all__ = [
     "POINTCLOUD2",
     "JOINTSTATE",
     "BagReport",
-    "JointStateData",
-    "decode_joint_state_cdr",
-    "joint_state_cdr_with_offset",
     "read_cell_bag",
     "write_cell_bag",
     "write_points_bag",
     "read_points_bag",
     "bag_topics",
-    "PROFILE_UNITS_LIMIT_M",
-    "AXIS_UNITS_LIMIT_M",
 ]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 JOINTSTATE = "sensor_msgs/msg/JointState"
 _STORAGES = ("sqlite3", "mcap")
 _COMPRESSIONS = (None, "message", "file", "storage")
-#: median |(x_s, z_s)| above this (metres) means the profile topic carries millimetres
-PROFILE_UNITS_LIMIT_M = 1.0
-#: any |axis position| above this (metres) means the encoder topic carries millimetres
-AXIS_UNITS_LIMIT_M = 10.0
 
 ProgressFn = Callable[[int, int], None]
 
@@ -129,92 +123,6 @@ class BagReport:
         )
 
 
-# --------------------------------------------------------------------------- CDR
-
-
-class JointStateData(NamedTuple):
-    """A decoded ``sensor_msgs/msg/JointState`` (SI units, as in the message)."""
-
-    stamp_ns: int
-    frame_id: str
-    name: list[str]
-    position: np.ndarray  # (n,) float64
-    velocity: np.ndarray
-    effort: np.ndarray
-
-
-_U32 = {"<": struct.Struct("<I").unpack_from, ">": struct.Struct(">I").unpack_from}
-_STAMP = {"<": struct.Struct("<iI").unpack_from, ">": struct.Struct(">iI").unpack_from}
-
-
-def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
-    """Decode a CDR-serialised ``sensor_msgs/msg/JointState``, ignoring trailing padding.
-
-    Works on rclpy / rmw output (which rosbags' strict size check rejects) and on rosbags
-    output alike. Plain CDR, either endianness; alignment is relative to the end of the
-    4-byte encapsulation header; an empty sequence has no alignment padding.
-
-    Raises:
-        BagError: truncated or non-CDR data.
-    """
-    return joint_state_cdr_with_offset(raw)[0]
-
-
-def joint_state_cdr_with_offset(raw: bytes | memoryview) -> tuple[JointStateData, int | None]:
-    """:func:`decode_joint_state_cdr`, plus the offset in ``raw`` of the first position
-    (None without positions): where a reader of same-layout messages finds them."""
-    if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
-        head = bytes(raw[:2]).hex() if len(raw) >= 2 else "too short"
-        raise BagError(f"JointState is not plain CDR (encapsulation {head})")
-    e = "<" if raw[1] == 1 else ">"
-    u32 = _U32[e]
-    body = memoryview(raw)[4:]
-    end = len(body)
-    try:
-        sec, nanosec = _STAMP[e](body, 0)
-        pos = 8
-
-        def string(pos: int) -> tuple[str, int]:
-            pos = (pos + 3) & ~3
-            (n,) = u32(body, pos)
-            pos += 4
-            if pos + n > end:
-                raise struct.error("string past the end")
-            text = bytes(body[pos:pos + n]).rstrip(b"\0").decode("utf-8")
-            return text, pos + n
-
-        frame_id, pos = string(pos)
-        pos = (pos + 3) & ~3
-        (n_names,) = u32(body, pos)
-        pos += 4
-        if n_names > end:
-            raise struct.error("name count past the end")
-        names = []
-        for _ in range(n_names):
-            text, pos = string(pos)
-            names.append(text)
-        seqs = []
-        pos_offset = None
-        for q in range(3):
-            pos = (pos + 3) & ~3
-            (n,) = u32(body, pos)
-            pos += 4
-            if n == 0:
-                seqs.append(np.zeros(0, np.float64))
-                continue
-            pos = (pos + 7) & ~7
-            if q == 0:
-                pos_offset = 4 + pos
-            if pos + 8 * n > end:
-                raise struct.error("sequence past the end")
-            seqs.append(np.frombuffer(body, dtype=e + "f8", count=n, offset=pos)
-                        .astype(np.float64))
-            pos += 8 * n
-    except struct.error:
-        raise BagError(f"truncated JointState CDR message ({len(raw)} bytes)") from None
-    except UnicodeDecodeError as exc:
-        raise BagError(f"JointState with a non-UTF-8 string: {exc}") from None
-    return JointStateData(sec * 1_000_000_000 + nanosec, frame_id, names, *seqs), pos_offset
 
 
 def _deserialize_cloud(raw: bytes | memoryview) -> Any:
@@ -320,27 +228,7 @@ class _Accum:
         self.n_invalid = 0
         self.enc_stamp: list[int] = []
         self.enc_pos: list[np.ndarray] = []
-        self.index_cache: dict[tuple[str, ...], np.ndarray] = {}
-
-    def axis_index(self, names: list[str], topic: str) -> np.ndarray:
-        key = tuple(names)
-        idx = self.index_cache.get(key)
-        if idx is not None:
-            return idx
-        have = ", ".join(repr(n) for n in names) or "none"
-        out = []
-        for a in self.axis_names:
-            hits = [i for i, n in enumerate(names) if n == a]
-            if not hits:
-                raise BagError(
-                    f"axis '{a}' is not among the JointState names on {topic} "
-                    f"(names: {have}); set axis_names"
-                )
-            if len(hits) > 1:
-                raise BagError(f"JointState on {topic} names the joint '{a}' {len(hits)} times")
-        idx = np.array([names.index(a) for a in self.axis_names], dtype=np.intp)
-        self.index_cache[key] = idx
-        return idx
+        self.mapper: AxisMapper | None = None
 
 
 def _read_one(src: Path, acc: _Accum, profile_topic: str, encoder_topic: str,
@@ -377,12 +265,10 @@ def _read_one(src: Path, acc: _Accum, profile_topic: str, encoder_topic: str,
                     n_prof += 1
                 else:
                     js = decode_joint_state_cdr(raw)
-                    idx = acc.axis_index(js.name, encoder_topic)
-                    if js.position.shape[0] != len(js.name):
-                        raise BagError(
-                            f"JointState on {encoder_topic} has {len(js.name)} names but "
-                            f"{js.position.shape[0]} positions"
-                        )
+                    if acc.mapper is None:
+                        acc.mapper = AxisMapper(acc.axis_names, topic=encoder_topic)
+                    idx = acc.mapper.index(js.name)
+                    acc.mapper.check_count(js.name, js.position)
                     acc.enc_stamp.append(js.stamp_ns)
                     acc.enc_pos.append(js.position[idx])
                     n_enc += 1
@@ -415,27 +301,6 @@ def _finite_track(track: EncoderTrack, report: BagReport | None = None) -> Encod
     if report is not None:
         report.n_encoder_nonfinite += int(np.count_nonzero(~good))
     return EncoderTrack(track.stamp_ns[good], track.position[good])
-
-
-def _check_profile_units(x_m: np.ndarray, z_m: np.ndarray, topic: str) -> None:
-    step = max(1, x_m.shape[0] // 1_000_000)
-    med = float(np.median(np.hypot(x_m[::step], z_m[::step])))
-    if med > PROFILE_UNITS_LIMIT_M:
-        raise InputUnitsError(
-            f"profile points on {topic} look like millimetres (median |(x, z)| = {med:.4g}, "
-            f"a laser-line sensor sees < {PROFILE_UNITS_LIMIT_M:g} m); PointCloud2 must be "
-            "in metres (REP 103): scale the driver output by 0.001"
-        )
-
-
-def _check_axis_units(pos_m: np.ndarray, topic: str) -> None:
-    big = float(np.max(np.abs(pos_m))) if pos_m.size else 0.0
-    if big > AXIS_UNITS_LIMIT_M:
-        raise InputUnitsError(
-            f"axis positions on {topic} look like millimetres (|position| up to {big:.4g}, "
-            f"more than {AXIS_UNITS_LIMIT_M:g} m); JointState must be in metres (REP 103): "
-            "scale the encoder output by 0.001"
-        )
 
 
 def read_cell_bag(
@@ -473,11 +338,7 @@ def read_cell_bag(
     bag_paths = [Path(p) for p in paths]
     if not bag_paths:
         raise BagError("no bag given")
-    axis_names = tuple(str(a) for a in axis_names)
-    if len(axis_names) != 3:
-        raise BagError(f"axis_names must name 3 joints (X, Y, Z), got {list(axis_names)}")
-    if len(set(axis_names)) != 3:
-        raise BagError(f"axis_names must be 3 different joints, got {list(axis_names)}")
+    axis_names = check_axis_names(axis_names)
     offset_ns = int(round(float(time_offset_s) * 1e9))
 
     report = BagReport()
@@ -543,7 +404,7 @@ def read_cell_bag(
     acc.z.clear()
     pixel = np.concatenate(acc.pixel)
     acc.pixel.clear()
-    _check_profile_units(x_s, z_s, profile_topic)
+    check_profile_units(x_s, z_s, profile_topic)
     np.multiply(x_s, 1000.0, out=x_s)
     np.multiply(z_s, 1000.0, out=z_s)
     stamps = np.array(acc.stamp, dtype=np.int64)
@@ -557,7 +418,7 @@ def read_cell_bag(
                 np.array(acc.width, np.int32),
                 frame_id=report.profile_frame_ids[0] if report.profile_frame_ids else "lds")
     if np.any(np.diff(stamps) < 0):
-        scan = _sort_scan(scan)
+        scan = scan.sorted_by_stamp()
         report.notes.append("profiles were not in stamp order; sorted by header stamp")
     report.n_points = scan.n_points
     if len(report.profile_frame_ids) > 1:
@@ -572,7 +433,7 @@ def read_cell_bag(
     track = _finite_track(track)  # counted per bag in _read_one
     if len(track) == 0:
         raise BagError(f"no finite axis positions on {encoder_topic}")
-    _check_axis_units(track.position, encoder_topic)
+    check_axis_units(track.position, encoder_topic)
     if len(sources) > 1:  # join bags in time order, then check across bag boundaries
         order = np.argsort(track.stamp_ns, kind="stable")
         track = EncoderTrack(track.stamp_ns[order], track.position[order])
@@ -585,19 +446,6 @@ def read_cell_bag(
     track.position *= 1000.0
     report.n_encoder_samples = len(track)
     return scan, track, report
-
-
-def _sort_scan(scan: Scan) -> Scan:
-    """Reorder profiles by stamp (stable), keeping each profile's points together."""
-    order = np.argsort(scan.stamp_ns, kind="stable")
-    counts = np.diff(scan.offsets)[order]
-    starts = scan.offsets[:-1][order]
-    offsets = np.zeros(order.shape[0] + 1, dtype=np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    # point gather index: for each new profile, its old start + 0..count-1
-    take = np.repeat(starts - offsets[:-1], counts) + np.arange(int(offsets[-1]))
-    return Scan(scan.stamp_ns[order], offsets, scan.x_s[take], scan.z_s[take],
-                scan.pixel[take], scan.height[order], scan.width[order], scan.frame_id)
 
 
 # --------------------------------------------------------------------------- writing

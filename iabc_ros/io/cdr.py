@@ -1,4 +1,4 @@
-"""Raw CDR of sensor_msgs/PointCloud2 (and JointState) for the nodes' hot path.
+"""Raw CDR of sensor_msgs/PointCloud2 and JointState: the bag reader's and the nodes' decoders.
 
 At 1 kHz the Python message objects cost more than the work: rclpy converts ``data``
 (uint8[]) into an ``array.array`` on take and back on publish (~70 µs each way for an
@@ -12,21 +12,24 @@ input, little-endian on output).
 (``name offset datatype count``), ``is_bigendian``, ``point_step``, ``row_step``, ``data``
 (a memoryview, no copy), ``is_dense``; also ``data_offset``, where ``data`` starts in the
 serialised bytes), which :func:`iabc_ros.io.cloud.parse_profile`
-accepts. JointState is decoded by :func:`iabc_ros.io.bag.decode_joint_state_cdr`.
+accepts. :func:`decode_joint_state_cdr` decodes a JointState, tolerating the trailing
+alignment padding rmw adds (which rosbags' strict size check rejects); the bag reader uses
+it for every JointState.
 """
 
 from __future__ import annotations
 
 import struct
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..core.errors import CloudError
+from ..core.errors import BagError, CloudError
 from .cloud import XYZ32_LAYOUT, ns_to_stamp
 
-__all__ = ["decode_pointcloud2", "encode_xyz_cloud"]
+__all__ = ["decode_pointcloud2", "encode_xyz_cloud", "JointStateData", "decode_joint_state_cdr",
+           "joint_state_cdr_with_offset"]
 
 _U32 = {"<": struct.Struct("<I").unpack_from, ">": struct.Struct(">I").unpack_from}
 _STAMP = {"<": struct.Struct("<iI").unpack_from, ">": struct.Struct(">iI").unpack_from}
@@ -142,3 +145,82 @@ def encode_xyz_cloud(stamp_ns: int, frame_id: str, height: int, width: int,
     head += struct.pack("<III", ps, ps * int(width), 12 * n)
     dense = b"\x01" if bool(np.isfinite(xyz).all()) else b"\x00"
     return bytes(head) + xyz.tobytes() + dense
+
+
+class JointStateData(NamedTuple):
+    """A decoded ``sensor_msgs/msg/JointState`` (SI units, as in the message)."""
+
+    stamp_ns: int
+    frame_id: str
+    name: list[str]
+    position: np.ndarray  # (n,) float64
+    velocity: np.ndarray
+    effort: np.ndarray
+
+def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
+    """Decode a CDR-serialised ``sensor_msgs/msg/JointState``, ignoring trailing padding.
+
+    Works on rclpy / rmw output (which rosbags' strict size check rejects) and on rosbags
+    output alike. Plain CDR, either endianness; alignment is relative to the end of the
+    4-byte encapsulation header; an empty sequence has no alignment padding.
+
+    Raises:
+        BagError: truncated or non-CDR data.
+    """
+    return joint_state_cdr_with_offset(raw)[0]
+
+def joint_state_cdr_with_offset(raw: bytes | memoryview) -> tuple[JointStateData, int | None]:
+    """:func:`decode_joint_state_cdr`, plus the offset in ``raw`` of the first position
+    (None without positions): where a reader of same-layout messages finds them."""
+    if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
+        head = bytes(raw[:2]).hex() if len(raw) >= 2 else "too short"
+        raise BagError(f"JointState is not plain CDR (encapsulation {head})")
+    e = "<" if raw[1] == 1 else ">"
+    u32 = _U32[e]
+    body = memoryview(raw)[4:]
+    end = len(body)
+    try:
+        sec, nanosec = _STAMP[e](body, 0)
+        pos = 8
+
+        def string(pos: int) -> tuple[str, int]:
+            pos = (pos + 3) & ~3
+            (n,) = u32(body, pos)
+            pos += 4
+            if pos + n > end:
+                raise struct.error("string past the end")
+            text = bytes(body[pos:pos + n]).rstrip(b"\0").decode("utf-8")
+            return text, pos + n
+
+        frame_id, pos = string(pos)
+        pos = (pos + 3) & ~3
+        (n_names,) = u32(body, pos)
+        pos += 4
+        if n_names > end:
+            raise struct.error("name count past the end")
+        names = []
+        for _ in range(n_names):
+            text, pos = string(pos)
+            names.append(text)
+        seqs = []
+        pos_offset = None
+        for q in range(3):
+            pos = (pos + 3) & ~3
+            (n,) = u32(body, pos)
+            pos += 4
+            if n == 0:
+                seqs.append(np.zeros(0, np.float64))
+                continue
+            pos = (pos + 7) & ~7
+            if q == 0:
+                pos_offset = 4 + pos
+            if pos + 8 * n > end:
+                raise struct.error("sequence past the end")
+            seqs.append(np.frombuffer(body, dtype=e + "f8", count=n, offset=pos)
+                        .astype(np.float64))
+            pos += 8 * n
+    except struct.error:
+        raise BagError(f"truncated JointState CDR message ({len(raw)} bytes)") from None
+    except UnicodeDecodeError as exc:
+        raise BagError(f"JointState with a non-UTF-8 string: {exc}") from None
+    return JointStateData(sec * 1_000_000_000 + nanosec, frame_id, names, *seqs), pos_offset

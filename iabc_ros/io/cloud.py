@@ -8,16 +8,25 @@ numpy uint8 array) and rclpy messages (``data`` is ``array.array('B')`` or bytes
 Values stay in metres here (the ROS side); :mod:`iabc_ros.io.bag` and the nodes convert to
 millimetres once. Parsing is vectorised: every field is a strided numpy view of the data
 buffer, there is no Python loop over points.
+
+Output clouds (``/iabc/points``) have the input profile's height × width, x y z float32
+metres, NaN where a point was invalid or dropped: :func:`scatter_clouds` builds them from
+compensated points (one compiled pass per block; the NumPy path gives the same bits), and
+every writer — ``iabc compensate``, the compensation node — takes them from there.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, Iterator, NamedTuple
 
 import numpy as np
 
 from ..core.errors import CloudError
+from ..core.jit import AVAILABLE as _JIT
+from ..core.jit import JIT_OPTIONS, njit
+from ..core.types import Scan
 
 __all__ = [
     "FLOAT32",
@@ -34,6 +43,9 @@ __all__ = [
     "build_cloud_fields_xyz32",
     "make_xyz_cloud_bytes",
     "xyz_cloud_kwargs",
+    "scatter_clouds",
+    "output_clouds",
+    "warm_up_kernels",
 ]
 
 #: ``sensor_msgs/msg/PointField`` datatype constants.
@@ -334,3 +346,119 @@ def xyz_cloud_kwargs(height: int, width: int, xyz_m: np.ndarray) -> dict[str, An
         "data": data,
         "is_dense": bool(np.isfinite(xyz).all()),
     }
+
+
+# --------------------------------------------------------------------------- output clouds
+@njit(**JIT_OPTIONS)
+def _scatter_clouds(pts_mm, pixel, offsets, js, starts, xyz, n_valid):
+    """Output clouds of the block profiles ``js``: rows ``starts[q]:starts[q + 1]`` of ``xyz``
+    (float32 metres) NaN, then the points ``offsets[j]:offsets[j + 1]`` of ``pts_mm`` at their
+    pixels (float32(mm × 1e-3), as NumPy converts); ``n_valid`` counts the finite ones.
+    False (nothing more written) if a pixel lies outside its cloud."""
+    nan = np.float32(np.nan)
+    for q in range(js.shape[0]):
+        j = js[q]
+        base = starts[q]
+        size = starts[q + 1] - base
+        for i in range(base, base + size):
+            xyz[i, 0] = nan
+            xyz[i, 1] = nan
+            xyz[i, 2] = nan
+        cnt = 0
+        for i in range(offsets[j], offsets[j + 1]):
+            px = pixel[i]
+            if px < 0 or px >= size:
+                return False
+            x = np.float32(pts_mm[i, 0] * 1e-3)
+            y = np.float32(pts_mm[i, 1] * 1e-3)
+            z = np.float32(pts_mm[i, 2] * 1e-3)
+            xyz[base + px, 0] = x
+            xyz[base + px, 1] = y
+            xyz[base + px, 2] = z
+            if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+                cnt += 1
+        n_valid[q] = cnt
+    return True
+
+
+def _scatter_numpy(pts_mm, pixel, offsets, js, starts, xyz, n_valid) -> bool:
+    """:func:`_scatter_clouds` with NumPy (Numba missing or ``IABC_NO_JIT=1``): the same bits."""
+    for q in range(js.shape[0]):
+        j = js[q]
+        base, size = int(starts[q]), int(starts[q + 1] - starts[q])
+        xyz[base:base + size] = np.nan
+        a, b = offsets[j], offsets[j + 1]
+        px = pixel[a:b]
+        if px.size and (px.min() < 0 or px.max() >= size):
+            return False
+        vals = (pts_mm[a:b] * 1e-3).astype(np.float32)
+        xyz[base + px] = vals
+        n_valid[q] = int(np.count_nonzero(np.isfinite(vals).all(axis=1)))
+    return True
+
+
+def scatter_clouds(points_mm: np.ndarray, pixel: np.ndarray, offsets: np.ndarray,
+                   profiles: np.ndarray, sizes: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Output clouds of some profiles of a block of compensated points.
+
+    Args:
+        points_mm: (N, 3) output points, mm, NaN rows for dropped points.
+        pixel: (N,) int32 flat pixel index of each point inside its profile.
+        offsets: (P+1,) int64; the points of profile j are ``offsets[j]:offsets[j+1]``.
+        profiles: (Q,) int64 the profiles j to build clouds for.
+        sizes: (Q,) int64 height × width of each of them.
+
+    Returns:
+        (xyz (sum(sizes), 3) float32 metres, NaN where no point; starts (Q+1,) int64, cloud q
+        is ``xyz[starts[q]:starts[q+1]]``; n_valid (Q,) int64 finite points per cloud).
+
+    Raises:
+        CloudError: a pixel index outside its profile's height × width.
+    """
+    pts = np.ascontiguousarray(points_mm, dtype=np.float64)
+    pix = np.ascontiguousarray(pixel, dtype=np.int32)
+    offs = np.ascontiguousarray(offsets, dtype=np.int64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] != pix.shape[0] \
+            or (offs.shape[0] and offs[-1] > pix.shape[0]):
+        raise CloudError(f"points {pts.shape} do not match {pix.shape[0]} pixel indices")
+    js = np.ascontiguousarray(profiles, dtype=np.int64)
+    if js.shape[0] and (js.min() < 0 or js.max() >= offs.shape[0] - 1):
+        raise CloudError("a profile index outside the block")
+    starts = np.zeros(js.shape[0] + 1, np.int64)
+    np.cumsum(np.asarray(sizes, dtype=np.int64), out=starts[1:])
+    xyz = np.empty((int(starts[-1]), 3), np.float32)
+    n_valid = np.zeros(js.shape[0], np.int64)
+    args = (pts, pix, offs, js, starts, xyz, n_valid)
+    ok = _scatter_clouds(*args) if _JIT else _scatter_numpy(*args)
+    if not ok:
+        raise CloudError("a profile's pixel index lies outside its height x width")
+    return xyz, starts, n_valid
+
+
+def output_clouds(scan: Scan, points_mm: np.ndarray) -> Iterator[tuple[int, int, int, np.ndarray]]:
+    """Per-profile output clouds of a whole scan, in the input layout.
+
+    Args:
+        scan: the profiles (their stamps, height × width and the pixel of every point).
+        points_mm: (N, 3) output points in mm, NaN rows for dropped points.
+    Yields:
+        (stamp_ns, height, width, xyz (height*width, 3) float32 metres, NaN where invalid).
+    """
+    sizes = scan.height.astype(np.int64) * scan.width.astype(np.int64)
+    xyz, starts, _ = scatter_clouds(points_mm, scan.pixel, scan.offsets,
+                                    np.arange(scan.n_profiles, dtype=np.int64), sizes)
+    for i in range(scan.n_profiles):
+        yield (int(scan.stamp_ns[i]), int(scan.height[i]), int(scan.width[i]),
+               xyz[starts[i]:starts[i + 1]])
+
+
+def warm_up_kernels() -> float:
+    """Compile :func:`_scatter_clouds` now (from Numba's disk cache after the first time), so
+    that the first block of a live stream is not slowed; returns the seconds it took."""
+    t = time.perf_counter()
+    if _JIT:
+        one = np.array([0, 1], np.int64)
+        _scatter_clouds(np.zeros((1, 3)), np.zeros(1, np.int32), one, np.zeros(1, np.int64),
+                        one, np.zeros((1, 3), np.float32), np.zeros(1, np.int64))
+    return time.perf_counter() - t

@@ -25,10 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from .bag import joint_state_cdr_with_offset
 from ..core.jit import AVAILABLE, JIT_OPTIONS, njit
 from .cloud import FLOAT32, parse_profile
-from .cdr import decode_pointcloud2
+from .cdr import decode_pointcloud2, joint_state_cdr_with_offset
 
 __all__ = ["EncoderDecoder", "MmProfile", "ProfileDecoder"]
 

@@ -49,8 +49,9 @@ from rclpy.node import Node
 from rcl_interfaces.msg import SetParametersResult
 
 from ..core.errors import CalibrationError, Cancelled, CloudError, IabcError, SyncError
-from ..live.stream import AxisError, AxisMapper, CaptureBuffer
-from ..io.bag import decode_joint_state_cdr
+from ..io.joints import AxisError, AxisMapper
+from ..live.capture import CaptureBuffer
+from ..io.cdr import decode_joint_state_cdr
 from ..io.cloud import parse_profile
 from ..io.cdr import decode_pointcloud2
 from .common import (
@@ -651,7 +652,7 @@ class CalibrationNode(Node):
             if reason:
                 return self._answer(response, False, reason)
             try:
-                from ..app.pipeline import run_calibration  # noqa: F401
+                from ..app.calibrate import run_calibration
             except ImportError as exc:
                 return self._answer(response, False, f"calibration is not available: {exc}")
             profiles, encoders = self.capture.frozen()
@@ -710,7 +711,7 @@ class CalibrationNode(Node):
         self.publish_status()
 
     def _settings(self, params: dict) -> Any:
-        from ..app.pipeline import CalibrationSettings
+        from ..app.settings import CalibrationSettings
 
         return CalibrationSettings(
             sphere_radius_mm=float(params["sphere_radius"]) * 1000.0,
@@ -733,7 +734,8 @@ class CalibrationNode(Node):
 
     def _run_job(self, profiles: Any, encoders: Any, params: dict, cancel: threading.Event,
                  capture_bag: str | None) -> None:
-        from ..app.pipeline import run_calibration, save_outcome, synchronise
+        from ..app.calibrate import run_calibration, save_outcome
+        from ..core.sync import synchronise
 
         t0 = time.monotonic()
         result: dict = {"success": False}
@@ -885,7 +887,7 @@ class CalibrationNode(Node):
     def _preview(self, preview: list) -> None:
         """Marker + cloud of the buffer with the preview hand-eye (no compensation)."""
         from ..core.geometry import lds_to_workpiece
-        from ..app.pipeline import synchronise
+        from ..core.sync import synchronise
 
         try:
             with self._lock:
@@ -902,7 +904,7 @@ class CalibrationNode(Node):
     def _visualise_calibrated(self, points: Any, cal_dir: Path, params: dict) -> None:
         try:
             from ..calibration.calibfile import load_calibration
-            from ..app.pipeline import compensate_cell_points
+            from ..app.compensate import compensate_cell_points
 
             calib = load_calibration(cal_dir)
             P = compensate_cell_points(points, calib)

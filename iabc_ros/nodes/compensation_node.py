@@ -47,15 +47,10 @@ from rclpy.node import Node
 from rcl_interfaces.msg import SetParametersResult
 
 from ..core.errors import CloudError, IabcError
-from ..live.stream import (
-    PROFILE_UNITS_LIMIT_M,
-    AxisError,
-    AxisMapper,
-    LatencyStats,
-    RateMeter,
-    StreamCompensator,
-    default_context_profiles,
-)
+from ..io.units import PROFILE_UNITS_LIMIT_M
+from ..io.joints import AxisError, AxisMapper
+from ..live.metrics import LatencyStats, RateMeter
+from ..live.stream import default_context_profiles, StreamCompensator
 from ..io.cdr import encode_xyz_cloud
 from .common import (
     ParamSpec,
@@ -334,7 +329,7 @@ class CompensationNode(Node):
         act = self._active  # read once: the whole block uses one calibration
         if act is None:
             return np.full((points.n_points, 3), np.nan)
-        from ..app.pipeline import compensate_cell_points
+        from ..app.compensate import compensate_cell_points
 
         return compensate_cell_points(points, act.calibration, traditional=act.traditional,
                                       normals=act.normals, use_error_model=act.use_model,

@@ -20,7 +20,8 @@ from iabc_ros import sim
 from iabc_ros.calibration.automl import run_automl  # noqa: E402
 from iabc_ros.calibration.features import sphere_features_targets  # noqa: E402
 from iabc_ros.calibration.iabc import make_sphere_scorer  # noqa: E402
-from iabc_ros.app.pipeline import _dask_automl, synchronise  # noqa: E402
+from iabc_ros.app.calibrate import _dask_automl
+from iabc_ros.core.sync import synchronise
 
 N_POINTS = 20_000
 

@@ -190,7 +190,7 @@ def test_directory_without_table_still_loads_and_compensates(tmp_path, saved_wit
     cal = load_calibration(old)
     assert cal.model is not None and cal.model_table is None
     # compensation falls back to the model itself; with the table it is within its error
-    from iabc_ros.app.pipeline import compensate_cell_points
+    from iabc_ros.app.compensate import compensate_cell_points
     from fixtures_models import _scan as scan_fn
 
     he, s = scan_fn()

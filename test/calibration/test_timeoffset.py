@@ -23,7 +23,7 @@ from iabc_ros.sim.errorfield import NoError
 from iabc_ros.core.errors import CalibrationError
 from iabc_ros.calibration.iabc import IabcConfig, run_iabc
 from iabc_ros.calibration.kernel1 import _multiple_correlation, solve_hand_eye
-from iabc_ros.app.pipeline import synchronise
+from iabc_ros.core.sync import synchronise
 from iabc_ros.core.sync import central_velocity, interpolate_positions, tool_positions
 from iabc_ros.calibration.timeoffset import (PointMotion, check_observability, solve_hand_eye_time_offset,
                                  tool_velocity, velocity_from_positions)

@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import re
 
-import numpy as np
 import pytest
 
 from iabc_ros.io.bag import read_cell_bag
 from iabc_ros.cli.main import main
 from iabc_ros.core.errors import IabcError, SyncError
-from iabc_ros.app.pipeline import load_cell_points
+from iabc_ros.app.inputs import load_cell_points
 
 from fixtures_bags import EPOCH, MS, make_encoders, make_scan, raw_bag, simple_messages
 

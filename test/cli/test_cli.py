@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from rosbags.typesys import Stores, get_typestore
 from iabc_ros.io.bag import write_cell_bag
 from iabc_ros.cli.main import build_parser, main
 from iabc_ros.sim.errorfield import NoError
-from iabc_ros.sim.scenarios import Sphere, calibration_scenario, verification_scenarios
+from iabc_ros.sim.scenarios import calibration_scenario, verification_scenarios
 
 R_CAL = "0.0099969"
 

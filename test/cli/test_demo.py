@@ -7,7 +7,6 @@ calibration sphere RMSE IABC <= 0.4 x traditional; every verification size devia
 
 from __future__ import annotations
 
-import json
 
 import pytest
 

@@ -59,10 +59,39 @@ def test_fused_kernel_handles_missing_normals(monkeypatch):
         assert np.all(np.isfinite(P[~no_normal]))
 
 
+def test_fused_second_pass_takes_the_normals_of_the_compensated_points(monkeypatch):
+    """passes=2 with a table (the fused kernel): the second pass's normals are those of the
+    points the first pass compensated, and it ends where the NumPy steps' two passes end."""
+    from iabc_ros.compensation.normals import laser_emitter_positions, normals_organised
+    from iabc_ros.core.geometry import lds_to_workpiece
+
+    he, s = _scan()
+    fr = np.array([[-5, 6], [60, 100], [-0.4, 0.5], [-3, 3]], float)
+    tab = tabulate_model(Smooth(), fr, (16, 8, 32, 16))
+    args = (s.x_s, s.z_s, s.tool_position, s.profile_index, s.pixel, he, tab)
+    one = compensate_points(*args, feature_ranges=fr)
+    two = compensate_points(*args, feature_ranges=fr, passes=2)
+    p = np.ascontiguousarray(s.tool_position, dtype=np.float64)
+    P1 = lds_to_workpiece(s.x_s + one.delta[:, 0], s.z_s + one.delta[:, 1], p, he)
+    n2 = normals_organised(P1, s.profile_index, s.pixel, laser_emitter_positions(p, he),
+                           laser_plane_normal=he.rotation[:, 1], refine="separable")
+    np.testing.assert_array_equal(two.normals_W, n2)
+    assert not np.array_equal(two.normals_W, one.normals_W)
+    np.testing.assert_array_equal(two.P_W_ideal, one.P_W_ideal)
+    monkeypatch.setattr(C._cjit, "AVAILABLE", False)
+    ref = compensate_points(*args, feature_ranges=fr, passes=2)
+    np.testing.assert_array_equal(two.out_of_range, ref.out_of_range)
+    # the first passes' Δ differ by the table's float32 rounding (~1e-12 mm), which moves a few
+    # float32 grid coordinates by an ulp: the second normals agree to ~1e-7 (measured 1.3e-7)
+    np.testing.assert_allclose(two.normals_W, ref.normals_W, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(two.delta, ref.delta, rtol=1e-6, atol=1e-9)   # float32 weights
+    np.testing.assert_allclose(two.P_W, ref.P_W, rtol=0, atol=1e-8)
+
+
 _STREAM_AFTER_WARM_UP = r"""
 import numpy as np, sys
 from iabc_ros.compensation import compensate, compensate_jit, normals_jit
-from iabc_ros.live import stream as online
+from iabc_ros.io import cloud
 from iabc_ros.compensation.compensate import compensate_points
 from iabc_ros.calibration.modeltable import tabulate_model
 from iabc_ros.io import fastinput
@@ -71,14 +100,14 @@ from iabc_ros.live.stream import StreamCompensator
 from iabc_ros.core.types import HandEye
 from fixtures_models import Smooth
 
-MODULES = (normals_jit, compensate_jit, online, fastinput)
+MODULES = (normals_jit, compensate_jit, cloud, fastinput)
 
 def signatures():
     return {f"{m.__name__}.{k}": len(v.signatures) for m in MODULES for k, v in vars(m).items()
             if hasattr(v, "signatures") and hasattr(v, "py_func")}
 
 decoder = fastinput.ProfileDecoder()
-compensate.warm_up_kernels(); online.warm_up_kernels(); decoder.warm_up()   # as the node does
+compensate.warm_up_kernels(); cloud.warm_up_kernels(); decoder.warm_up()   # as the node does
 before = signatures()
 he = HandEye(np.array([0.0, 0.0, -130.0]), np.zeros(3))
 fr = np.array([[-8, 8], [40, 120], [-0.7, 0.7], [-3, 3]], float)

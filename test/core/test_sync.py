@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from iabc_ros.core.errors import SyncError
+from iabc_ros.core.sync import interpolate_bracketed as interpolate_positions
 from iabc_ros.core.sync import tool_positions, validate_encoders
 from iabc_ros.core.types import EncoderTrack
 
@@ -144,3 +145,20 @@ def test_validate_rejects_conflicting_repeats():
     with pytest.raises(SyncError, match=r"share the stamp 1700000000\.001000000 s with "
                                         "different positions"):
         validate_encoders(EncoderTrack(t, p))
+
+
+def test_interpolation_equals_tool_positions():
+    rng = np.random.default_rng(0)
+    te_ns = np.cumsum(rng.integers(500_000, 3_000_000, 200)).astype(np.int64) + 10**18
+    te_ns[50:] += 50_000_000  # a gap
+    pos = rng.normal(size=(200, 3))
+    tp_ns = np.sort(rng.integers(te_ns[0] - 10**7, te_ns[-1] + 10**7, 500)).astype(np.int64)
+    tp_ns[:5] = te_ns[100:105]  # exactly on samples
+    for off in (0.0, 0.0012345):
+        ref = tool_positions(tp_ns, EncoderTrack(te_ns, pos), offset_s=off, max_gap_s=0.02)
+        t0 = te_ns[0]
+        got, ok, gap = interpolate_positions(
+            (tp_ns - t0).astype(float) + off * 1e9, (te_ns - t0).astype(float), pos, 0.02e9)
+        assert np.array_equal(ok, ref.ok)
+        assert np.array_equal(got[ok], ref.position[ref.ok])  # bit for bit
+        assert int(gap.sum()) == ref.n_gap

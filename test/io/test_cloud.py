@@ -10,6 +10,7 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from iabc_ros.core.errors import CloudError
+from iabc_ros.io import cloud
 from iabc_ros.io.cloud import (
     XYZ32_LAYOUT,
     build_cloud_fields_xyz32,
@@ -270,3 +271,12 @@ def test_parse_speed_800_points_well_above_2khz():
         parse_profile(msg)
     rate = n / (time.perf_counter() - t)
     assert rate > 5000, f"only {rate:.0f} profiles/s"
+
+
+@pytest.mark.skipif(not cloud._JIT, reason="Numba is not installed")
+def test_a_pixel_outside_its_cloud_is_an_error_not_a_write():
+    xyz = np.zeros((4, 3), np.float32)
+    ok = cloud._scatter_clouds(np.ones((2, 3)), np.array([1, 4], np.int32),
+                               np.array([0, 2]), np.zeros(1, np.int64), np.array([0, 4]),
+                               xyz, np.zeros(1, np.int64))
+    assert not ok

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from iabc_ros.core.errors import BagError, CloudError
 from iabc_ros.core.jit import AVAILABLE
 from iabc_ros.io.fastinput import EncoderDecoder, ProfileDecoder
-from iabc_ros.live.stream import AxisError, AxisMapper
+from iabc_ros.io.joints import AxisError, AxisMapper
 
 from test_cloud_fuzz import apply_mutations
 

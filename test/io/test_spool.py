@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from iabc_ros.live.stream import CaptureBuffer
+from iabc_ros.live.capture import CaptureBuffer
 from iabc_ros.io.cloud import ParsedProfile
 from iabc_ros.io.spool import MAGIC, CaptureSpool, SpoolError, read_spool
 

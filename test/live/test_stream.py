@@ -9,24 +9,17 @@ import pytest
 from iabc_ros.io.bag import (
     read_cell_bag,
 )
-from iabc_ros.live import stream as online
+from iabc_ros.io import cloud
 from iabc_ros.core.errors import InputUnitsError
 from iabc_ros.core.geometry import lds_to_workpiece
 from iabc_ros.compensation.normals import normals_organised
-from iabc_ros.live.stream import (
-    AxisError,
-    AxisMapper,
-    CaptureBuffer,
-    EncoderStore,
-    LatencyStats,
-    RateMeter,
-    StreamCompensator,
-    default_context_profiles,
-    interpolate_positions,
-)
-from iabc_ros.app.pipeline import output_clouds, synchronise
+from iabc_ros.io.joints import AxisError, AxisMapper
+from iabc_ros.live.capture import CaptureBuffer, EncoderStore
+from iabc_ros.live.metrics import LatencyStats, RateMeter
+from iabc_ros.live.stream import default_context_profiles, StreamCompensator
+from iabc_ros.io.cloud import output_clouds
+from iabc_ros.core.sync import synchronise
 from iabc_ros.io.cloud import ParsedProfile
-from iabc_ros.core.sync import tool_positions
 from iabc_ros.core.types import EncoderTrack, HandEye, Scan
 from fixtures_stream import bag_messages, sim_bag  # noqa: F401 - sim_bag is a fixture
 
@@ -94,23 +87,6 @@ def test_encoder_store_offline_policy():
     s.add(30, [20.0, 0, 0])
     with pytest.raises(InputUnitsError):
         s.to_track()
-
-
-def test_interpolation_equals_tool_positions():
-    rng = np.random.default_rng(0)
-    te_ns = np.cumsum(rng.integers(500_000, 3_000_000, 200)).astype(np.int64) + 10**18
-    te_ns[50:] += 50_000_000  # a gap
-    pos = rng.normal(size=(200, 3))
-    tp_ns = np.sort(rng.integers(te_ns[0] - 10**7, te_ns[-1] + 10**7, 500)).astype(np.int64)
-    tp_ns[:5] = te_ns[100:105]  # exactly on samples
-    for off in (0.0, 0.0012345):
-        ref = tool_positions(tp_ns, EncoderTrack(te_ns, pos), offset_s=off, max_gap_s=0.02)
-        t0 = te_ns[0]
-        got, ok, gap = interpolate_positions(
-            (tp_ns - t0).astype(float) + off * 1e9, (te_ns - t0).astype(float), pos, 0.02e9)
-        assert np.array_equal(ok, ref.ok)
-        assert np.array_equal(got[ok], ref.position[ref.ok])  # bit for bit
-        assert int(gap.sum()) == ref.n_gap
 
 
 # ----------------------------------------------------------------------------- capture
@@ -570,13 +546,13 @@ def test_max_age_drops_stale_profiles_by_stamp():
     assert _accounted(comp) == comp.counts["profiles_in"] == 7
 
 
-@pytest.mark.skipif(not online._JIT, reason="Numba is not installed")
+@pytest.mark.skipif(not cloud._JIT, reason="Numba is not installed")
 def test_compiled_block_output_is_the_numpy_loop_bit_for_bit(sim_bag, monkeypatch):
     """StreamCompensator._finish_block (one compiled scatter per block) against the NumPy
     loop it replaces: the same float32 values, NaN pattern and n_valid."""
     runs = []
     for jit in (True, False):
-        monkeypatch.setattr(online, "_JIT", jit)
+        monkeypatch.setattr(cloud, "_JIT", jit)
         clock = FakeClock()
         comp = StreamCompensator(fake_compensate, clock=clock, max_block=5)
         runs.append(run_stream(bag_messages(sim_bag), comp, clock))
@@ -589,10 +565,3 @@ def test_compiled_block_output_is_the_numpy_loop_bit_for_bit(sim_bag, monkeypatc
         assert np.array_equal(oa.xyz, ob.xyz, equal_nan=True)
 
 
-@pytest.mark.skipif(not online._JIT, reason="Numba is not installed")
-def test_a_pixel_outside_its_cloud_is_an_error_not_a_write():
-    xyz = np.zeros((4, 3), np.float32)
-    ok = online._scatter_clouds(np.ones((2, 3)), np.array([1, 4], np.int32),
-                                np.array([0, 2]), np.zeros(1, np.int64), np.array([0, 4]),
-                                xyz, np.zeros(1, np.int64))
-    assert not ok

@@ -193,7 +193,7 @@ def test_bundled_calibration_bag_capture(procs, tmp_path):
     as fast as the node takes it: the capture holds exactly the bag's data (saved and
     read back), and synchronises like the offline path."""
     from iabc_ros.io.bag import read_cell_bag
-    from iabc_ros.app.pipeline import load_cell_points
+    from iabc_ros.app.inputs import load_cell_points
 
     scan_ref, enc_ref, _ = read_cell_bag(BUNDLED)
     pts_ref, _ = load_cell_points(BUNDLED)

@@ -50,7 +50,9 @@ def offline_clouds(bag, cal, *, use_error_model=True):
     from threadpoolctl import threadpool_limits
 
     from iabc_ros.calibration.calibfile import load_calibration
-    from iabc_ros.app.pipeline import compensate_cell_points, load_cell_points, output_clouds
+    from iabc_ros.app.compensate import compensate_cell_points
+    from iabc_ros.app.inputs import load_cell_points
+    from iabc_ros.io.cloud import output_clouds
 
     c = load_calibration(cal)
     pts, _ = load_cell_points([bag], time_offset_s=c.time_offset_s)

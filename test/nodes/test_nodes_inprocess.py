@@ -190,7 +190,7 @@ def spooled_profiles(node) -> int:
 
 
 def test_failing_and_cancelled_jobs_leave_the_previous_calibration(captured, monkeypatch):
-    import iabc_ros.app.pipeline as pipeline
+    import iabc_ros.app.calibrate as pipeline
     from iabc_ros.core.errors import CalibrationError, Cancelled
 
     node, out, _ = captured
@@ -267,10 +267,10 @@ def test_concurrent_calls_data_and_jobs_never_corrupt_state(ros, tmp_path, sim_b
     """Eight threads call the services in random order while the bag is fed over and
     over and fake jobs fail / get cancelled; afterwards the buffer is self-consistent
     and the spool holds exactly the buffer."""
-    import iabc_ros.app.pipeline as pipeline
+    import iabc_ros.app.calibrate as pipeline
     from iabc_ros.core.errors import CalibrationError, Cancelled
     from iabc_ros.nodes.calibration_node import CalibrationNode
-    from iabc_ros.live.stream import CaptureBuffer
+    from iabc_ros.live.capture import CaptureBuffer
     from iabc_ros.io.spool import read_spool
 
     def job(points, settings, progress=None, cancel=None, source=None):
@@ -439,7 +439,7 @@ def test_compensation_late_encoders_wait_flush_and_max_age(ros, sim_bag, tmp_pat
     from iabc_ros.io.bag import read_cell_bag
     from iabc_ros.calibration.calibfile import Calibration, save_calibration
     from iabc_ros.nodes.compensation_node import CompensationNode
-    from iabc_ros.app.pipeline import synchronise
+    from iabc_ros.core.sync import synchronise
     from iabc_ros.sim import default_hand_eye
 
     he = default_hand_eye()

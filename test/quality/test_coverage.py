@@ -12,7 +12,8 @@ import pytest
 
 from iabc_ros.cli import quality as cli_quality
 from iabc_ros.quality.coverage import CoverageConfig, check_coverage, coverage_report
-from iabc_ros.app.pipeline import load_cell_points, synchronise
+from iabc_ros.app.inputs import load_cell_points
+from iabc_ros.core.sync import synchronise
 from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS, calibration_scenario, default_hand_eye
 
 R = CALIBRATION_SPHERE_RADIUS

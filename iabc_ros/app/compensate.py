@@ -1,0 +1,52 @@
+"""Algorithm 2 applied with a calibration: synchronised points → workpiece-frame points.
+
+The one place that turns a :class:`~iabc_ros.calibration.calibfile.Calibration` and a choice
+(IABC, hand-eye only, traditional; table or exact model; normals) into a call of
+:func:`~iabc_ros.compensation.compensate.compensate_points`. ``iabc compensate / verify``, the
+compensation node and the benchmarks all compensate through here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..calibration.calibfile import FEATURE_NAMES
+from ..compensation.compensate import compensate_points
+from ..core.types import CellPoints
+
+__all__ = ["compensate_cell_points"]
+
+
+def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
+                           normals: str | None = None, use_error_model: bool = True,
+                           exact_model: bool = False, threads: int = 1) -> np.ndarray:
+    """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
+
+    ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
+    ``use_error_model=False`` keeps the final hand-eye but switches the model off.
+    ``threads``: threads of the normals and the model lookup (the result does not depend on it).
+    The error model is the calibration's tabulated model (``calibration.model_table``, the
+    fast path) when there is one, unless ``exact_model`` asks for the model itself (a
+    directory written without a table always uses the model itself).
+    """
+    he = calibration.hand_eye_for(traditional)
+    model = None if (traditional or not use_error_model) else calibration.model
+    table = getattr(calibration, "model_table", None)
+    if model is not None and table is not None and not exact_model:
+        model = table
+    info = calibration.error_model
+    ranges = None
+    policy, max_angle = "clip", None
+    if model is not None and info is not None:
+        if info.trained_ranges:
+            ranges = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=float)
+        policy = info.policy or "clip"
+        max_angle = info.max_angle
+    kw = {}
+    if normals:
+        kw["normals"] = normals
+    res = compensate_points(points.x_s, points.z_s, points.tool_position, points.scan.profile_index(),
+                            points.scan.pixel, he, model, z_l=calibration.emitter_z,
+                            feature_ranges=ranges, policy=policy, max_angle=max_angle,
+                            threads=threads, **kw)
+    return res.P_W
