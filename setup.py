@@ -49,7 +49,7 @@ setup(
     extras_require={'test': ['pytest', 'hypothesis']},
     entry_points={
         'console_scripts': [
-            'iabc = iabc_ros.cli:main',
+            'iabc = iabc_ros.cli.parser:main',
             'calibration_node = iabc_ros.nodes.calibration_node:main',
             'compensation_node = iabc_ros.nodes.compensation_node:main',
         ],

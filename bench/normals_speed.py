@@ -40,7 +40,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.calibration.calibfile import FEATURE_NAMES, load_calibration
+    from iabc_ros.calibration.features import FEATURE_NAMES
+    from iabc_ros.calibration.calibfile import load_calibration
     from iabc_ros.compensation.compensate import compensate_points
     from iabc_ros.compensation.normals import laser_emitter_positions, normals_organised
     from iabc_ros.core.geometry import lds_to_workpiece

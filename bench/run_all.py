@@ -273,7 +273,7 @@ def section_iabc(a, results: dict):
 def section_compensate(a, cal, results: dict) -> None:
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.calibration.calibfile import FEATURE_NAMES
+    from iabc_ros.calibration.features import FEATURE_NAMES
     from iabc_ros.compensation.compensate import compensate_points
     from iabc_ros.io.cloud import output_clouds
     from iabc_ros.core.sync import synchronise

@@ -26,6 +26,7 @@ MS = 1_000_000
 
 PLUGIN = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 
+
 def make_scan(seed: int = 0, n: int = 30, height: int = 2, width: int = 40) -> Scan:
     """Organised profiles (mm) with missing pixels, one all-invalid and one 0x0 profile."""
     rng = np.random.default_rng(seed)
@@ -47,16 +48,19 @@ def make_scan(seed: int = 0, n: int = 30, height: int = 2, width: int = 40) -> S
     return Scan(stamps, np.concatenate([[0], np.cumsum(counts)]), np.concatenate(xs),
                 np.concatenate(zs), np.concatenate(pix), heights, widths)
 
+
 def make_encoders(n: int = 60) -> EncoderTrack:
     t = EPOCH + np.arange(n, dtype=np.int64) * MS
     s = np.arange(n) * 0.01
     return EncoderTrack(t, np.column_stack([100 + s, 250 - 2 * s, 30 + 0 * s]))
+
 
 def header(stamp_ns: int, frame_id: str = "lds"):
     sec, nsec = divmod(stamp_ns, 1_000_000_000)
     return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec,
                                                                            nanosec=nsec),
                                     frame_id=frame_id)
+
 
 def xyz_cloud(stamp_ns: int, xz_m: np.ndarray, frame_id: str = "lds"):
     """1 x N float32 x,y,z cloud from (N, 2) x, z metres."""
@@ -69,10 +73,12 @@ def xyz_cloud(stamp_ns: int, xz_m: np.ndarray, frame_id: str = "lds"):
                   is_bigendian=False, point_step=12, row_step=12 * n,
                   data=np.frombuffer(xyz.tobytes(), np.uint8), is_dense=False)
 
+
 def joint_state(stamp_ns: int, names, pos_m):
     e = np.zeros(0)
     return T[JS](header=header(stamp_ns, ""), name=list(names),
                  position=np.asarray(pos_m, float), velocity=e, effort=e)
+
 
 def raw_bag(path: Path, messages, storage: str = "sqlite3", topics=None) -> Path:
     """Bag written with the bare rosbags Writer. messages: (topic, type, t, msg|bytes)."""
@@ -86,6 +92,7 @@ def raw_bag(path: Path, messages, storage: str = "sqlite3", topics=None) -> Path
             raw = msg if isinstance(msg, (bytes, memoryview)) else TS.serialize_cdr(msg, typ)
             w.write(conns[topic], t, raw)
     return path
+
 
 def simple_messages(n_prof: int = 10, n_enc: int = 30, names=("x", "y", "z"), scale=1.0,
                     enc_scale=1.0, enc_times=None):

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 
-
 RANGES = np.array([[-8.0, 8.0], [72.0, 88.0], [-1.2, 1.3], [-1.3, 1.2]])
+
 
 class Smooth:
     """A smooth (non-multilinear) 'error model': dz = a smooth field, dx on the ray."""
@@ -19,11 +19,13 @@ class Smooth:
               + 0.001 * np.sin(X[:, 3]) * (X[:, 1] - 80) / 8)
         return np.column_stack([-X[:, 0] / X[:, 1] * dz, dz])
 
+
 class Multilinear:
     def predict(self, X):
         X = np.asarray(X, dtype=float)
         return np.column_stack([1e-3 * X[:, 0] * X[:, 2] - 2e-4 * X[:, 1] + 3e-3 * X[:, 3] * X[:, 2],
                                 5e-5 * X[:, 0] * X[:, 1] - 1e-3 * X[:, 3]])
+
 
 def _scan():
     from synth_lds import HE_B, Sphere, scan

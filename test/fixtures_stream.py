@@ -24,6 +24,7 @@ def sim_bag(tmp_path_factory):
     write_cell_bag(path, scan, enc, storage="sqlite3")
     return path
 
+
 def bag_messages(path):
     """(kind, payload) in log order, parsed as the nodes parse them."""
     from rosbags.rosbag2 import Reader

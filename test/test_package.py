@@ -17,7 +17,7 @@ PKG = "iabc_ros"
 REQUIRED_ROS_DEPS = {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs"}
 # DESIGN.md section 2: "Executables (console scripts ...): calibration_node, compensation_node, iabc"
 DESIGN_SCRIPTS = {
-    "iabc": "iabc_ros.cli:main",
+    "iabc": "iabc_ros.cli.parser:main",
     "calibration_node": "iabc_ros.nodes.calibration_node:main",
     "compensation_node": "iabc_ros.nodes.compensation_node:main",
 }

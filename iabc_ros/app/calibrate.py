@@ -7,25 +7,34 @@ same calibration, bit for bit. Kernel 2 runs locally or on a Dask cluster
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
 import time
+import traceback
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 
 from ..calibration import calibfile
 from ..calibration.automl import run_automl
-from ..calibration.features import sphere_features_targets
+from ..calibration.features import FEATURE_NAMES, sphere_features_targets
 from ..calibration.iabc import IabcConfig, run_iabc
 from ..calibration.modeltable import DEFAULT_SHAPE, tabulate_model, tabulation_error
 from ..calibration.timeoffset import PointMotion
-from ..core.errors import CalibrationError
+from ..core.errors import CalibrationError, Cancelled, IabcError
 from ..core.geometry import matrix_to_quaternion_xyzw
 from ..core.types import CellPoints, HandEye
-from .settings import CalibrationSettings
+from ..live.capture import EncoderStore, ProfileStore
+from .inputs import capture_cell_points
+from .settings import CalibrationSettings, InputSettings
 
-__all__ = ["CalibrationOutcome", "run_calibration", "save_outcome"]
+__all__ = ["CalibrationOutcome", "run_calibration", "save_outcome", "CaptureJob",
+           "calibrate_capture", "default_output_dir", "link_latest", "utc_stamp"]
 
 
 @dataclass
@@ -36,6 +45,7 @@ class CalibrationOutcome:
     result: object  # iabc.IabcResult
     summary: dict
 
+
 def _he_summary(he: HandEye, std=None) -> dict:
     d = {"translation_m": [float(v) * 1e-3 for v in he.translation],
          "euler_xyz_rad": [float(v) for v in he.angles],
@@ -44,6 +54,7 @@ def _he_summary(he: HandEye, std=None) -> dict:
         d["std_translation_m"] = [float(v) * 1e-3 for v in np.asarray(std)[:3]]
         d["std_euler_xyz_rad"] = [float(v) for v in np.asarray(std)[3:6]]
     return d
+
 
 def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progress=None,
                     cancel=None, source: dict | None = None) -> CalibrationOutcome:
@@ -105,7 +116,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                        if row.get("name") == res.best_model_name), {})
         model_info = calibfile.ErrorModelInfo(
             kind=family or "unknown", name=res.best_model_name or "",
-            trained_ranges={n: (float(fr[i, 0]), float(fr[i, 1])) for i, n in enumerate(calibfile.FEATURE_NAMES)},
+            trained_ranges={n: (float(fr[i, 0]), float(fr[i, 1])) for i, n in enumerate(FEATURE_NAMES)},
             policy=settings.policy, max_angle=settings.max_angle, params=params,
         )
     src = source or {}
@@ -161,6 +172,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
     }
     return CalibrationOutcome(cal, res, summary)
 
+
 def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=None,
               max_check_points: int = 50_000):
     """Tabulate the winner over its trained ranges and measure the table against the model on
@@ -185,6 +197,7 @@ def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=N
     table.info["error"] = err
     return table
 
+
 def _dask_automl(address: str):
     """Kernel 2 on a Dask cluster through joblib (candidates × folds as tasks)."""
     def automl(*args, **kw):
@@ -205,8 +218,103 @@ def _dask_automl(address: str):
 
     return partial(automl)
 
+
 def save_outcome(outcome: CalibrationOutcome, out_dir: str | Path, overwrite: bool = False) -> Path:
     """Write the calibration directory (atomic) with the leaderboard; returns its path."""
     res = outcome.result
     return calibfile.save_calibration(out_dir, outcome.calibration, model=outcome.calibration.model,
                                       leaderboard=res.leaderboard or None, overwrite=overwrite)
+
+
+# ----------------------------------------------------------------------------- the node's job
+def default_output_dir() -> Path:
+    """``$ROS_HOME/iabc`` (``~/.ros/iabc``): where the calibration node writes by default."""
+    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return Path(ros_home) / "iabc"
+
+
+def utc_stamp() -> str:
+    """A sortable UTC time for directory names (``20261220T180809_123456Z``)."""
+    return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S_%fZ")
+
+
+def link_latest(root: Path, target: Path) -> None:
+    """``root/latest`` -> ``target`` (relative), replaced atomically; best effort."""
+    link = root / "latest"
+    tmp = root / f".latest.{os.getpid()}.{threading.get_ident()}"
+    try:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        os.symlink(target.name, tmp)
+        os.replace(tmp, link)
+    except OSError:
+        pass
+
+
+@dataclass
+class CaptureJob:
+    """The outcome of :func:`calibrate_capture`: the state (``done`` | ``failed`` |
+    ``cancelled``), the ``~/result`` JSON document and the synchronised points (None when the
+    job failed before synchronising)."""
+
+    state: str
+    result: dict
+    points: CellPoints | None = None
+
+
+def calibrate_capture(profiles: ProfileStore, encoders: EncoderStore, params: Mapping[str, Any],
+                      *, cancel: threading.Event, progress: Any = None,
+                      capture_bag: str | None = None) -> CaptureJob:
+    """The calibration node's ``~/calibrate``: a frozen capture → IABC → a new directory
+    ``<output_dir>/calibration_<UTC time>`` (and ``<output_dir>/latest`` pointing at it).
+
+    ``params`` are the node's parameter values (SI, :data:`~iabc_ros.app.settings.OPTIONS`).
+    Never raises for bad data: the reason is in ``result["error"]`` (``state`` failed).
+    """
+    t0 = time.monotonic()
+    result: dict = {"success": False}
+    state = "failed"
+    points = None
+    inputs = InputSettings.from_values(params)
+    try:
+        if progress is not None:
+            progress("synchronise", 0.0, "synchronising the buffer")
+        points = capture_cell_points(profiles, encoders, profile_topic=inputs.profile_topic,
+                                     encoder_topic=inputs.encoder_topic,
+                                     **{k: v for k, v in inputs.load_kwargs().items()
+                                        if k in ("time_offset_s", "max_encoder_gap_s")})
+        if cancel.is_set():
+            raise Cancelled("cancelled")
+        source = {"bags": [capture_bag] if capture_bag else [],
+                  "profile_topic": inputs.profile_topic, "encoder_topic": inputs.encoder_topic,
+                  "axis_names": list(inputs.axis_names)}
+        outcome = run_calibration(points, CalibrationSettings.from_values(params),
+                                  progress=progress, cancel=cancel, source=source)
+        if cancel.is_set():
+            raise Cancelled("cancelled")
+        out_root = Path(os.path.expanduser(params.get("output_dir") or "")) \
+            if params.get("output_dir") else default_output_dir()
+        path = Path(save_outcome(outcome, out_root / f"calibration_{utc_stamp()}"))
+        link_latest(out_root, path)
+        state = "done"
+        result = {"success": True, "output_dir": str(path), "summary": outcome.summary}
+    except Cancelled:
+        state = "cancelled"
+        result = {"success": False, "error": "cancelled"}
+    except IabcError as exc:
+        result = {"success": False, "error": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - report every failure, keep the node up
+        traceback.print_exc(file=sys.stderr)
+        result = {"success": False, "error": f"{type(exc).__name__}: {exc}"}
+    result.update({
+        "state": state, "duration_s": round(time.monotonic() - t0, 3),
+        "profiles": profiles.n_profiles, "points": profiles.n_points,
+        "encoder_samples": len(encoders),
+        "profiles_synchronised": None if points is None else points.scan.n_profiles,
+        "points_synchronised": None if points is None else points.n_points,
+        "outside": None if points is None else points.n_outside,
+        "gap": None if points is None else points.n_gap,
+        "capture_bag": capture_bag,
+        "finished": datetime.now(timezone.utc).isoformat(),
+    })
+    return CaptureJob(state, result, points)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..calibration.calibfile import FEATURE_NAMES
+from ..calibration.features import FEATURE_NAMES
 from ..compensation.compensate import compensate_points
 from ..core.types import CellPoints
 

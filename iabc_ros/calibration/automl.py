@@ -42,371 +42,47 @@ cloudpickle, other backends may not).
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import json
 import math
 import os
-import tempfile
 import threading
 import time
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
-from functools import partial
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin, clone
-from sklearn.ensemble import HistGradientBoostingRegressor
-from sklearn.linear_model import ElasticNet, LinearRegression
 from sklearn.model_selection import GroupKFold, KFold
-from sklearn.multioutput import MultiOutputRegressor
-from sklearn.neural_network import MLPRegressor
-from sklearn.pipeline import Pipeline
-from sklearn.preprocessing import PolynomialFeatures, StandardScaler
-from sklearn.svm import LinearSVR
-from sklearn.utils.validation import check_is_fitted
 
 from ..core.errors import CalibrationError, Cancelled
+from .candidates import Candidate, get_preset
+from .features import FEATURES, TARGETS
+from .leaderboard import build_leaderboard, jsonable, write_leaderboard_csv
 
 __all__ = [
-    "FEATURES",
-    "TARGETS",
-    "Candidate",
     "AutoMLResult",
-    "RayConstrainedRegressor",
     "run_automl",
-    "paper_candidates",
-    "fast_candidates",
-    "get_preset",
-    "PRESETS",
     "make_folds",
     "halving_schedule",
     "SEARCH_MODES",
-    "write_leaderboard_csv",
-    "SKOPS_TRUSTED_TYPES",
     "finalists",
     "refit_carried",
     "LATER_CANDIDATES_MODES",
     "LATER_CANDIDATES_DEFAULT",
 ]
 
-#: Feature columns of X, in order, with their library units.
-FEATURES: tuple[tuple[str, str], ...] = (("x_s", "mm"), ("d_sz", "mm"), ("alpha", "rad"),
-                                         ("beta", "rad"))
-#: Target columns of Y, in order (library units: mm).
-TARGETS: tuple[tuple[str, str], ...] = (("dx_s", "mm"), ("dz_s", "mm"))
-
-#: random_state of every stochastic estimator (the paper: "all the random states were set as 1").
-RANDOM_STATE = 1
-
-#: Fully-qualified names of the non-default types a fitted candidate may contain, as
-#: ``skops.io.get_untrusted_types`` reports them. ``calibfile`` loads error models with
-#: exactly this allow-list and refuses a model file that contains anything else.
-SKOPS_TRUSTED_TYPES: tuple[str, ...] = (
-    "iabc_ros.calibration.automl.RayConstrainedRegressor",
-    "iabc_ros.calibration.estimators.TrendBoostRegressor",
-    "sklearn._loss.link.IdentityLink",
-    "sklearn._loss.link.Interval",
-    "sklearn._loss.loss.HalfSquaredError",
-    "sklearn.ensemble._hist_gradient_boosting.binning._BinMapper",
-    "sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor",
-    "sklearn.neural_network._stochastic_optimizers.AdamOptimizer",
-    "sklearn.svm._classes.LinearSVR",
-)
 
 
 # --------------------------------------------------------------------------------------
 # A physically constrained estimator
 # --------------------------------------------------------------------------------------
-class RayConstrainedRegressor(RegressorMixin, BaseEstimator):
-    """Predict dz_s with ``estimator`` and derive dx_s so that the correction lies on the ray.
-
-    A laser-triangulation point is measured somewhere along the ray from the virtual
-    emission point L_S = (0, 0, z_L) through the pixel's line of sight, so its error is
-    (to first order) along that ray: (dx_s, dz_s) = t * (x_s, z_s - z_L) = t * (x_s, -d_SZ),
-    hence ``dx_s = -x_s / d_SZ * dz_s``. The training targets of Algorithm 1 are exactly on
-    the ray (Q_S is the intersection of the line L_S -> P_S with the sphere), so this model
-    loses nothing on them and fits one target instead of two.
-
-    Parameters:
-        estimator: single-output regressor for dz_s (cloned at fit).
-        x_col, d_col: columns of X holding x_s and d_SZ (both mm).
-        standardize_target: fit the estimator on dz_s / std(dz_s) and scale back, which
-            makes tolerance-based stopping rules independent of the target's unit.
-
-    Attributes (after fit): ``estimator_``, ``target_scale_``, ``n_features_in_``.
-    """
-
-    def __init__(self, estimator=None, x_col: int = 0, d_col: int = 1,
-                 standardize_target: bool = True):
-        self.estimator = estimator
-        self.x_col = x_col
-        self.d_col = d_col
-        self.standardize_target = standardize_target
-
-    def fit(self, X, y):
-        X = np.asarray(X, dtype=np.float64)
-        y = np.asarray(y, dtype=np.float64)
-        if X.ndim != 2 or y.ndim != 2 or y.shape[1] != 2 or y.shape[0] != X.shape[0]:
-            raise ValueError("RayConstrainedRegressor: need X (n, k) and y (n, 2) = (dx_s, dz_s)")
-        base = self.estimator if self.estimator is not None else HistGradientBoostingRegressor(
-            random_state=RANDOM_STATE)
-        dz = y[:, 1]
-        scale = float(np.std(dz)) if self.standardize_target else 1.0
-        if not np.isfinite(scale) or scale <= 0.0:
-            scale = 1.0
-        self.target_scale_ = scale
-        self.estimator_ = clone(base).fit(X, dz / scale)
-        self.n_features_in_ = X.shape[1]
-        return self
-
-    def predict(self, X):
-        check_is_fitted(self, "estimator_")
-        X = np.asarray(X, dtype=np.float64)
-        dz = np.asarray(self.estimator_.predict(X), dtype=np.float64).reshape(-1) * self.target_scale_
-        d = X[:, self.d_col]
-        dx = np.divide(-X[:, self.x_col] * dz, d, out=np.zeros_like(dz), where=d != 0.0)
-        return np.column_stack([dx, dz])
 
 
 # --------------------------------------------------------------------------------------
 # Candidates
 # --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Candidate:
-    """One competitor: a name, a family and a factory for a fresh unfitted estimator.
-
-    ``make`` is called once per fold and once for the refit; the estimator it returns is
-    what gets sent to a worker (the factory itself never is, so a lambda is fine).
-    ``params`` (JSON-able) is what the leaderboard shows.
-    ``same_as``: the name of an EARLIER candidate of the same list that this one equals by
-    construction (bit-identical predictions on any data, e.g. PolynomialFeatures of degree 1
-    with and without ``interaction_only``). The halving search does not fit it at all (it
-    is listed as a duplicate with its twin's scores); the exhaustive search ignores it.
-    """
-
-    name: str
-    family: str
-    make: Callable[[], Any]
-    params: dict = field(default_factory=dict)
-    same_as: "str | None" = None
-
-
-def _poly(degree: int, interaction_only: bool, include_bias: bool) -> PolynomialFeatures:
-    return PolynomialFeatures(degree=degree, interaction_only=interaction_only,
-                              include_bias=include_bias)
-
-
-def _make_linear(degree, interaction_only, include_bias, fit_intercept):
-    return Pipeline([("poly", _poly(degree, interaction_only, include_bias)),
-                     ("scaler", StandardScaler()),
-                     ("reg", LinearRegression(fit_intercept=fit_intercept))])
-
-
-def _make_elasticnet(degree, interaction_only, include_bias, l1_ratio):
-    # sklearn's ElasticNet fits the two targets independently (same as MultiOutputRegressor)
-    return Pipeline([("poly", _poly(degree, interaction_only, include_bias)),
-                     ("scaler", StandardScaler()),
-                     ("reg", ElasticNet(l1_ratio=l1_ratio, random_state=RANDOM_STATE))])
-
-
-def _make_svr(C, epsilon):
-    return Pipeline([("scaler", StandardScaler()),
-                     ("reg", MultiOutputRegressor(LinearSVR(C=C, epsilon=epsilon,
-                                                            random_state=RANDOM_STATE)))])
-
-
-def _make_mlp(hidden, max_iter):
-    return Pipeline([("scaler", StandardScaler()),
-                     ("reg", MultiOutputRegressor(MLPRegressor(
-                         hidden_layer_sizes=(hidden,), max_iter=max_iter, activation="relu",
-                         solver="adam", learning_rate_init=0.001, alpha=0.0001,
-                         random_state=RANDOM_STATE)))])
-
-
-def _make_hgbm(degree, interaction_only, include_bias, l2_regularization):
-    # no scaler: tree splits are invariant to per-feature affine maps
-    return Pipeline([("poly", _poly(degree, interaction_only, include_bias)),
-                     ("reg", MultiOutputRegressor(HistGradientBoostingRegressor(
-                         l2_regularization=l2_regularization, random_state=RANDOM_STATE)))])
-
-
-def _fmt(v) -> str:
-    return str(int(v)) if isinstance(v, bool) else f"{v:g}"
-
-
-def paper_candidates() -> list[Candidate]:
-    """The paper's 108 candidates, in the reference notebook's grid order.
-
-    How the count is reached (grid of the authors' notebook ``main_of_IABC.ipynb``,
-    ``ens()``; PolynomialFeatures grid = degree {1,2,3} x interaction_only {T,F} x
-    include_bias {T,F} = 12 settings):
-
-    ====================  =========================================  =====
-    Linear                12 poly x fit_intercept {True, False}         24
-    ElasticNet            12 poly x l1_ratio {0.1, 0.5, 0.8}            36
-    LinearSVR             C {0.1, 1} x epsilon {0.01, 0.1}               4
-    MLP                   hidden {10, 50, 100, 200} x max_iter {500, 1000}  8
-    HistGradientBoosting  12 poly x l2_regularization {0, 0.01, 0.1}    36
-    ====================  =========================================  =====
-    total 108. The ``fit_intercept`` factor of the Linear family is not in the paper's
-    text but is what makes 108.
-
-    Readings where the sources disagree:
-    - MLP hidden sizes are 10/50/100/200 (notebook; the paper's "[10,50,20,200]" is a typo).
-    - MLP and SVR use the raw four features (paper text and DESIGN). The published
-      notebook's pipeline keeps a default ``PolynomialFeatures()`` step for them
-      (degree 2 with bias), which contradicts its own paper; we follow the text.
-    - random_state = 1 everywhere (paper); the notebook used 0 for ElasticNet, LinearSVR
-      and MLP.
-    - Scaling: StandardScaler after the polynomial features for Linear/ElasticNet and
-      before SVR/MLP (as the notebook); no scaler for HGBM (trees are invariant).
-    - Single-output regressors are fitted per target (MultiOutputRegressor), MLP too as in
-      the notebook; LinearRegression and ElasticNet fit both targets natively (same maths).
-    - Everything else is scikit-learn's default (ElasticNet alpha=1, LinearSVR
-      max_iter=1000, MLP adam/relu/lr 0.001/alpha 1e-4, HGBM max_iter=100 with early
-      stopping 'auto').
-    Note that the grid contains functional duplicates (degree 1 with and without
-    interaction_only; a bias column is constant and thus zeroed by the scaler / ignored
-    by trees): 108 distinct parameter sets, fewer distinct models.
-    """
-    # GridSearchCV order of the notebook (ParameterGrid sorts the keys: degree, include_bias,
-    # interaction_only, then the regressor's parameter), so ``params['paper_id']`` is the
-    # paper's "model Id" (Table A5); Id 107 = HGBM, degree 3, no interaction-only, no bias,
-    # l2 0.1, the paper's winner.
-    polys = [(d, io, b) for d in (1, 2, 3) for b in (True, False) for io in (True, False)]
-    out: list[Candidate] = []
-    twins: dict[str, str] = {}   # structural duplicates (Candidate.same_as), see below
-
-    def poly_params(d, io, b):
-        return {"degree": d, "interaction_only": io, "include_bias": b}
-
-    def poly_tag(d, io, b):
-        return f"d{d}_io{_fmt(io)}_b{_fmt(b)}"
-
-    # Structural duplicates, declared so that the halving search does not fit them at all
-    # (the exhaustive search still does, as GridSearchCV): (1) degree 1 with
-    # interaction_only=False produces exactly the columns of interaction_only=True (there
-    # are no powers to drop), in every family; (2) HistGradientBoosting ignores a constant
-    # column (one bin, never a split candidate; the other columns keep their order, bins
-    # and tie-breaking), so include_bias does not change its trees. Both were found as
-    # bitwise duplicates on fold 1 in every measured run and give identical fold scores in
-    # the exhaustive run (docs/PERFORMANCE.md); the fold-1 check still runs for the rest.
-    for d, io, b in polys:
-        for fi in (True, False):
-            out.append(Candidate(f"linear_{poly_tag(d, io, b)}_fi{_fmt(fi)}", "linear",
-                                 partial(_make_linear, d, io, b, fi),
-                                 {**poly_params(d, io, b), "fit_intercept": fi}))
-            if d == 1 and not io:
-                twins[out[-1].name] = f"linear_{poly_tag(d, True, b)}_fi{_fmt(fi)}"
-    for d, io, b in polys:
-        for l1 in (0.1, 0.5, 0.8):
-            out.append(Candidate(f"elasticnet_{poly_tag(d, io, b)}_l1r{_fmt(l1)}", "elasticnet",
-                                 partial(_make_elasticnet, d, io, b, l1),
-                                 {**poly_params(d, io, b), "l1_ratio": l1}))
-            if d == 1 and not io:
-                twins[out[-1].name] = f"elasticnet_{poly_tag(d, True, b)}_l1r{_fmt(l1)}"
-    for C in (0.1, 1.0):
-        for eps in (0.01, 0.1):
-            out.append(Candidate(f"svr_C{_fmt(C)}_eps{_fmt(eps)}", "svr",
-                                 partial(_make_svr, C, eps), {"C": C, "epsilon": eps}))
-    for h in (10, 50, 100, 200):
-        for it in (500, 1000):
-            out.append(Candidate(f"mlp_h{h}_it{it}", "mlp", partial(_make_mlp, h, it),
-                                 {"hidden_layer_sizes": [h], "max_iter": it}))
-    for d, io, b in polys:
-        for l2 in (0.0, 0.01, 0.1):
-            out.append(Candidate(f"hgbm_{poly_tag(d, io, b)}_l2_{_fmt(l2)}", "hgbm",
-                                 partial(_make_hgbm, d, io, b, l2),
-                                 {**poly_params(d, io, b), "l2_regularization": l2}))
-            io_twin = True if d == 1 else io      # the first of the group in grid order
-            if (io_twin, True) != (io, b):
-                twins[out[-1].name] = f"hgbm_{poly_tag(d, io_twin, True)}_l2_{_fmt(l2)}"
-    return [Candidate(c.name, c.family, c.make, {**c.params, "paper_id": i}, same_as=twins.get(c.name))
-            for i, c in enumerate(out)]
-
-
-def _make_fast_trend_ray(degree: int, max_iter: int, max_leaf_nodes: int, learning_rate: float,
-                         l2_regularization: float):
-    from .estimators import TrendBoostRegressor
-
-    return RayConstrainedRegressor(TrendBoostRegressor(
-        degree=degree, max_iter=max_iter, max_leaf_nodes=max_leaf_nodes,
-        learning_rate=learning_rate, l2_regularization=l2_regularization,
-        random_state=RANDOM_STATE))
-
-
-def fast_candidates() -> list[Candidate]:
-    """The ``fast`` preset: ray-constrained polynomial trend + boosted residual trees.
-
-    Each candidate is a :class:`~iabc_ros.calibration.estimators.TrendBoostRegressor` (ridge on the
-    degree-d polynomial of the standardised features, then HistGradientBoosting with early
-    stopping on the residual) inside :class:`RayConstrainedRegressor` (dz_s only, dx_s from
-    the ray, exact for Algorithm 1's targets; the target standardised).
-
-    Why a trend first (issue #3; module docstring of ``iabc_ros.calibration.estimators``): the sphere
-    cannot separate a rotation of the sensor about its X axis from a β·depth term of the
-    field, so the model must carry part of the hand-eye's error, and it must carry it
-    *smoothly* off the sphere's thin part of the feature space. Measured on the project's
-    simulator (fast preset alone, same calibration scan; deviation of the held-out step
-    gauge tilted 0.13 rad out of the laser plane, traditional −5.15 µm):
-
-    ==============================  ================  ==========================
-    error model                      sphere RMSE       step gauge pos2 deviation
-    ==============================  ================  ==========================
-    pure HGBM (previous fast)        2.644 um          −1.93 um (|ratio| 0.376)
-    HGBM 1000 it / 63 leaves resid.  2.611 um          +2.88 um (overfits)
-    trend-4 + HGBM 300 / 31 (this)   2.670 um          +0.19 um (0.04)
-    trend-5 alone                    2.766 um          −0.02 um
-    ==============================  ================  ==========================
-
-    With a real LJ-V7060 error table as the simulated field (a local experiment; the table
-    is not part of the project) trend-4 + trees gave 2.84 um against 2.88 um for pure
-    HGBM, while the trend alone underfit (5.6 um): the trees are needed for a real sensor,
-    the trend for extrapolation. The higher-capacity residual trees win the sphere CV and
-    lose on other surfaces, so they are not offered. The degree-2 candidate with small
-    trees is the fallback for small or noisy scans.
-    """
-    grid = [
-        # (trend degree, max_iter, max_leaf_nodes, learning_rate, l2)
-        (4, 300, 31, 0.1, 0.1),   # the default winner on a full scan
-        (2, 100, 15, 0.1, 1.0),   # small and smooth: the fallback for small or noisy data
-    ]
-    out = []
-    for d, it, leaves, lr, l2 in grid:
-        out.append(Candidate(f"trend{d}_hgbm_ray_it{it}_leaves{leaves}_lr{lr:g}", "trend_hgbm_ray",
-                             partial(_make_fast_trend_ray, d, it, leaves, lr, l2),
-                             {"trend_degree": d, "max_iter": it, "max_leaf_nodes": leaves,
-                              "learning_rate": lr, "l2_regularization": l2,
-                              "early_stopping": True, "ray_constrained": True}))
-    return out
-
-
-PRESETS: dict[str, Callable[[], list[Candidate]]] = {"paper": paper_candidates,
-                                                     "fast": fast_candidates}
-
-
-def get_preset(preset: "str | Sequence[Candidate]") -> list[Candidate]:
-    """Resolve a preset name or a list of candidates; names must be unique."""
-    if isinstance(preset, str):
-        try:
-            cands = PRESETS[preset]()
-        except KeyError:
-            raise ValueError(f"unknown AutoML preset {preset!r} (known: {', '.join(PRESETS)})") from None
-    else:
-        cands = list(preset)
-        if not all(isinstance(c, Candidate) for c in cands):
-            raise TypeError("preset must be a preset name or a list of Candidate")
-    if not cands:
-        raise ValueError("no AutoML candidates")
-    names = [c.name for c in cands]
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})
-        raise ValueError(f"duplicate candidate names: {', '.join(dup)}")
-    return cands
 
 
 # --------------------------------------------------------------------------------------
@@ -483,57 +159,6 @@ class AutoMLResult:
     def leaderboard_csv(self, path: "str | os.PathLike", units: str = "m") -> None:
         """Write the leaderboard as CSV atomically (lengths in metres unless units='mm')."""
         write_leaderboard_csv(self.leaderboard, path, units=units)
-
-
-_CSV_COLUMNS = ("rank", "name", "family", "mean_rmse", "std_rmse", "fold_rmse",
-                "mean_regression_rmse", "fit_time_s", "score_time_s", "n_warnings", "note",
-                "params", "search_round", "n_points_scored")
-_LENGTH_COLUMNS = {"mean_rmse", "std_rmse", "fold_rmse", "mean_regression_rmse"}
-
-
-def write_leaderboard_csv(rows: Iterable[dict], path: "str | os.PathLike", units: str = "m") -> None:
-    """Leaderboard rows -> CSV (temp file + fsync + os.replace). Lengths in ``units``."""
-    if units not in ("m", "mm"):
-        raise ValueError("units must be 'm' or 'mm'")
-    f = 1e-3 if units == "m" else 1.0
-
-    def conv(v):
-        if isinstance(v, (list, tuple)):
-            return json.dumps([float(x) * f if math.isfinite(x) else str(float(x)) for x in v])
-        return repr(float(v) * f) if v is not None else ""
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow([f"{c}_{units}" if c in _LENGTH_COLUMNS else c for c in _CSV_COLUMNS])
-    for r in rows:
-        out = []
-        for c in _CSV_COLUMNS:
-            v = r.get(c)
-            if c in _LENGTH_COLUMNS:
-                out.append(conv(v))
-            elif c == "params":
-                out.append(json.dumps(v, sort_keys=True))
-            else:
-                out.append("" if v is None else v)
-        w.writerow(out)
-    _atomic_write_text(os.fspath(path), buf.getvalue())
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _fit_fold(est, X, Y, train_idx, val_idx, scorer=None, threads=None) -> dict:
@@ -830,7 +455,7 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             run_tasks(rn, [(ci, k) for ci in alive if ci not in dups for k in range(1, cv_folds)],
                       rfolds, n_r)
         distinct = [ci for ci in alive if ci not in dups]
-        rows = _build_leaderboard(cands, results, cv_folds, distinct)
+        rows = build_leaderboard(cands, results, cv_folds, distinct)
         for row in rows:
             row["search_round"] = rn
             row["n_points_scored"] = int(n_r)
@@ -846,7 +471,7 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                 why = (f"bitwise-identical validation predictions on fold 1 of round {rn}, {n_r} "
                        f"points); not fitted further")
                 fit_t = float(results[(ci, 0)]["fit_time"])
-            row.update(name=cands[ci].name, family=cands[ci].family, params=_jsonable(cands[ci].params),
+            row.update(name=cands[ci].name, family=cands[ci].family, params=jsonable(cands[ci].params),
                        fit_time_s=fit_t, score_time_s=0.0 if ci in declared else row["score_time_s"],
                        note=(f"halving: duplicate of {cands[rep].name} ({why}, "
                              f"scores are those of {cands[rep].name}"))
@@ -922,7 +547,6 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                         rounds=rounds, finalists=finalist_names)
 
 
-
 def _fit_counting_warnings(est, X, Y, threads) -> tuple[Exception | None, Counter]:
     """Fit ``est`` with ``threads`` BLAS/OpenMP threads; (the exception or None, the warnings
     raised, counted by category)."""
@@ -948,51 +572,6 @@ def _limits(threads):
 
 def _indexed(ci, k, fn, *args):
     return ci, k, fn(*args)
-
-
-def _build_leaderboard(cands: list[Candidate], results: dict, cv_folds: int,
-                       which: "Sequence[int] | None" = None) -> list[dict]:
-    rows = []
-    for ci in (range(len(cands)) if which is None else which):
-        c = cands[ci]
-        rs = [results[(ci, k)] for k in range(cv_folds)]
-        fold = [float(r["score"]) for r in rs]
-        reg = [float(r["reg_rmse"]) for r in rs]
-        ok = all(math.isfinite(v) for v in fold)
-        w = Counter()
-        for r in rs:
-            w.update(r["warnings"])
-        errs = sorted({r["error"] for r in rs if r["error"]})
-        note = "; ".join(errs)
-        if w:
-            note = (note + "; " if note else "") + ", ".join(f"{v} {k}" for k, v in sorted(w.items()))
-        rows.append({
-            "rank": 0,
-            "name": c.name,
-            "family": c.family,
-            "params": _jsonable(c.params),
-            "mean_rmse": float(np.mean(fold)) if ok else math.inf,
-            "std_rmse": float(np.std(fold)) if ok else math.inf,
-            "fold_rmse": fold,
-            "mean_regression_rmse": float(np.mean(reg)) if all(map(math.isfinite, reg)) else math.inf,
-            "fold_regression_rmse": reg,
-            "fit_time_s": float(np.mean([r["fit_time"] for r in rs])),
-            "score_time_s": float(np.mean([r["score_time"] for r in rs])),
-            "n_warnings": int(sum(w.values())),
-            "warnings": dict(w),
-            "note": note,
-            "_order": ci,
-        })
-    rows.sort(key=lambda r: (r["mean_rmse"], r["std_rmse"], r["_order"]))
-    for i, r in enumerate(rows):
-        r["rank"] = i + 1
-        del r["_order"]
-    return rows
-
-
-def _jsonable(obj):
-    """Params -> plain JSON types (raises TypeError for anything else)."""
-    return json.loads(json.dumps(obj, default=lambda o: o.item() if hasattr(o, "item") else repr(o)))
 
 
 # --------------------------------------------------------------------------------------
@@ -1045,7 +624,7 @@ def refit_carried(X, Y, candidate: Candidate, row: "dict | None" = None, *,
                                f"{type(e).__name__}: {e}".splitlines()[0][:300]) from None
     warn = dict(rec)
     base = json.loads(json.dumps(row, default=float)) if row is not None else {
-        "name": candidate.name, "family": candidate.family, "params": _jsonable(candidate.params),
+        "name": candidate.name, "family": candidate.family, "params": jsonable(candidate.params),
         "mean_rmse": math.nan, "std_rmse": math.nan, "fold_rmse": [], "mean_regression_rmse": math.nan,
         "fold_regression_rmse": [], "fit_time_s": 0.0, "score_time_s": 0.0, "n_warnings": 0,
         "warnings": {}, "note": ""}

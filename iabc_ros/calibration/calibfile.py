@@ -15,7 +15,7 @@ the compensation use; the mm <-> m conversion happens here, once, in
 Safety of the model file: it is written with ``skops.io.dump`` and never with pickle or
 joblib. :func:`load_calibration` (1) checks the file's sha256 against the YAML *before*
 reading it, (2) lists the types it would create with ``skops.io.get_untrusted_types`` and
-refuses the file if any of them is outside :data:`iabc_ros.calibration.automl.SKOPS_TRUSTED_TYPES`,
+refuses the file if any of them is outside :data:`iabc_ros.calibration.modelfile.SKOPS_TRUSTED_TYPES`,
 and only then (3) loads it with exactly those trusted types. A pickle (or anything that is
 not a skops archive) is refused without being unpickled. The optional model table
 (``error_model.table`` in the YAML: file, sha256, shape) is bound the same way: a table
@@ -32,7 +32,6 @@ state (no directory, or the old one) and no temporary files.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import tempfile
@@ -47,8 +46,17 @@ import yaml
 
 from .. import __version__
 from ..core.errors import CalibrationFileError
-from ..core.geometry import euler_xyz_to_matrix, matrix_to_quaternion_xyzw, quaternion_xyzw_to_matrix
+from ..core.fsutil import fsync_dir, sha256_file
+from ..core.geometry import (
+    euler_xyz_to_matrix,
+    matrix_to_quaternion_xyzw,
+    quaternion_xyzw_to_matrix,
+)
 from ..core.types import HandEye
+from .features import FEATURE_NAMES, FEATURE_UNITS, TARGET_NAMES
+from .leaderboard import write_leaderboard_csv
+from .modelfile import load_model, save_model
+from .modeltable import ModelTable, TableError
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -78,9 +86,6 @@ TABLE_FILE = "error_table.npz"
 LEADERBOARD_FILE = "leaderboard.csv"
 
 _MM = 1e-3  # mm -> m
-FEATURE_NAMES = ("x_s", "d_sz", "alpha", "beta")
-FEATURE_UNITS = ("mm", "mm", "rad", "rad")  # library / model units
-TARGET_NAMES = ("dx_s", "dz_s")
 
 
 # --------------------------------------------------------------------------------------
@@ -208,14 +213,6 @@ class Calibration:
 # --------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------
-def sha256_file(path: "str | os.PathLike") -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def bag_metadata_sha256(bag_path: "str | os.PathLike") -> "str | None":
     """sha256 of a rosbag2 directory's ``metadata.yaml`` (cheap); None when there is none."""
     p = Path(bag_path)
@@ -261,24 +258,6 @@ def _hand_eye_yaml(he: HandEye, std: "HandEye | None") -> dict:
             "euler_xyz_rad": [float(a) for a in std.angles],
         },
     }
-
-
-def _fsync_dir(path: "str | os.PathLike") -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: "str | os.PathLike") -> None:
-    with open(path, "rb+") as f:
-        os.fsync(f.fileno())
 
 
 # --------------------------------------------------------------------------------------
@@ -391,8 +370,6 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
         CalibrationFileError: out_dir exists (without overwrite), the model cannot be saved
             as a loadable skops file, or the write failed.
     """
-    from .automl import SKOPS_TRUSTED_TYPES, AutoMLResult, write_leaderboard_csv
-
     out = Path(out_dir).absolute()
     if out.exists() and not out.is_dir():
         raise CalibrationFileError(f"{out} exists and is not a directory")
@@ -408,7 +385,8 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
 
     rows = None
     if leaderboard is not None:
-        rows = leaderboard.leaderboard if isinstance(leaderboard, AutoMLResult) else list(leaderboard)
+        rows = getattr(leaderboard, "leaderboard", None)  # an AutoMLResult, or the rows
+        rows = list(leaderboard) if rows is None else list(rows)
 
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -418,20 +396,7 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
     try:
         model_info = None
         if model is not None:
-            import skops.io as sio
-
-            mpath = tmp / MODEL_FILE
-            try:
-                sio.dump(model, mpath)
-            except Exception as e:  # noqa: BLE001
-                raise CalibrationFileError(f"cannot serialise the error model with skops: "
-                                           f"{type(e).__name__}: {e}") from e
-            _fsync_file(mpath)
-            bad = sorted(set(sio.get_untrusted_types(file=mpath)) - set(SKOPS_TRUSTED_TYPES))
-            if bad:
-                raise CalibrationFileError("the error model contains types load_calibration would "
-                                           f"refuse: {', '.join(bad)}")
-            model_info = _model_yaml(calib.error_model, sha256_file(mpath))
+            model_info = _model_yaml(calib.error_model, save_model(model, tmp / MODEL_FILE))
             table = calib.model_table
             if table is not None:
                 tpath = tmp / TABLE_FILE
@@ -444,7 +409,7 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
         created = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
         doc = _to_yaml_dict(calib, created, model_info, lb_name)
         _write_yaml(tmp / CALIBRATION_YAML, doc)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         if out.exists():
             old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
             os.rename(out, old)
@@ -453,11 +418,11 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
             except BaseException:
                 os.rename(old, out)
                 raise
-            _fsync_dir(out.parent)
+            fsync_dir(out.parent)
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, out)
-        _fsync_dir(out.parent)
+        fsync_dir(out.parent)
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(e, OSError):
@@ -697,23 +662,12 @@ def _parse_model_info(em: Any) -> ErrorModelInfo:
 
 
 def _load_table(d: Path, tinfo: Any) -> Any:
-    from .modeltable import ModelTable, TableError
-
     if not isinstance(tinfo, dict):
         raise CalibrationFileError(f"{CALIBRATION_YAML}: 'error_model.table' must be a mapping")
     name, sha = tinfo.get("file"), tinfo.get("sha256")
     if not isinstance(name, str) or not isinstance(sha, str) or not name or not sha:
         raise CalibrationFileError(f"{CALIBRATION_YAML}: 'error_model.table' needs file and sha256")
-    if os.path.basename(name) != name or name in (".", ".."):
-        raise CalibrationFileError(f"error_model.table.file must be a file name inside the "
-                                   f"calibration directory, got {name!r}")
-    tpath = d / name
-    if not tpath.is_file():
-        raise CalibrationFileError(f"model table missing: {tpath}")
-    actual = sha256_file(tpath)
-    if actual != sha.lower():
-        raise CalibrationFileError(f"model table was modified (sha256 {actual[:12]}... does not "
-                                   f"match calibration.yaml {sha.lower()[:12]}...): {tpath}")
+    tpath = _bound_file(d, name, sha, "error_model.table.file", "model table")
     try:
         table = ModelTable.load(tpath)
     except TableError as e:
@@ -730,37 +684,22 @@ def _load_table(d: Path, tinfo: Any) -> Any:
     return table
 
 
-def _load_model(d: Path, info: ErrorModelInfo) -> Any:
-    import skops.io as sio
-
-    from .automl import SKOPS_TRUSTED_TYPES
-
-    name = info.file
+def _bound_file(d: Path, name: str, sha: str, key: str, what: str) -> Path:
+    """``d / name`` after the checks that bind a file to calibration.yaml: a plain file name
+    inside the directory, present, with the recorded sha256."""
     if os.path.basename(name) != name or name in ("", ".", ".."):
-        raise CalibrationFileError(f"error_model.file must be a file name inside the "
-                                   f"calibration directory, got {name!r}")
-    mpath = d / name
-    if not mpath.is_file():
-        raise CalibrationFileError(f"model file missing: {mpath}")
-    actual = sha256_file(mpath)
-    if actual != info.sha256:
-        raise CalibrationFileError(f"model file was modified (sha256 {actual[:12]}... does not "
-                                   f"match calibration.yaml {info.sha256[:12]}...): {mpath}")
-    try:
-        untrusted = sio.get_untrusted_types(file=mpath)
-    except Exception as e:  # noqa: BLE001 - a pickle or garbage: refuse without unpickling
-        raise CalibrationFileError(f"model file is not a valid skops archive "
-                                   f"({type(e).__name__}): {mpath}") from None
-    bad = sorted(set(untrusted) - set(SKOPS_TRUSTED_TYPES))
-    if bad:
-        raise CalibrationFileError(f"model file contains untrusted types ({', '.join(bad)}); "
-                                   f"refusing to load {mpath}")
-    try:
-        model = sio.load(mpath, trusted=list(untrusted))
-    except Exception as e:  # noqa: BLE001
-        raise CalibrationFileError(f"model file cannot be loaded ({type(e).__name__}: {e})"
-                                   .splitlines()[0]) from None
-    if not hasattr(model, "predict"):
-        raise CalibrationFileError(f"model file does not hold an estimator "
-                                   f"({type(model).__name__}): {mpath}")
-    return model
+        raise CalibrationFileError(f"{key} must be a file name inside the calibration "
+                                   f"directory, got {name!r}")
+    path = d / name
+    if not path.is_file():
+        raise CalibrationFileError(f"{what} missing: {path}")
+    actual = sha256_file(path)
+    if actual != sha.lower():
+        raise CalibrationFileError(f"{what} was modified (sha256 {actual[:12]}... does not "
+                                   f"match calibration.yaml {sha.lower()[:12]}...): {path}")
+    return path
+
+
+def _load_model(d: Path, info: ErrorModelInfo) -> Any:
+    return load_model(_bound_file(d, info.file, info.sha256, "error_model.file", "model file"),
+                      info.sha256)

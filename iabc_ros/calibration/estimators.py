@@ -1,5 +1,8 @@
 """Error-model estimators of our own (scikit-learn API), used by the AutoML presets.
 
+:class:`RayConstrainedRegressor` — dz_s from any regressor, dx_s from the laser ray (the
+error of a triangulation point is along its ray, as are Algorithm 1's targets).
+
 :class:`TrendBoostRegressor` — a smooth polynomial trend plus boosted trees on what the
 trend leaves. Why it exists (issue #3, measured on the project's simulator):
 
@@ -24,14 +27,18 @@ so they only have to learn the small, local rest of the field.
 from __future__ import annotations
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.base import BaseEstimator, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.linear_model import Ridge
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import PolynomialFeatures, StandardScaler
 from sklearn.utils.validation import check_is_fitted
 
-__all__ = ["TrendBoostRegressor"]
+__all__ = ["TrendBoostRegressor", "RayConstrainedRegressor", "RANDOM_STATE"]
+
+
+#: random_state of every stochastic estimator (the paper: "all the random states were set as 1").
+RANDOM_STATE = 1
 
 
 class TrendBoostRegressor(RegressorMixin, BaseEstimator):
@@ -94,3 +101,57 @@ class TrendBoostRegressor(RegressorMixin, BaseEstimator):
         if self.trees_ is not None:
             out = out + self.trees_.predict(X)
         return out
+
+
+class RayConstrainedRegressor(RegressorMixin, BaseEstimator):
+    """Predict dz_s with ``estimator`` and derive dx_s so that the correction lies on the ray.
+
+    A laser-triangulation point is measured somewhere along the ray from the virtual
+    emission point L_S = (0, 0, z_L) through the pixel's line of sight, so its error is
+    (to first order) along that ray: (dx_s, dz_s) = t * (x_s, z_s - z_L) = t * (x_s, -d_SZ),
+    hence ``dx_s = -x_s / d_SZ * dz_s``. The training targets of Algorithm 1 are exactly on
+    the ray (Q_S is the intersection of the line L_S -> P_S with the sphere), so this model
+    loses nothing on them and fits one target instead of two.
+
+    Parameters:
+        estimator: single-output regressor for dz_s (cloned at fit).
+        x_col, d_col: columns of X holding x_s and d_SZ (both mm).
+        standardize_target: fit the estimator on dz_s / std(dz_s) and scale back, which
+            makes tolerance-based stopping rules independent of the target's unit.
+
+    Attributes (after fit): ``estimator_``, ``target_scale_``, ``n_features_in_``.
+    """
+
+    #: the correction lies on the laser ray (what :mod:`.modeltable` tabulates: dz_s only)
+    ray_constrained = True
+
+    def __init__(self, estimator=None, x_col: int = 0, d_col: int = 1,
+                 standardize_target: bool = True):
+        self.estimator = estimator
+        self.x_col = x_col
+        self.d_col = d_col
+        self.standardize_target = standardize_target
+
+    def fit(self, X, y):
+        X = np.asarray(X, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if X.ndim != 2 or y.ndim != 2 or y.shape[1] != 2 or y.shape[0] != X.shape[0]:
+            raise ValueError("RayConstrainedRegressor: need X (n, k) and y (n, 2) = (dx_s, dz_s)")
+        base = self.estimator if self.estimator is not None else HistGradientBoostingRegressor(
+            random_state=RANDOM_STATE)
+        dz = y[:, 1]
+        scale = float(np.std(dz)) if self.standardize_target else 1.0
+        if not np.isfinite(scale) or scale <= 0.0:
+            scale = 1.0
+        self.target_scale_ = scale
+        self.estimator_ = clone(base).fit(X, dz / scale)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, X):
+        check_is_fitted(self, "estimator_")
+        X = np.asarray(X, dtype=np.float64)
+        dz = np.asarray(self.estimator_.predict(X), dtype=np.float64).reshape(-1) * self.target_scale_
+        d = X[:, self.d_col]
+        dx = np.divide(-X[:, self.x_col] * dz, d, out=np.zeros_like(dz), where=d != 0.0)
+        return np.column_stack([dx, dz])

@@ -26,11 +26,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.errors import CalibrationError
-from .fitting import fit_sphere, single_thread_blas
+from ..core.parallel import single_thread_blas
 from ..core.types import HandEye
+from .fitting import fit_sphere
 
 __all__ = [
     "FEATURE_NAMES",
+    "TARGET_NAMES",
+    "FEATURES",
+    "FEATURE_NAMES",
+    "FEATURE_UNITS",
+    "FEATURE_LABELS",
+    "TARGETS",
     "TARGET_NAMES",
     "FeatureSet",
     "sphere_features_targets",
@@ -39,8 +46,16 @@ __all__ = [
     "feature_ranges",
 ]
 
-FEATURE_NAMES = ("x_s", "d_sz", "alpha", "beta")
-TARGET_NAMES = ("dx_s", "dz_s")
+#: The one feature schema: the columns of X (Algorithm 1), in order, with their library
+#: units and the labels of plots. Every module that names features takes them from here.
+FEATURES: tuple[tuple[str, str], ...] = (("x_s", "mm"), ("d_sz", "mm"), ("alpha", "rad"),
+                                         ("beta", "rad"))
+FEATURE_NAMES: tuple[str, ...] = tuple(n for n, _ in FEATURES)
+FEATURE_UNITS: tuple[str, ...] = tuple(u for _, u in FEATURES)
+FEATURE_LABELS: tuple[str, ...] = ("x_s", "d_SZ", "α", "β")
+#: The columns of Y (the compensation Δ, true = measured + Δ), mm.
+TARGETS: tuple[tuple[str, str], ...] = (("dx_s", "mm"), ("dz_s", "mm"))
+TARGET_NAMES: tuple[str, ...] = tuple(n for n, _ in TARGETS)
 
 
 @dataclass

@@ -15,41 +15,14 @@ the same objective; tests check they agree on clean data.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
-from threadpoolctl import ThreadpoolController
 
 from ..core.errors import CalibrationError
+from ..core.parallel import single_thread_blas
 
-__all__ = ["SphereFit", "fit_sphere", "algebraic_sphere", "single_thread_blas"]
-
-
-def single_thread_blas(func):
-    """Run ``func`` with a single-threaded BLAS/LAPACK.
-
-    The kernels here work on tall, skinny arrays (N × 3 … N × 12) where BLAS threads gain
-    nothing, and on a loaded machine (AutoML workers, a ROS node, other jobs) a multi-threaded
-    OpenBLAS spin-waits: a 250 k × 6 SVD takes ~3.5× longer, a dot product ~50× longer.
-    The limit is scoped to the call (threadpoolctl). The controller that finds the loaded
-    BLAS libraries is made once per process: making it per call (``threadpool_limits``)
-    scanned the libraries every time, 4–8 ms per streamed block in the compensation node.
-    """
-
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        with _blas_controller().limit(limits=1, user_api="blas"):
-            return func(*args, **kwargs)
-
-    return wrapper
-
-
-@functools.lru_cache(maxsize=1)
-def _blas_controller() -> ThreadpoolController:
-    """The process's threadpoolctl controller (libraries loaded by NumPy / SciPy at import)."""
-    return ThreadpoolController()
+__all__ = ["SphereFit", "fit_sphere", "algebraic_sphere"]
 
 
 @dataclass
@@ -271,6 +244,8 @@ def fit_sphere(points: np.ndarray, radius: float | None = None, weights: np.ndar
             return J if sw is None else J * sw[:, None]
 
         x0 = c0 if fixed else np.concatenate([c0, [r0]])
+        from scipy.optimize import least_squares  # deferred: scipy.optimize costs ~0.5 s to import
+
         sol = least_squares(fun, x0, jac=jac, method="trf", loss="huber", f_scale=f_scale,
                             x_scale="jac", max_nfev=max_iter * 4, xtol=1e-12, ftol=1e-12,
                             gtol=1e-12)

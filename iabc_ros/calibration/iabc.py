@@ -54,11 +54,11 @@ from typing import Any, Callable
 import numpy as np
 
 from ..core.errors import CalibrationError, Cancelled
+from ..core.geometry import lds_to_workpiece
+from ..core.types import HandEye
 from .features import feature_ranges, sphere_features_targets
 from .fitting import fit_sphere
-from ..core.geometry import lds_to_workpiece
 from .kernel1 import Kernel1Result, solve_hand_eye
-from ..core.types import HandEye
 
 __all__ = ["IabcConfig", "IterationRecord", "IabcResult", "run_iabc", "make_sphere_scorer"]
 
@@ -117,7 +117,7 @@ class IabcConfig:
     residual: str = "tls"
     loss: str = "linear"
     method: str = "trf"
-    min_improvement: float = 1e-3
+    min_improvement: float = 0.01
     min_valid_points: int = 1000
     estimate_time_offset: bool = False
     time_offset_s: float = 0.0
@@ -291,7 +291,7 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
     t_start = time.perf_counter()
     cfg = config
     if automl is None:
-        from .automl import run_automl as automl  # Kernel 2 (imported lazily)
+        from .automl import run_automl as automl
     later = _later_candidates_mode(cfg)
     max_it = max(int(cfg.max_iterations), 0)
     state = {"frac": 0.0}
@@ -506,7 +506,8 @@ def _carry(mode: str, cfg: IabcConfig, res, lb: list[dict]) -> tuple[list, dict]
     the preset's (a stand-in) gets the whole preset again."""
     if mode != "finalists":
         return [], {}
-    from .automl import finalists, get_preset
+    from .automl import finalists
+    from .candidates import get_preset
 
     names = finalists(res, cfg.max_carried)
     try:
@@ -546,7 +547,8 @@ def _time_offset_solver(cfg: IabcConfig, n_in: int, idx, p: np.ndarray, tool_vel
 
     Returns (solver or None, warning): None with the reason when the velocities show that δ
     is not observable (checked once, up front)."""
-    from .timeoffset import check_observability, solve_hand_eye_time_offset, velocity_from_positions
+    from .motion import check_observability
+    from .timeoffset import solve_hand_eye_time_offset, velocity_from_positions
 
     dt0 = float(cfg.time_offset_s)
     sub = (lambda a: a) if idx is None else (lambda a: a[idx])

@@ -49,11 +49,8 @@ class TableError(ValueError):
 
 
 def _is_ray(model) -> tuple[bool, int, int]:
-    try:
-        from .automl import RayConstrainedRegressor
-    except ImportError:  # pragma: no cover
-        return False, 0, 1
-    if isinstance(model, RayConstrainedRegressor):
+    """(ray-constrained?, x column, d column) of a model (duck-typed: no scikit-learn import)."""
+    if getattr(model, "ray_constrained", False):
         return True, int(model.x_col), int(model.d_col)
     return False, 0, 1
 
@@ -108,6 +105,12 @@ class ModelTable:
     @property
     def nbytes(self) -> int:
         return int(self.values.nbytes + sum(p.nbytes for p in self._pairs))
+
+    @property
+    def scale(self) -> np.ndarray:
+        """(4,) grid steps per feature unit, ``(shape − 1) / (hi − lo)``: the cell coordinate
+        of feature d is ``(X[:, d] − lo[d]) · scale[d]`` (the compiled lookup's input)."""
+        return self._scale
 
     def _prepare(self) -> None:
         n = self.shape

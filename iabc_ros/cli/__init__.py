@@ -1,5 +1,7 @@
-"""The ``iabc`` command line: argument parsing (:mod:`.main`) and the subcommands (:mod:`.commands`)."""
+"""The ``iabc`` command line: the parser and its dispatch (:mod:`.parser`) and one handler module
+per job (:mod:`.calibrate`, :mod:`.compensate`, :mod:`.demo`, :mod:`.quality`, :mod:`.plan`,
+:mod:`.simulate`)."""
 
-from .main import build_parser, main
+from .parser import build_parser, main
 
 __all__ = ["main", "build_parser"]

@@ -9,77 +9,22 @@ guess = truth) and runs the coverage check on the simulated scan.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from ..core.sync import synchronise
 from ..core.types import HandEye
-from ..plan.planning import CalibrationPlan, PlanningError, SensorRange, plan_calibration_path
+from ..plan.planning import (
+    CalibrationPlan,
+    PlanningError,
+    SensorRange,
+    plan_calibration_path,
+)
 from ..quality.coverage import check_coverage
 from ..sim.scenarios import simulate_plan
 
-__all__ = ["add_arguments", "plan_from_args", "run"]
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``iabc plan-path`` (lengths in metres, angles in radians)."""
-    parser.add_argument("--sphere-radius", type=float, required=True, metavar="R",
-                        help="calibration sphere radius, metres (e.g. 0.0099969)")
-    parser.add_argument("--sphere-center", type=float, nargs=3, default=[0.0, 0.0, 0.0],
-                        metavar=("X", "Y", "Z"), help="sphere centre in the workpiece frame, m (default: origin)")
-    parser.add_argument("--translation", type=float, nargs=3, required=True, metavar=("TX", "TY", "TZ"),
-                        help="hand-eye translation guess t_TS (tool_T_lds), metres, e.g. 0.002 -0.001 -0.130")
-    parser.add_argument("--angles", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("A", "B", "C"),
-                        help="hand-eye orientation guess, XYZ Euler rad (R = Rx(a) Ry(b) Rz(c)); "
-                             "the sensor must look down (default: 0 0 0)")
-    g = parser.add_argument_group("sensor (default: Keyence LJ-V7060)")
-    g.add_argument("--fov-width", type=float, default=0.015, metavar="W",
-                   help="laser line width at the reference distance, m (default: %(default)s)")
-    g.add_argument("--measuring-range", type=float, nargs=2, default=[0.072, 0.088],
-                   metavar=("DMIN", "DMAX"),
-                   help="measuring range as distance d_SZ from the emission point, m (default: 0.072 0.088)")
-    g.add_argument("--emitter-z", type=float, default=0.080, metavar="Z",
-                   help="virtual emission point z_L in the sensor frame, m (default: %(default)s)")
-    g = parser.add_argument_group("path (defaults derived from the sensor and the sphere)")
-    g.add_argument("--layers", type=int, nargs=2, default=[10, 10], metavar=("NX", "NZ"),
-                   help="offsets along the laser line x depth layers (default: 10 10, the paper's)")
-    g.add_argument("--x-span", type=float, default=None, metavar="M",
-                   help="extent of the offsets along the laser line, m (default: fov + 2 r sin(max-angle))")
-    g.add_argument("--y-span", type=float, default=None, metavar="M",
-                   help="chord of each arc across the laser line, m (default: 2 r)")
-    g.add_argument("--arc-radius", type=float, default=None, metavar="M",
-                   help="radius of the sweep arcs, m (default: 1.25 r)")
-    g.add_argument("--crown-depths", type=float, nargs=2, default=None, metavar=("ZFIRST", "ZLAST"),
-                   help="z_s of the sphere crown at the first / last layer, m "
-                        "(default: range top - 1/16 range, range bottom + 1/8 range)")
-    g.add_argument("--max-angle", type=float, default=0.7, metavar="RAD",
-                   help="in-plane angle reached at the line ends by the outermost offsets (default: 0.7)")
-    g.add_argument("--speed", type=float, default=0.020, metavar="M_S",
-                   help="sweep speed, m/s (default: %(default)s)")
-    g.add_argument("--transit-speed", type=float, default=None, metavar="M_S",
-                   help="speed between sweeps, m/s (default: 2 x speed)")
-    g.add_argument("--unidirectional", action="store_true",
-                   help="every sweep in the same direction (lifted returns)")
-    g.add_argument("--record-half-width", type=float, default=None, metavar="M",
-                   help="record only while the laser plane is within this distance of the sphere "
-                        "centre, m (default: whole arcs)")
-    g.add_argument("--chord-tolerance", type=float, default=5e-6, metavar="M",
-                   help="largest chord sagitta replacing the arcs, m (default: %(default)s)")
-    g = parser.add_argument_group("output")
-    g.add_argument("--out", type=Path, required=True,
-                   help="directory for calibration_path.csv / .yaml / .ngc")
-    g.add_argument("--trigger-on", default=None, metavar="BLOCK",
-                   help="G-code block that starts recording, e.g. 'M62 P0' (with --trigger-off)")
-    g.add_argument("--trigger-off", default=None, metavar="BLOCK", help="block that stops recording")
-    g.add_argument("--approach-clearance", type=float, default=0.020, metavar="M",
-                   help="lift before the rapid approach to the start, m (default: %(default)s)")
-    g.add_argument("--check", action="store_true",
-                   help="simulate the path with the project's synthetic cell (guess = truth) and "
-                        "run the coverage check on the simulated scan; exit status 1 if it does not pass")
-    g.add_argument("--overwrite", action="store_true", help="replace existing files")
-    return parser
+__all__ = ["plan_from_args", "cmd_plan_path"]
 
 
 def _mm(v: float | None) -> float | None:
@@ -104,7 +49,7 @@ def plan_from_args(args: argparse.Namespace) -> CalibrationPlan:
         chord_tolerance=_mm(args.chord_tolerance))
 
 
-def run(args: argparse.Namespace, progress: Callable[[str, float, str], None] | None = None) -> int:
+def cmd_plan_path(args: argparse.Namespace, progress: Callable[[str, float, str], None] | None = None) -> int:
     """``iabc plan-path``: plan, write CSV / YAML / G-code, optionally check by simulation."""
     prog = progress or (lambda *a, **k: None)
     plan = plan_from_args(args)

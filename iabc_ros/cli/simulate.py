@@ -14,47 +14,14 @@ import numpy as np
 from ..core.errors import SimulationError
 from ..core.types import HandEye
 from ..sim.errorfield import make_field
-from ..sim.scenarios import Scenario, calibration_scenario, verification_scenarios, write_simulation
+from ..sim.scenarios import (
+    Scenario,
+    calibration_scenario,
+    verification_scenarios,
+    write_simulation,
+)
 
-__all__ = ["add_simulate_arguments", "run_simulate"]
-
-
-def add_simulate_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``iabc simulate OUT_DIR`` (lengths in metres, like the topics)."""
-    parser.add_argument("out_dir", metavar="OUT_DIR", help="directory for the bags and truth.yaml")
-    parser.add_argument("--seed", type=int, default=0, help="noise / dropout / clock seed (default 0)")
-    parser.add_argument("--storage", choices=("sqlite3", "mcap"), default=None,
-                        help="storage of every bag (default: sqlite3 calibration, mcap verification)")
-    parser.add_argument("--error-field", choices=("default", "none", "linear"), default="default",
-                        help="systematic sensor error field (default: the realistic default)")
-    parser.add_argument("--field-seed", type=int, default=0,
-                        help="DefaultField coefficient seed (0 = nominal)")
-    parser.add_argument("--field-scale", type=float, default=1.0, help="error field multiplier")
-    parser.add_argument("--noise", type=float, default=None, metavar="M",
-                        help="range noise sigma along z_s in metres (default 1.5e-6)")
-    parser.add_argument("--pixels", type=int, default=None, help="pixels per profile (default 128 for the bundled bags; the sensor has 800)")
-    parser.add_argument("--profile-rate", type=float, default=None, metavar="HZ",
-                        help="profile rate (default 200)")
-    parser.add_argument("--encoder-rate", type=float, default=None, metavar="HZ",
-                        help="encoder sample rate (default 500)")
-    parser.add_argument("--speed", type=float, default=None, metavar="M_S",
-                        help="sweep speed in m/s (default 0.02)")
-    parser.add_argument("--layers", type=int, nargs="+", default=None, metavar="N",
-                        help="calibration layers: N (both) or NX NZ (default 5 5)")
-    parser.add_argument("--latency", type=float, default=0.0, metavar="S",
-                        help="profile stamp latency added to the exposure time, seconds")
-    parser.add_argument("--unidirectional", action="store_true",
-                        help="calibration sweeps all in the same direction")
-    parser.add_argument("--paper-path", action="store_true",
-                        help="the paper's calibration path: 10 x 10 arcs over 30 mm, whole arcs "
-                             "recorded (use with --pixels 800 --profile-rate 500 for the real sensor)")
-    parser.add_argument("--hand-eye", type=float, nargs=6, default=None,
-                        metavar=("TX", "TY", "TZ", "A", "B", "C"),
-                        help="true hand-eye: translation m, XYZ Euler rad")
-    parser.add_argument("--scenarios", default="calibration,verification",
-                        help="comma list: calibration, verification, or scenario names")
-    parser.add_argument("--overwrite", action="store_true", help="replace existing output")
-    return parser
+__all__ = ["cmd_simulate"]
 
 
 def _scenarios_from_args(args: argparse.Namespace) -> list[Scenario]:
@@ -101,7 +68,7 @@ def _scenarios_from_args(args: argparse.Namespace) -> list[Scenario]:
     return out
 
 
-def run_simulate(args: argparse.Namespace) -> int:
+def cmd_simulate(args: argparse.Namespace, progress: Any = None) -> int:
     """Run ``iabc simulate``; prints one progress line per scenario. Returns 0."""
     scen = _scenarios_from_args(args)
     write_simulation(args.out_dir, scen, seed=args.seed, storage=args.storage,

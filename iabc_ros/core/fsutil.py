@@ -9,6 +9,7 @@ writers and renamed as a whole.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -17,7 +18,7 @@ from pathlib import Path
 from typing import IO, Any, Callable, Iterator
 
 __all__ = ["atomic_write", "atomic_write_text", "atomic_write_bytes", "atomic_write_json", "atomic_write_with",
-           "atomic_path", "fsync_dir", "fsync_file"]
+           "atomic_path", "fsync_dir", "fsync_file", "sha256_file"]
 
 
 @contextmanager
@@ -102,3 +103,12 @@ def fsync_dir(path: str | os.PathLike) -> None:
 def fsync_file(path: str | os.PathLike) -> None:
     with open(path, "rb+") as f:
         os.fsync(f.fileno())
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

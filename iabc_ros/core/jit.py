@@ -40,5 +40,6 @@ def njit(*args, **options):
 
     return decorate
 
+
 #: no GIL (row spans run in parallel threads), cached, IEEE semantics (NaN tests stay valid)
 JIT_OPTIONS = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")

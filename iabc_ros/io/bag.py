@@ -123,8 +123,6 @@ class BagReport:
         )
 
 
-
-
 def _deserialize_cloud(raw: bytes | memoryview) -> Any:
     """Deserialise a PointCloud2, tolerating the trailing padding rmw may add."""
     from rosbags.serde import SerdeError

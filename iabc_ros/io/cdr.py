@@ -157,6 +157,7 @@ class JointStateData(NamedTuple):
     velocity: np.ndarray
     effort: np.ndarray
 
+
 def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
     """Decode a CDR-serialised ``sensor_msgs/msg/JointState``, ignoring trailing padding.
 
@@ -168,6 +169,7 @@ def decode_joint_state_cdr(raw: bytes | memoryview) -> JointStateData:
         BagError: truncated or non-CDR data.
     """
     return joint_state_cdr_with_offset(raw)[0]
+
 
 def joint_state_cdr_with_offset(raw: bytes | memoryview) -> tuple[JointStateData, int | None]:
     """:func:`decode_joint_state_cdr`, plus the offset in ``raw`` of the first position

@@ -204,7 +204,6 @@ class ProfileDecoder:
                      bytes(mv[16:16 + n]), str(msg.header.frame_id))
 
 
-
 def _layout_mask(key: np.ndarray, n_fields: int) -> np.ndarray | None:
     """0 on the alignment padding of the layout bytes (height, width, the fields, is_bigendian,
     point_step, row_step, data length; ``key`` starts 4-aligned), 0xFF elsewhere; None if

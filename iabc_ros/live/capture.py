@@ -16,17 +16,24 @@ so the node's calibration is the offline one.
 from __future__ import annotations
 
 import math
+import os
 from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from ..core.errors import IabcError
+from ..core.sync import tool_positions
 from ..core.types import EncoderTrack, Scan
 from ..io.cloud import ParsedProfile
 from ..io.joints import AxisError, AxisMapper
+from ..io.spool import CaptureSpool, SpoolError, read_spool
 from ..io.units import check_axis_units, check_profile_units
 
-__all__ = ["CaptureBuffer", "EncoderStore", "LastSampleCheck", "ProfileStore"]
+__all__ = ["CaptureBuffer", "EncoderStore", "LastSampleCheck", "ProfileStore", "SpoolOpened",
+           "open_spool", "sync_counts"]
 
 
 class EncoderStore:
@@ -112,6 +119,7 @@ class EncoderStore:
         track.position *= 1000.0
         return track
 
+
 class LastSampleCheck:
     """Validation state of a live stream: only the last accepted sample."""
 
@@ -138,6 +146,7 @@ class LastSampleCheck:
     def clear(self) -> None:
         self.stamp = None
         self.pos = None
+
 
 class ProfileStore:
     """Raw laser profiles (valid points, float64 metres, pixel index) in arrival order."""
@@ -179,6 +188,10 @@ class ProfileStore:
 
     def stamps(self) -> np.ndarray:
         return np.array(self._stamp, dtype=np.int64)
+
+    def counts(self) -> np.ndarray:
+        """(P,) int64 valid points of each buffered profile."""
+        return np.array(self._count, dtype=np.int64)
 
     def profile(self, k: int, frame_id: str | None = None) -> ParsedProfile:
         """Profile k as it was appended (the frame is the store's first one unless given)."""
@@ -254,6 +267,7 @@ class ProfileStore:
         scan = Scan(stamps, offsets, x_s, z_s, pixel, np.array(self._h, np.int32),
                     np.array(self._w, np.int32), frame_id=frame)
         return scan.sorted_by_stamp()
+
 
 class CaptureBuffer:
     """The calibration node's capture: raw profiles + encoder samples between start/stop.
@@ -463,3 +477,84 @@ class CaptureBuffer:
             "coverage": self.profiles.coverage(),
             "rejected": dict(self.counts),
         }
+
+
+def sync_counts(capture: CaptureBuffer, time_offset_s: float, max_gap_s: float) -> dict:
+    """How many buffered profiles / points have a pose, and why the others do not
+    (the synchronisation of :func:`iabc_ros.core.sync.tool_positions`, counts only)."""
+    out = {"profiles_synchronised": 0, "points_synchronised": 0, "outside": 0, "gap": 0}
+    n_prof = capture.profiles.n_profiles
+    if n_prof and len(capture.encoders):
+        enc = capture.encoders
+        track = EncoderTrack(enc.stamps(), enc.positions_m())
+        try:
+            r = tool_positions(capture.profiles.stamps(), track, offset_s=time_offset_s,
+                               max_gap_s=max_gap_s)
+        except IabcError:
+            return out
+        counts = capture.profiles.counts()
+        out = {"profiles_synchronised": r.n_ok, "points_synchronised": int(counts[r.ok].sum()),
+               "outside": r.n_outside, "gap": r.n_gap}
+    elif n_prof:
+        out["outside"] = n_prof
+    return out
+
+
+@dataclass
+class SpoolOpened:
+    """What :func:`open_spool` did: the capture it recovered (``recovered``: the spool's
+    summary, ``message``: one line for the log), and what went wrong (``error``; the spool is
+    then not used, the capture goes on in memory; ``unreadable``: where an unreadable spool
+    was moved)."""
+
+    recovered: dict | None = None
+    message: str | None = None
+    error: str | None = None
+    unreadable: str | None = None
+
+
+def open_spool(capture: CaptureBuffer, path: Path, header: dict[str, Any],
+               stamp: str) -> SpoolOpened:
+    """Recover a capture left in the spool ``path`` by a previous run into the (empty)
+    ``capture``, then attach the spool so that everything buffered from now on is appended.
+
+    An unreadable spool is renamed ``<path>.unreadable-<stamp>`` and a fresh one started; a
+    torn last record is dropped and said so. Never raises: the reasons are in the result.
+    """
+    res = SpoolOpened()
+    contents = None
+    if path.exists():
+        try:
+            contents = read_spool(path)
+        except (SpoolError, OSError) as exc:
+            bad = path.with_name(f"{path.name}.unreadable-{stamp}")
+            res.error = f"capture spool not readable ({exc})"
+            try:
+                os.replace(path, bad)
+                res.unreadable = str(bad)
+                res.error += f"; kept as {bad}"
+            except OSError:
+                pass
+    if contents is not None and not contents.empty:
+        capture.restore(contents.profiles, contents.encoders, max(contents.segments, 1))
+        res.recovered = contents.summary()
+        msg = (f"recovered the capture from {path}: {len(contents.profiles)} profiles, "
+               f"{contents.n_points} points, {len(contents.encoders)} encoder samples"
+               + (" (the node stopped while capturing)" if contents.capturing else ""))
+        if contents.dropped_bytes:
+            msg += (f"; {contents.dropped_bytes} bytes after the last complete record "
+                    f"dropped ({contents.problem})")
+        if contents.header.get("axis_names") not in (None, header.get("axis_names")):
+            msg += f"; spooled with axis_names {contents.header['axis_names']}"
+        res.message = msg
+    spool = CaptureSpool(path, header)
+    try:
+        if contents is not None and contents.good_bytes:
+            spool.open(keep_bytes=contents.good_bytes, records=contents.records)
+        else:
+            spool.open()
+    except SpoolError as exc:
+        res.error = str(exc)
+        return res
+    capture.spool = spool
+    return res

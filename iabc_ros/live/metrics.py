@@ -40,6 +40,7 @@ class RateMeter:
             total = sum(n for _, n in self._events)
         return total / self.window_s
 
+
 @dataclass
 class LatencyStats:
     """Receive-to-publish latency: running totals and a recent window (seconds)."""

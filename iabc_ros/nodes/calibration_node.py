@@ -34,188 +34,66 @@ so a compensation node with ``calibration:=<output_dir>/latest`` picks it up on
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import threading
 import time
-import traceback
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rcl_interfaces.msg import SetParametersResult
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker
 
-from ..core.errors import CalibrationError, Cancelled, CloudError, IabcError, SyncError
-from ..io.joints import AxisError, AxisMapper
-from ..live.capture import CaptureBuffer
-from ..io.cdr import decode_joint_state_cdr
+from ..app.calibrate import calibrate_capture, default_output_dir, utc_stamp
+from ..app.compensate import compensate_cell_points
+from ..app.settings import check_value, node_options
+from ..calibration.calibfile import load_calibration
+from ..calibration.fitting import fit_sphere
+from ..core.errors import CloudError, IabcError
+from ..core.geometry import lds_to_workpiece
+from ..core.sync import synchronise
+from ..core.types import HandEye
+from ..io.bag import write_cell_bag
+from ..io.cdr import decode_joint_state_cdr, decode_pointcloud2
 from ..io.cloud import parse_profile
-from ..io.cdr import decode_pointcloud2
+from ..live.capture import CaptureBuffer, open_spool, sync_counts
 from .common import (
-    ParamSpec,
-    safe_callback,
-    safe_service,
-    declare_params,
+    changed_parameters,
+    check_subscriptions,
+    declare_settings,
     diagnostic_status,
     is_finite,
     json_string,
-    param_values,
     run_node,
+    safe_callback,
+    safe_service,
     xyz_cloud_msg,
 )
-from .qos import RELIABILITY_CHOICES, AdaptiveSubscription, DirectReader, latched_qos, status_qos
+from .qos import AdaptiveSubscription, DirectReader, latched_qos, status_qos
 
 __all__ = ["CalibrationNode", "main", "PARAMS", "validate_parameter", "default_output_dir"]
 
 NODE_NAME = "iabc_calibration"
-PRESETS = ("fast", "paper")
 
 
-def default_output_dir() -> str:
-    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
-    return os.path.join(ros_home, "iabc")
-
-
-PARAMS = [
-    ParamSpec("profile_topic", "/lds/profile",
-              "sensor_msgs/PointCloud2 laser profiles in the sensor frame (x, z in metres)",
-              read_only=True),
-    ParamSpec("encoder_topic", "/axes/joint_states",
-              "sensor_msgs/JointState axis positions (metres)", read_only=True),
-    ParamSpec("axis_names", ["x", "y", "z"],
-              "joint names of the X, Y, Z axes in the JointState", "3 different names"),
-    ParamSpec("profile_time_offset", 0.0,
-              "seconds added to every profile stamp for the pose lookup (drivers that stamp "
-              "on receipt)", "finite, |offset| <= 10 s"),
-    ParamSpec("estimate_time_offset", False,
-              "also solve the constant profile-stamp offset (s) in the calibration, starting "
-              "from profile_time_offset; the result is stored as the calibration's time_offset_s"),
-    ParamSpec("max_encoder_gap", 0.02,
-              "largest gap (s) between the two encoder samples bracketing a profile; "
-              "profiles across a longer gap are dropped and counted", "> 0"),
-    ParamSpec("sphere_radius", 0.0,
-              "calibration sphere radius in metres (e.g. 0.0099969); 0 = not set, "
-              "~/calibrate refuses until it is set", "0 < r <= 1 m"),
-    ParamSpec("sphere_center", [0.0, 0.0, 0.0],
-              "calibration sphere centre in the workpiece frame, metres [x, y, z]",
-              "3 finite values"),
-    ParamSpec("emitter_z", 0.080,
-              "z of the virtual emission point of the laser fan in the sensor frame, metres "
-              "(LJ-V7060: 0.080)", "> 0, <= 1 m"),
-    ParamSpec("output_dir", "",
-              "where calibrations (calibration_<time>/, latest -> newest) and saved captures "
-              "(capture_<time>/) go; empty = $ROS_HOME/iabc (~/.ros/iabc)"),
-    ParamSpec("preset", "fast", "AutoML candidates: fast or paper (the 108 candidates)",
-              "fast | paper"),
-    ParamSpec("max_points", 250_000, "random subsample used for training", ">= 1000"),
-    ParamSpec("cv_folds", 3, "cross-validation folds", ">= 2"),
-    ParamSpec("max_iterations", 5, "IABC iterations at most", ">= 0"),
-    ParamSpec("seed", 0, "random seed (same seed, same data -> same numbers)", ">= 0"),
-    ParamSpec("workers", 1, "parallel AutoML workers (-1 = all cores)", ">= 1 or -1"),
-    ParamSpec("dask_scheduler", "",
-              "optional Dask scheduler address (e.g. tcp://host:8786) for the AutoML; "
-              "empty = local"),
-    ParamSpec("residual", "tls", "Kernel 1 residual: tls or lls", "tls | lls"),
-    ParamSpec("loss", "linear", "Kernel 1 loss: linear or huber", "linear | huber"),
-    ParamSpec("method", "trf", "Kernel 1 solver: trf or lm", "trf | lm"),
-    ParamSpec("workpiece_frame", "workpiece",
-              "frame of the sphere marker and the capture cloud"),
-    ParamSpec("preview_hand_eye", [],
-              "optional [tx, ty, tz (m), a, b, c (rad)] tool_T_lds guess: at stop_capture "
-              "the buffer is shown (marker + cloud) with it before any calibration",
-              "empty or 6 finite values", dynamic=True),
-    ParamSpec("capture_cloud_max_points", 200_000,
-              "at most this many points on ~/capture_cloud (random subsample)", ">= 0"),
-    ParamSpec("max_capture_points", 50_000_000,
-              "buffer limit (valid points); further profiles are dropped and counted", ">= 1"),
-    ParamSpec("capture_storage", "sqlite3", "rosbag2 storage of ~/save_capture",
-              "sqlite3 | mcap"),
-    ParamSpec("qos_reliability", "auto",
-              "input QoS: auto (RELIABLE, BEST_EFFORT while a best-effort publisher is on "
-              "the topic), reliable, best_effort", "auto | reliable | best_effort",
-              read_only=True),
-    ParamSpec("qos_depth", 10_000, "input queue depth (messages)", ">= 10", read_only=True),
-    ParamSpec("status_rate", 1.0, "~/status and /diagnostics rate (Hz)", "> 0",
-              read_only=True),
-    ParamSpec("spool", True,
-              "spool the capture to disk as it is buffered (recovered after a crash)",
-              read_only=True),
-    ParamSpec("spool_dir", "",
-              "directory of the capture spool <node name>.spool; empty = <output_dir>/spool",
-              read_only=True),
-]
-
-_CHOICES = {"preset": PRESETS, "residual": ("tls", "lls"), "loss": ("linear", "huber"),
-            "method": ("trf", "lm"), "qos_reliability": RELIABILITY_CHOICES,
-            "capture_storage": ("sqlite3", "mcap")}
-_POSITIVE_INT = {"max_points": 1000, "cv_folds": 2, "max_iterations": 0, "seed": 0,
-                 "workers": 1, "capture_cloud_max_points": 0, "max_capture_points": 1,
-                 "qos_depth": 10}
+#: the node's parameters: the calibration node's part of the settings schema
+PARAMS = node_options("calibration")
 
 
 def validate_parameter(name: str, value: Any, *, startup: bool = False) -> str | None:
     """None if ``value`` is acceptable for ``name``, else the reason (SI units)."""
-    if name in _CHOICES:
-        if value not in _CHOICES[name]:
-            return f"{name} must be one of {', '.join(_CHOICES[name])}, got {value!r}"
-    elif name == "workers" and value == -1:
-        return None
-    elif name in _POSITIVE_INT:
-        if isinstance(value, bool) or not isinstance(value, int) or value < _POSITIVE_INT[name]:
-            return f"{name} must be an integer >= {_POSITIVE_INT[name]}, got {value!r}"
-    elif name == "sphere_radius":
-        if not is_finite(value):
-            return f"sphere_radius must be a finite number of metres, got {value!r}"
-        if startup and value == 0.0:
-            return None  # not set yet
-        if not 0.0 < value <= 1.0:
-            return (f"sphere_radius must be > 0 and <= 1 m (it is in metres, e.g. 0.0099969), "
-                    f"got {value!r}")
-    elif name == "emitter_z":
-        if not is_finite(value) or not 0.0 < value <= 1.0:
-            return f"emitter_z must be > 0 and <= 1 m, got {value!r}"
-    elif name == "sphere_center":
-        if len(value) != 3 or not all(is_finite(v) for v in value):
-            return f"sphere_center must be 3 finite numbers (metres), got {list(value)!r}"
-        if max(abs(float(v)) for v in value) > 100.0:
-            return "sphere_center must be in metres (|value| <= 100)"
-    elif name == "axis_names":
-        try:
-            AxisMapper(list(value))
-        except AxisError as exc:
-            return str(exc)
-    elif name == "profile_time_offset":
-        if not is_finite(value) or abs(value) > 10.0:
-            return f"profile_time_offset must be finite and within ±10 s, got {value!r}"
-    elif name == "max_encoder_gap":
-        if not is_finite(value) or not value > 0.0:
-            return f"max_encoder_gap must be > 0 s, got {value!r}"
-    elif name == "status_rate":
-        if not is_finite(value) or not value > 0.0:
-            return f"status_rate must be > 0 Hz, got {value!r}"
-    elif name == "preview_hand_eye":
-        v = list(value) if value is not None else []
-        if len(v) not in (0, 6) or not all(is_finite(x) for x in v):
-            return "preview_hand_eye must be empty or [tx, ty, tz (m), a, b, c (rad)]"
-    elif name in ("output_dir", "dask_scheduler", "workpiece_frame", "profile_topic",
-                  "encoder_topic", "spool_dir"):
-        if not isinstance(value, str):
-            return f"{name} must be a string"
-        if name == "workpiece_frame" and not value:
-            return "workpiece_frame must not be empty"
-    return None
+    return check_value(name, value, startup=startup)
 
 
-def _utc_stamp() -> str:
-    return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S_%fZ")
-
-
-def _hand_eye_from_si(v: list[float]):
-    from ..core.types import HandEye
-
+def _hand_eye_from_si(v: list[float]) -> HandEye:
     return HandEye(np.array(v[:3], dtype=float) * 1000.0, np.array(v[3:6], dtype=float))
 
 
@@ -224,12 +102,7 @@ class CalibrationNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare_params(self, PARAMS)
-        self.p = param_values(self, PARAMS)
-        for name, value in self.p.items():
-            reason = validate_parameter(name, value, startup=True)
-            if reason:
-                raise ValueError(f"{NODE_NAME}: bad parameter: {reason}")
+        self.p = declare_settings(self, PARAMS, check_value, NODE_NAME)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._lock = threading.RLock()
@@ -257,12 +130,6 @@ class CalibrationNode(Node):
 
         self._srv_group = MutuallyExclusiveCallbackGroup()
         self._timer_group = MutuallyExclusiveCallbackGroup()
-
-        from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import JointState, PointCloud2
-        from std_msgs.msg import String
-        from std_srvs.srv import Trigger
-        from visualization_msgs.msg import Marker
 
         self._pub_status = self.create_publisher(String, "~/status", status_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", status_qos())
@@ -308,50 +175,22 @@ class CalibrationNode(Node):
 
     def _open_spool(self) -> None:
         """Recover a capture left in the spool by a previous run, then append to it."""
-        from ..io.spool import CaptureSpool, SpoolError, read_spool
-
         if not self.p["spool"]:
             return
-        path = self.spool_path
+        header = {"node": self.get_fully_qualified_name(),
+                  "axis_names": list(self.p["axis_names"]),
+                  "profile_topic": self.p["profile_topic"],
+                  "encoder_topic": self.p["encoder_topic"]}
+        opened = open_spool(self.capture, self.spool_path, header, utc_stamp())
         log = self.get_logger()
-        contents = None
-        if path.exists():
-            try:
-                contents = read_spool(path)
-            except (SpoolError, OSError) as exc:
-                bad = path.with_name(f"{path.name}.unreadable-{_utc_stamp()}")
-                try:
-                    os.replace(path, bad)
-                    log.error(f"capture spool not readable ({exc}); kept as {bad}")
-                except OSError:
-                    log.error(f"capture spool not readable ({exc})")
-        if contents is not None and not contents.empty:
-            self.capture.restore(contents.profiles, contents.encoders,
-                                 max(contents.segments, 1))
-            self._spool_recovered = contents.summary()
-            msg = (f"recovered the capture from {path}: {len(contents.profiles)} profiles, "
-                   f"{contents.n_points} points, {len(contents.encoders)} encoder samples"
-                   + (" (the node stopped while capturing)" if contents.capturing else ""))
-            if contents.dropped_bytes:
-                msg += (f"; {contents.dropped_bytes} bytes after the last complete record "
-                        f"dropped ({contents.problem})")
-            if contents.header.get("axis_names") not in (None, list(self.p["axis_names"])):
-                msg += f"; spooled with axis_names {contents.header['axis_names']}"
-            log.warning(msg)
-        spool = CaptureSpool(path, {"node": self.get_fully_qualified_name(),
-                                    "axis_names": list(self.p["axis_names"]),
-                                    "profile_topic": self.p["profile_topic"],
-                                    "encoder_topic": self.p["encoder_topic"]})
-        try:
-            if contents is not None and contents.good_bytes:
-                spool.open(keep_bytes=contents.good_bytes, records=contents.records)
-            else:
-                spool.open()
-        except SpoolError as exc:
-            self._spool_error = str(exc)
-            log.error(f"{exc}; capturing without a spool")
-            return
-        self.capture.spool = spool
+        if opened.message:
+            self._spool_recovered = opened.recovered
+            log.warning(opened.message)
+        if self.capture.spool is None:
+            self._spool_error = opened.error
+            log.error(f"{opened.error}; capturing without a spool")
+        elif opened.error:
+            log.error(opened.error)
 
     def _spool_status(self) -> dict:
         sp = self.capture.spool
@@ -364,24 +203,20 @@ class CalibrationNode(Node):
 
     # ------------------------------------------------------------------ parameters
     @property
+    def time_offset_s(self) -> float:
+        """profile_time_offset, NaN (the default) meaning 0 when calibrating."""
+        off = float(self.p["profile_time_offset"])
+        return 0.0 if math.isnan(off) else off
+
+    @property
     def output_dir(self) -> Path:
-        d = self.p["output_dir"] or default_output_dir()
-        return Path(os.path.expanduser(d))
+        d = self.p["output_dir"]
+        return Path(os.path.expanduser(d)) if d else default_output_dir()
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
-        new = {}
-        for prm in params:
-            v = prm.value
-            if hasattr(v, "tolist"):
-                v = v.tolist()
-            if isinstance(v, tuple):
-                v = list(v)
-            if prm.name not in self.p:
-                continue
-            reason = validate_parameter(prm.name, v)
-            if reason:
-                return SetParametersResult(successful=False, reason=reason)
-            new[prm.name] = v
+        new, reason = changed_parameters(params, self.p, validate_parameter)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
         with self._lock:
             if "axis_names" in new:
                 self.capture.set_axis_names(new["axis_names"])
@@ -393,13 +228,8 @@ class CalibrationNode(Node):
 
     @safe_callback
     def _check_qos(self) -> None:
-        if self._closing:
-            return
-        for s in self._subs:
-            try:
-                s.check()
-            except Exception as exc:  # noqa: BLE001 - graph queries during shutdown
-                self.get_logger().debug(f"qos check failed: {exc}")
+        if not self._closing:
+            check_subscriptions(self, self._subs)
 
     # ------------------------------------------------------------------ data
     @safe_callback
@@ -431,7 +261,7 @@ class CalibrationNode(Node):
         with self._lock:
             self._received["encoder_samples"] += 1
             st = self.capture.add_encoder(js.stamp_ns, js.name, js.position,
-                                          self.p["profile_time_offset"])
+                                          self.time_offset_s)
         if st in ("rejected", "backwards", "conflict"):
             self.get_logger().warning(f"encoder sample refused: {self.capture.last_error}",
                                       throttle_duration_sec=5.0)
@@ -451,32 +281,13 @@ class CalibrationNode(Node):
 
     def _sync_counts(self) -> dict:
         """Synchronisation counts of the buffer (cached until it changes)."""
-        from ..core.sync import tool_positions
-
         key = (self.capture.profiles.n_profiles, len(self.capture.encoders),
-               self.p["profile_time_offset"], self.p["max_encoder_gap"])
+               self.time_offset_s, self.p["max_encoder_gap"])
         if self._sync_cache is not None and (
                 self._sync_cache[0] == key
                 or (self.capture.capturing and time.monotonic() - self._sync_cache[2] < 2.0)):
             return self._sync_cache[1]  # unchanged, or recomputed < 2 s ago while capturing
-        out = {"profiles_synchronised": 0, "points_synchronised": 0, "outside": 0, "gap": 0}
-        n_prof = key[0]
-        if n_prof and key[1]:
-            stamps = self.capture.profiles.stamps()
-            enc = self.capture.encoders
-            from ..core.types import EncoderTrack
-
-            track = EncoderTrack(enc.stamps(), enc.positions_m())
-            try:
-                r = tool_positions(stamps, track, offset_s=key[2], max_gap_s=key[3])
-                counts = np.array(self.capture.profiles._count, dtype=np.int64)
-                out = {"profiles_synchronised": r.n_ok,
-                       "points_synchronised": int(counts[r.ok].sum()),
-                       "outside": r.n_outside, "gap": r.n_gap}
-            except IabcError:
-                pass
-        elif n_prof:
-            out["outside"] = n_prof
+        out = sync_counts(self.capture, key[2], key[3])
         self._sync_cache = (key, out, time.monotonic())
         return out
 
@@ -533,8 +344,6 @@ class CalibrationNode(Node):
             self.get_logger().debug(f"status not published: {exc}")
 
     def _diagnostics(self, st: dict) -> Any:
-        from diagnostic_msgs.msg import DiagnosticArray
-
         level = "ok"
         msg = st["state"]
         drops = st["drops"]
@@ -651,10 +460,6 @@ class CalibrationNode(Node):
             reason = self._settings_reason()
             if reason:
                 return self._answer(response, False, reason)
-            try:
-                from ..app.calibrate import run_calibration
-            except ImportError as exc:
-                return self._answer(response, False, f"calibration is not available: {exc}")
             profiles, encoders = self.capture.frozen()
             params = dict(self.p)
             capture_bag = self._capture_bag
@@ -677,8 +482,6 @@ class CalibrationNode(Node):
 
     @safe_service
     def _srv_save(self, request: Any, response: Any) -> Any:
-        from ..io.bag import write_cell_bag
-
         with self._lock:
             if self.capture.empty:
                 return self._answer(response, False, "the buffer is empty: nothing to save")
@@ -688,7 +491,7 @@ class CalibrationNode(Node):
         try:
             scan = profiles.to_scan(topic=params["profile_topic"])
             track = encoders.to_track(topic=params["encoder_topic"])
-            out = self.output_dir / f"capture_{_utc_stamp()}"
+            out = self.output_dir / f"capture_{utc_stamp()}"
             write_cell_bag(out, scan, track, storage=params["capture_storage"],
                            profile_topic=params["profile_topic"],
                            encoder_topic=params["encoder_topic"],
@@ -710,88 +513,15 @@ class CalibrationNode(Node):
             self._progress["message"] = str(message)
         self.publish_status()
 
-    def _settings(self, params: dict) -> Any:
-        from ..app.settings import CalibrationSettings
-
-        return CalibrationSettings(
-            sphere_radius_mm=float(params["sphere_radius"]) * 1000.0,
-            sphere_center_mm=tuple(float(v) * 1000.0 for v in params["sphere_center"]),
-            emitter_z_mm=float(params["emitter_z"]) * 1000.0,
-            preset=params["preset"], max_points=int(params["max_points"]),
-            cv_folds=int(params["cv_folds"]), max_iterations=int(params["max_iterations"]),
-            seed=int(params["seed"]), workers=int(params["workers"]),
-            dask_scheduler=params["dask_scheduler"] or None,
-            residual=params["residual"], loss=params["loss"], method=params["method"],
-            time_offset_s=float(params["profile_time_offset"]),
-            estimate_time_offset=bool(params["estimate_time_offset"]))
-
-    def _source(self, params: dict, capture_bag: str | None) -> dict:
-        """What the calibration was computed from (calibration.yaml 'source')."""
-        return {"bags": [capture_bag] if capture_bag else [],
-                "profile_topic": params["profile_topic"],
-                "encoder_topic": params["encoder_topic"],
-                "axis_names": list(params["axis_names"])}
-
     def _run_job(self, profiles: Any, encoders: Any, params: dict, cancel: threading.Event,
                  capture_bag: str | None) -> None:
-        from ..app.calibrate import run_calibration, save_outcome
-        from ..core.sync import synchronise
-
-        t0 = time.monotonic()
-        result: dict = {"success": False}
-        state = "failed"
-        points = None
-        try:
-            self._on_progress("synchronise", 0.0, "synchronising the buffer")
-            scan = profiles.to_scan(topic=params["profile_topic"])
-            track = encoders.to_track(topic=params["encoder_topic"])
-            points = synchronise(scan, track, time_offset_s=params["profile_time_offset"],
-                                 max_encoder_gap_s=params["max_encoder_gap"])
-            if points.scan.n_profiles == 0:
-                raise SyncError(
-                    f"no profile overlaps the encoder record ({points.n_outside} outside, "
-                    f"{points.n_gap} in gaps > {params['max_encoder_gap']:g} s); check the "
-                    "encoder topic, the clocks and profile_time_offset")
-            if points.n_points == 0:
-                raise CalibrationError("the synchronised profiles contain no valid point")
-            if cancel.is_set():
-                raise Cancelled("cancelled")
-            outcome = run_calibration(points, self._settings(params),
-                                      progress=self._on_progress, cancel=cancel,
-                                      source=self._source(params, capture_bag))
-            if cancel.is_set():
-                raise Cancelled("cancelled")
-            out_root = Path(os.path.expanduser(params["output_dir"] or default_output_dir()))
-            out_dir = out_root / f"calibration_{_utc_stamp()}"
-            path = Path(save_outcome(outcome, out_dir))
-            self._link_latest(out_root, path)
-            state = "done"
-            result = {"success": True, "output_dir": str(path),
-                      "summary": getattr(outcome, "summary", None)}
-            with self._lock:
-                self._last_output = str(path)
-                self._retire_spooled()
-        except Cancelled:
-            state = "cancelled"
-            result = {"success": False, "error": "cancelled"}
-        except IabcError as exc:
-            result = {"success": False, "error": str(exc)}
-        except Exception as exc:  # noqa: BLE001 - report every failure, keep the node up
-            traceback.print_exc(file=sys.stderr)
-            result = {"success": False, "error": f"{type(exc).__name__}: {exc}"}
-        duration = time.monotonic() - t0
-        result.update({
-            "state": state, "duration_s": round(duration, 3),
-            "profiles": profiles.n_profiles, "points": profiles.n_points,
-            "encoder_samples": len(encoders),
-            "profiles_synchronised": None if points is None else points.scan.n_profiles,
-            "points_synchronised": None if points is None else points.n_points,
-            "outside": None if points is None else points.n_outside,
-            "gap": None if points is None else points.n_gap,
-            "capture_bag": capture_bag,
-            "finished": datetime.now(timezone.utc).isoformat(),
-        })
+        job = calibrate_capture(profiles, encoders, params, cancel=cancel,
+                                progress=self._on_progress, capture_bag=capture_bag)
+        state, result = job.state, job.result
         with self._lock:
+            if state == "done":
+                self._last_output = result["output_dir"]
+                self._retire_spooled()
             self._state = state
             self._running = False
             self._last_result = result
@@ -803,7 +533,7 @@ class CalibrationNode(Node):
             return
         log = self.get_logger()
         if state == "done":
-            log.info(f"calibration done in {duration:.1f} s: {result['output_dir']}")
+            log.info(f"calibration done in {result['duration_s']:.1f} s: {result['output_dir']}")
         else:
             log.warning(f"calibration {state}: {result.get('error')}")
         try:
@@ -811,8 +541,8 @@ class CalibrationNode(Node):
         except Exception as exc:  # noqa: BLE001
             log.warning(f"result not published: {exc}")
         self.publish_status(force=True)
-        if state == "done" and points is not None:
-            self._visualise_calibrated(points, Path(result["output_dir"]), params)
+        if state == "done" and job.points is not None:
+            self._visualise_calibrated(job.points, Path(result["output_dir"]), params)
 
     def _retire_spooled(self) -> None:
         """After a successful calibration: the calibrated part of the buffer leaves the
@@ -824,24 +554,8 @@ class CalibrationNode(Node):
             self.capture.respool(skip_profiles=frozen[1], skip_encoders=frozen[2])
         self._spool_recovered = None
 
-    @staticmethod
-    def _link_latest(root: Path, target: Path) -> None:
-        """``root/latest`` -> target, replaced atomically."""
-        link = root / "latest"
-        tmp = root / f".latest.{os.getpid()}.{threading.get_ident()}"
-        try:
-            if tmp.is_symlink() or tmp.exists():
-                tmp.unlink()
-            os.symlink(target.name, tmp)
-            os.replace(tmp, link)
-        except OSError:
-            pass
-
     # ------------------------------------------------------------------ visual check
     def _publish_visual(self, P_mm: np.ndarray, params: dict, what: str) -> None:
-        from ..calibration.fitting import fit_sphere
-        from visualization_msgs.msg import Marker
-
         good = np.isfinite(P_mm).all(axis=1)
         P = P_mm[good]
         if P.shape[0] < 4:
@@ -886,15 +600,12 @@ class CalibrationNode(Node):
 
     def _preview(self, preview: list) -> None:
         """Marker + cloud of the buffer with the preview hand-eye (no compensation)."""
-        from ..core.geometry import lds_to_workpiece
-        from ..core.sync import synchronise
-
         try:
             with self._lock:
                 profiles, encoders = self.capture.frozen()
                 params = dict(self.p)
             pts = synchronise(profiles.to_scan(), encoders.to_track(),
-                              time_offset_s=params["profile_time_offset"],
+                              time_offset_s=self.time_offset_s,
                               max_encoder_gap_s=params["max_encoder_gap"])
             P = lds_to_workpiece(pts.x_s, pts.z_s, pts.tool_position, _hand_eye_from_si(preview))
             self._publish_visual(P, params, "preview")
@@ -903,9 +614,6 @@ class CalibrationNode(Node):
 
     def _visualise_calibrated(self, points: Any, cal_dir: Path, params: dict) -> None:
         try:
-            from ..calibration.calibfile import load_calibration
-            from ..app.compensate import compensate_cell_points
-
             calib = load_calibration(cal_dir)
             P = compensate_cell_points(points, calib)
             self._publish_visual(np.asarray(P, dtype=float), params, "calibrated")

@@ -22,6 +22,9 @@ import numpy as np
 __all__ = [
     "ParamSpec",
     "declare_params",
+    "declare_settings",
+    "changed_parameters",
+    "check_subscriptions",
     "param_values",
     "run_node",
     "ros_context",
@@ -92,6 +95,48 @@ def declare_params(node: Any, specs: Sequence[ParamSpec]) -> None:
                                        read_only=s.read_only)
         default = list(s.default) if isinstance(s.default, tuple) else s.default
         node.declare_parameter(s.name, default, desc)
+
+
+def declare_settings(node: Any, specs: Sequence[Any], check: Callable[..., str | None],
+                     node_name: str) -> dict[str, Any]:
+    """Declare the node's parameters (the settings schema's options), read them, and refuse
+    to start on a bad value: ValueError with the reason (the node does not come up)."""
+    declare_params(node, specs)
+    values = param_values(node, specs)
+    for name, value in values.items():
+        reason = check(name, value, startup=True)
+        if reason:
+            raise ValueError(f"{node_name}: bad parameter: {reason}")
+    return values
+
+
+def changed_parameters(params: Sequence[Any], known: dict[str, Any],
+                       check: Callable[[str, Any], str | None]) -> tuple[dict[str, Any], str | None]:
+    """The values of an ``on_set_parameters`` call that concern the node (``known``), as
+    python values (arrays as lists), and the reason to refuse them (None = accept)."""
+    new = {}
+    for prm in params:
+        if prm.name not in known:
+            continue
+        v = prm.value
+        if hasattr(v, "tolist"):
+            v = v.tolist()
+        if isinstance(v, tuple):
+            v = list(v)
+        reason = check(prm.name, v)
+        if reason:
+            return {}, reason
+        new[prm.name] = v
+    return new, None
+
+
+def check_subscriptions(node: Any, subs: Sequence[Any]) -> None:
+    """Adapt the input subscriptions to the publishers on their topics (a timer calls it)."""
+    for s in subs:
+        try:
+            s.check()
+        except Exception as exc:  # noqa: BLE001 - graph queries during shutdown
+            node.get_logger().debug(f"qos check failed: {exc}")
 
 
 def param_values(node: Any, specs: Sequence[ParamSpec]) -> dict[str, Any]:

@@ -42,148 +42,49 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rcl_interfaces.msg import SetParametersResult
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
 
+from ..app.compensate import compensate_cell_points
+from ..app.settings import check_value, node_options
+from ..calibration.calibfile import load_calibration
+from ..compensation.compensate import warm_up_kernels
 from ..core.errors import CloudError, IabcError
-from ..io.units import PROFILE_UNITS_LIMIT_M
-from ..io.joints import AxisError, AxisMapper
-from ..live.metrics import LatencyStats, RateMeter
-from ..live.stream import default_context_profiles, StreamCompensator
 from ..io.cdr import encode_xyz_cloud
+from ..io.cloud import warm_up_kernels as warm_up_clouds
+from ..io.fastinput import EncoderDecoder, ProfileDecoder
+from ..io.joints import AxisError, AxisMapper
+from ..io.units import PROFILE_UNITS_LIMIT_M
+from ..live.metrics import LatencyStats, RateMeter
+from ..live.stream import StreamCompensator, default_context_profiles
 from .common import (
-    ParamSpec,
+    changed_parameters,
+    check_subscriptions,
+    declare_settings,
+    diagnostic_status,
+    json_string,
+    run_node,
     safe_callback,
     safe_service,
-    declare_params,
-    diagnostic_status,
-    is_finite,
-    json_string,
-    param_values,
-    run_node,
 )
-from ..io.fastinput import EncoderDecoder, ProfileDecoder
-from .qos import RELIABILITY_CHOICES, AdaptiveSubscription, DirectReader, output_qos, status_qos
+from .qos import AdaptiveSubscription, DirectReader, output_qos, status_qos
 
 __all__ = ["CompensationNode", "main", "PARAMS", "validate_parameter"]
 
 NODE_NAME = "iabc_compensation"
 
-PARAMS = [
-    ParamSpec("calibration", "",
-              "calibration directory (written by iabc calibrate / the calibration node); "
-              "empty = none yet (set it, or call ~/reload after setting it)"),
-    ParamSpec("output_topic", "/iabc/points",
-              "compensated clouds (sensor_msgs/PointCloud2, x y z float32 metres)",
-              read_only=True),
-    ParamSpec("workpiece_frame", "workpiece", "frame_id of the compensated clouds"),
-    ParamSpec("profile_topic", "/lds/profile",
-              "sensor_msgs/PointCloud2 laser profiles in the sensor frame (metres)",
-              read_only=True),
-    ParamSpec("encoder_topic", "/axes/joint_states",
-              "sensor_msgs/JointState axis positions (metres)", read_only=True),
-    ParamSpec("axis_names", ["x", "y", "z"], "joint names of the X, Y, Z axes",
-              "3 different names"),
-    ParamSpec("profile_time_offset", math.nan,
-              "seconds added to every profile stamp for the pose lookup; NaN (default) = "
-              "the calibration's time_offset_s", "NaN or finite, |offset| <= 10 s"),
-    ParamSpec("max_encoder_gap", 0.02,
-              "largest gap (s) between the two encoder samples bracketing a profile", "> 0"),
-    ParamSpec("use_error_model", True,
-              "true: the final hand-eye + the error model (IABC); false: the final hand-eye "
-              "only (also ~/set_error_model)"),
-    ParamSpec("traditional", False,
-              "true: the iteration-0 (traditional) hand-eye without error model, like "
-              "iabc compensate --traditional (overrides use_error_model)"),
-    ParamSpec("threads", 2,
-              "threads for the normals and the model lookup of each batch (the compiled "
-              "kernels release the GIL: 2 threads ~1.7x on 2 cores; the clouds do not depend "
-              "on it)", ">= 1"),
-    ParamSpec("exact_model", False,
-              "true: predict with the error model itself instead of its tabulation "
-              "(error_table.npz, the fast default; see docs/PERFORMANCE.md)"),
-    ParamSpec("normals", "",
-              "normal estimation for the error model: organised | organised-2d | open3d; "
-              "empty = the library default (organised)", "'' | organised | organised-2d | open3d"),
-    ParamSpec("context_profiles", -1,
-              "neighbouring profiles on each side needed by the normals; -1 = the organised "
-              "normals' half window (2)", ">= -1", read_only=True),
-    ParamSpec("flush_timeout", 0.5,
-              "seconds without profiles or encoders after which the profiles the encoder "
-              "samples cover are decided and, if none waits for a later encoder sample, "
-              "the scan is finished like the end of an offline scan", "> 0"),
-    ParamSpec("encoder_wait", 10.0,
-              "seconds without input after which profiles newer than the last encoder "
-              "sample stop waiting for it (dropped and counted as outside, like offline) and "
-              "the scan is finished; 0 = wait until encoder samples come, ~/flush, a new "
-              "scan or max_pending_profiles", ">= 0"),
-    ParamSpec("max_block_profiles", 200, "profiles compensated together at most", ">= 1"),
-    ParamSpec("max_backlog_profiles", 5000,
-              "profiles waiting for compensation beyond which the oldest are not published "
-              "(counted as overload drops)", ">= 1"),
-    ParamSpec("max_pending_profiles", 20_000,
-              "profiles waiting for an encoder sample newer than their stamp beyond which "
-              "the oldest are decided without one (dropped and counted as outside / gap): "
-              "bounds the memory when the encoder stream stalls or lags", ">= 1",
-              read_only=True),
-    ParamSpec("max_latency", 2.0,
-              "seconds: a profile whose cloud would be published later than this after it "
-              "arrived is not computed (overload drop; it still serves as a neighbour); "
-              "0 = no limit (e.g. to play a bag faster than real time)", ">= 0"),
-    ParamSpec("max_age", 0.0,
-              "seconds: a profile whose header stamp is older than the node clock minus "
-              "this when its turn comes is not computed (stale drop; it still serves as a "
-              "neighbour). Needs stamps on the node's clock: synchronised clocks live, "
-              "use_sim_time:=true with a bag played with --clock. 0 (default) = off", ">= 0"),
-    ParamSpec("qos_reliability", "auto",
-              "input QoS: auto (RELIABLE, BEST_EFFORT while a best-effort publisher is on "
-              "the topic), reliable, best_effort", "auto | reliable | best_effort",
-              read_only=True),
-    ParamSpec("qos_depth", 10_000,
-              "input queue depth of both topics (messages); 1000 gives a much lower latency "
-              "under overload but loses encoder samples when a bag is played with iabc play "
-              "--fast (docs/RELIABILITY.md)", ">= 10", read_only=True),
-    ParamSpec("output_depth", 1000, "output queue depth (messages)", ">= 1", read_only=True),
-    ParamSpec("status_rate", 1.0, "~/status and /diagnostics rate (Hz)", "> 0",
-              read_only=True),
-]
-
-_CHOICES = {"normals": ("", "organised", "organised-2d", "open3d"), "qos_reliability": RELIABILITY_CHOICES}
-_INTS = {"context_profiles": -1, "max_block_profiles": 1, "max_backlog_profiles": 1,
-         "qos_depth": 10, "output_depth": 1, "max_pending_profiles": 1, "threads": 1}
+#: the node's parameters: the compensation node's part of the settings schema
+PARAMS = node_options("compensation")
 
 
 def validate_parameter(name: str, value: Any) -> str | None:
     """None if acceptable, else the reason."""
-    if name in _CHOICES:
-        if value not in _CHOICES[name]:
-            return f"{name} must be one of {', '.join(repr(c) for c in _CHOICES[name])}"
-    elif name in _INTS:
-        if isinstance(value, bool) or not isinstance(value, int) or value < _INTS[name]:
-            return f"{name} must be an integer >= {_INTS[name]}, got {value!r}"
-    elif name == "axis_names":
-        try:
-            AxisMapper(list(value))
-        except AxisError as exc:
-            return str(exc)
-    elif name == "profile_time_offset":
-        try:
-            v = float(value)
-        except (TypeError, ValueError):
-            return "profile_time_offset must be a number of seconds (or NaN)"
-        if not math.isnan(v) and (not math.isfinite(v) or abs(v) > 10.0):
-            return f"profile_time_offset must be NaN or within ±10 s, got {value!r}"
-    elif name in ("max_latency", "max_age", "encoder_wait"):
-        if not is_finite(value) or value < 0:
-            return f"{name} must be >= 0 s (0 = off), got {value!r}"
-    elif name in ("max_encoder_gap", "flush_timeout", "status_rate"):
-        if not is_finite(value) or not value > 0:
-            return f"{name} must be > 0, got {value!r}"
-    elif name == "workpiece_frame":
-        if not isinstance(value, str) or not value:
-            return "workpiece_frame must be a non-empty string"
-    return None
+    return check_value(name, value)
 
 
 @dataclass(frozen=True)
@@ -209,12 +110,7 @@ class CompensationNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare_params(self, PARAMS)
-        self.p = param_values(self, PARAMS)
-        for name, value in self.p.items():
-            reason = validate_parameter(name, value)
-            if reason:
-                raise ValueError(f"{NODE_NAME}: bad parameter: {reason}")
+        self.p = declare_settings(self, PARAMS, check_value, NODE_NAME)
         self._lock = threading.RLock()
         self._active: _Active | None = None
         self._load_error: str | None = None
@@ -254,11 +150,6 @@ class CompensationNode(Node):
                                       "are counted as dropped until one is loaded")
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import JointState, PointCloud2
-        from std_msgs.msg import String
-        from std_srvs.srv import SetBool, Trigger
-
         self._srv_group = MutuallyExclusiveCallbackGroup()
         self._timer_group = MutuallyExclusiveCallbackGroup()
         self._pub_points = self.create_publisher(PointCloud2, self.p["output_topic"],
@@ -266,11 +157,7 @@ class CompensationNode(Node):
         self._pub_status = self.create_publisher(String, "~/status", status_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", status_qos())
         # compile the compensation's kernels before the first scan arrives (Numba; cached on disk)
-        from ..compensation.compensate import warm_up_kernels
-
-        from ..live.stream import warm_up_kernels as warm_up_stream
-
-        t_jit = warm_up_kernels() + warm_up_stream()
+        t_jit = warm_up_kernels() + warm_up_clouds()
         if t_jit > 1.0:
             self.get_logger().info(f"compensation kernels compiled in {t_jit:.1f} s (cached from now on)")
         # inputs are taken by their own thread, not the executor (see DirectReader)
@@ -307,8 +194,6 @@ class CompensationNode(Node):
     # ------------------------------------------------------------------ calibration
     def _load(self, path: str, params: dict | None = None) -> _Active:
         """Load a calibration completely (model verified) into a new _Active."""
-        from ..calibration.calibfile import load_calibration
-
         p = self.p if params is None else params
         calib = load_calibration(Path(path).expanduser())
         return _Active(calib, bool(p["use_error_model"]), p["normals"] or None, str(path),
@@ -329,25 +214,15 @@ class CompensationNode(Node):
         act = self._active  # read once: the whole block uses one calibration
         if act is None:
             return np.full((points.n_points, 3), np.nan)
-        from ..app.compensate import compensate_cell_points
-
         return compensate_cell_points(points, act.calibration, traditional=act.traditional,
                                       normals=act.normals, use_error_model=act.use_model,
                                       exact_model=bool(self.p.get("exact_model", False)),
                                       threads=max(int(self.p.get("threads", 1) or 1), 1))
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
-        new = {}
-        for prm in params:
-            if prm.name not in self.p:
-                continue
-            v = prm.value
-            if hasattr(v, "tolist"):
-                v = v.tolist()
-            reason = validate_parameter(prm.name, v)
-            if reason:
-                return SetParametersResult(successful=False, reason=reason)
-            new[prm.name] = v
+        new, reason = changed_parameters(params, self.p, validate_parameter)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
         act = self._active
         if "calibration" in new and new["calibration"] != self.p["calibration"]:
             if new["calibration"]:
@@ -539,13 +414,8 @@ class CompensationNode(Node):
     # ------------------------------------------------------------------ status
     @safe_callback
     def _check_qos(self) -> None:
-        if self._closing:
-            return
-        for s in self._subs:
-            try:
-                s.check()
-            except Exception as exc:  # noqa: BLE001
-                self.get_logger().debug(f"qos check failed: {exc}")
+        if not self._closing:
+            check_subscriptions(self, self._subs)
 
     def status(self) -> dict:
         act = self._active
@@ -590,8 +460,6 @@ class CompensationNode(Node):
     def publish_status(self) -> None:
         if self._closing:
             return
-        from diagnostic_msgs.msg import DiagnosticArray
-
         st = self.status()
         level, msg = "ok", (f"{st['output_rate_hz']:.0f} clouds/s, latency p95 "
                             f"{st['latency']['p95_ms']} ms")

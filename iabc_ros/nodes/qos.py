@@ -36,8 +36,9 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
+from ..app.settings import RELIABILITY_CHOICES
+
 __all__ = [
-    "RELIABILITY_CHOICES",
     "DirectReader",
     "input_qos",
     "status_qos",
@@ -47,8 +48,6 @@ __all__ = [
     "publishers_reliability",
     "AdaptiveSubscription",
 ]
-
-RELIABILITY_CHOICES = ("auto", "reliable", "best_effort")
 
 
 def input_qos(reliable: bool, depth: int) -> QoSProfile:

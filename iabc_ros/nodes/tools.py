@@ -14,7 +14,8 @@ is false, 3 if the service is not available / does not answer within ``--timeout
 ``echo`` prints each std_msgs/String ``data`` on its own line (the nodes' status and
 result JSON); exit 3 when nothing arrives within ``--timeout``.
 
-Each handler is ``handler(args, progress) -> int`` (mounted by :mod:`iabc_ros.cli.main`).
+Each handler is ``handler(args, progress) -> int``; their arguments are defined in
+:mod:`iabc_ros.cli.parser`, which imports this module (and rclpy) only when one runs.
 """
 
 from __future__ import annotations
@@ -25,9 +26,9 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-__all__ = ["add_ros_subcommands", "cmd_play", "cmd_call", "cmd_echo", "cmd_status", "main"]
+__all__ = ["cmd_play", "cmd_call", "cmd_echo", "cmd_status"]
 
 EXIT_FALSE = 1
 EXIT_TIMEOUT = 3
@@ -278,15 +279,6 @@ _SERVICE_TYPES = {
 }
 
 
-def _parse_bool(text: str) -> bool:
-    t = text.strip().lower()
-    if t in ("true", "1", "yes", "on"):
-        return True
-    if t in ("false", "0", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-
-
 def cmd_call(args: argparse.Namespace, progress: Any = None) -> int:
     """Call a Trigger / SetBool service; print the response as JSON."""
     stype = args.type
@@ -410,83 +402,3 @@ def cmd_status(args: argparse.Namespace, progress: Any = None) -> int:
             return 0
         finally:
             node.destroy_node()
-
-
-# --------------------------------------------------------------------------- parser
-
-
-def add_ros_subcommands(sub: Any) -> None:
-    """Add play / call / echo / status to the ``iabc`` subparsers."""
-    p = sub.add_parser("play", help="play a rosbag2 onto its topics (rclpy)",
-                       description="Publish the messages of a rosbag2 (sqlite3 or mcap) with "
-                                   "their recorded header stamps, at the recorded rate (or "
-                                   "--rate X, or --fast), RELIABLE with a deep queue, after "
-                                   "waiting for subscribers.")
-    p.add_argument("bag", type=Path, help="bag directory or .mcap/.db3 file")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--rate", type=float, default=None, help="playback speed factor (default 1)")
-    g.add_argument("--fast", action="store_true", help="as fast as the subscribers take it")
-    p.add_argument("--topics", nargs="+", default=None, metavar="T",
-                   help="only these topics (default: every topic with an rclpy type)")
-    p.add_argument("--loop", action="store_true", help="play again and again (SIGINT stops)")
-    p.add_argument("--wait-subscribers", type=float, default=10.0, metavar="S",
-                   help="wait up to S seconds for a subscriber on every topic (default "
-                        "%(default)s; 0 = do not wait)")
-    p.add_argument("--settle", type=float, default=1.0, metavar="S",
-                   help="seconds to wait after the subscribers are matched, so that their "
-                        "side of the match completes too (default %(default)s)")
-    p.add_argument("--qos-depth", type=int, default=1000, help="publisher queue depth")
-    p.add_argument("--best-effort", action="store_true",
-                   help="publish BEST_EFFORT (like many sensor drivers) instead of RELIABLE")
-    p.add_argument("--ack-timeout", type=float, default=300.0, metavar="S",
-                   help="at the end, wait up to S seconds until the subscribers acknowledged "
-                        "every message (exit 1 if not; default %(default)s)")
-    p.add_argument("--ack-every", type=int, default=0, metavar="N",
-                   help="wait for the subscribers' acknowledgements every N messages "
-                        "(slow flow control; default 0 = only at the end)")
-    p.add_argument("--quiet-play", action="store_true", help=argparse.SUPPRESS)
-    p.set_defaults(func=cmd_play)
-
-    p = sub.add_parser("call", help="call a std_srvs Trigger / SetBool service (rclpy)",
-                       description="Call a service and print the response as JSON; exit 0 "
-                                   "if success is true, 1 if false, 3 on timeout.")
-    p.add_argument("service", help="e.g. /iabc_calibration/calibrate")
-    p.add_argument("type", nargs="?", default=None,
-                   help="trigger (default) | setbool | std_srvs/srv/Trigger | "
-                        "std_srvs/srv/SetBool")
-    p.add_argument("--data", type=_parse_bool, default=None, metavar="true|false",
-                   help="SetBool request data")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S")
-    p.set_defaults(func=cmd_call)
-
-    p = sub.add_parser("echo", help="print std_msgs/String messages of a topic (rclpy)",
-                       description="Print the data of std_msgs/String messages (the nodes' "
-                                   "status and result JSON), one per line. Transient-local "
-                                   "topics (~/result) deliver their last message.")
-    p.add_argument("topic")
-    p.add_argument("--once", action="store_true", help="exit after the first message")
-    p.add_argument("--count", type=int, default=None, help="exit after N messages")
-    p.add_argument("--match", default=None, metavar="TEXT",
-                   help="only messages containing TEXT")
-    p.add_argument("--timeout", type=float, default=0.0, metavar="S",
-                   help="give up after S seconds (exit 3 if nothing arrived); 0 = no limit")
-    p.set_defaults(func=cmd_echo)
-
-    p = sub.add_parser("status", help="print one ~/status message of a node (rclpy)")
-    p.add_argument("node", nargs="?", default="iabc_calibration",
-                   help="iabc_calibration (default) or iabc_compensation")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S")
-    p.set_defaults(func=cmd_status)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Standalone entry (``python -m iabc_ros.nodes.tools play ...``)."""
-    ap = argparse.ArgumentParser(prog="iabc")
-    sub = ap.add_subparsers(dest="command", required=True)
-    add_ros_subcommands(sub)
-    args = ap.parse_args(argv)
-    return int(args.func(args, None) or 0)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

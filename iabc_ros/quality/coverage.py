@@ -42,7 +42,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..calibration.features import sphere_features_targets
+from ..calibration.features import FEATURE_NAMES, sphere_features_targets
 from ..calibration.kernel1 import solve_hand_eye
 from ..core.errors import CalibrationError
 from ..core.types import HandEye
@@ -55,7 +55,6 @@ __all__ = [
     "plot_coverage",
 ]
 
-FEATURE_LABELS = ("x_s", "d_SZ", "α", "β")
 
 
 @dataclass
@@ -227,7 +226,7 @@ def coverage_report(X: np.ndarray, config: CoverageConfig | None = None, *, n_po
                            "is the sphere in view, the radius right, the encoder synchronised?")
         if Xv.shape[0] == 0:
             return rep
-    names = ("x_s", "d_sz", "alpha", "beta")
+    names = FEATURE_NAMES
     q = cfg.quantile
     rep.spans = {k: (float(Xv[:, i].min()), float(Xv[:, i].max())) for i, k in enumerate(names)}
     qs = np.quantile(Xv, [q, 1.0 - q], axis=0)

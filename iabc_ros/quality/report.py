@@ -43,18 +43,28 @@ import numpy as np
 import yaml
 
 from ..calibration.calibfile import CALIBRATION_YAML, LEADERBOARD_FILE, load_calibration
-from ..calibration.features import FEATURE_NAMES, sphere_features_targets
+from ..calibration.features import (
+    FEATURE_LABELS,
+    FEATURE_NAMES,
+    FEATURE_UNITS,
+    sphere_features_targets,
+)
+from ..calibration.leaderboard import family_summary, read_leaderboard
 from ..core.errors import CalibrationFileError
 from ..core.fsutil import atomic_write_text
 from .coverage import coverage_report, plot_coverage
 from .pdp import partial_dependence_2d, partial_dependence_ice
-from .residuals import RESIDUALS_FILE, Residuals, _subsample, compute_residuals, load_residuals
+from .residuals import (
+    RESIDUALS_FILE,
+    Residuals,
+    _subsample,
+    compute_residuals,
+    load_residuals,
+)
 
 __all__ = [
     "REPORT_HTML",
     "REPORT_DIR",
-    "read_leaderboard",
-    "family_summary",
     "write_report",
 ]
 
@@ -62,7 +72,6 @@ REPORT_HTML = "report.html"
 REPORT_DIR = "report"
 
 FEATURE_TEX = (r"$x_s$", r"$d_{SZ}$", r"$\alpha$", r"$\beta$")
-FEATURE_UNIT = ("mm", "mm", "rad", "rad")
 TARGET_TEX = (r"$\Delta x_s$", r"$\Delta z_s$")
 _UM = "\u00b5m"
 
@@ -70,65 +79,12 @@ Progress = Callable[[str, float, str], None]
 
 
 # ======================================================================================
-# leaderboard.csv
-# ======================================================================================
-def _float(v) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
-def read_leaderboard(path: "str | os.PathLike") -> list[dict]:
-    """Rows of ``leaderboard.csv`` (as written by :func:`iabc_ros.calibration.automl.write_leaderboard_csv`);
-    lengths converted to mm whatever the file's unit suffix (``_m`` / ``_mm``)."""
-    with open(path, encoding="utf-8", newline="") as f:
-        rows = list(csv.DictReader(f))
-    out = []
-    for r in rows:
-        d: dict[str, Any] = {"rank": int(_float(r.get("rank")) or 0) if r.get("rank") else 0,
-                             "name": r.get("name", ""), "family": r.get("family", "") or "?",
-                             "note": r.get("note", ""), "params": r.get("params", "")}
-        for base in ("mean_rmse", "std_rmse", "mean_regression_rmse"):
-            if f"{base}_m" in r:
-                d[base] = _float(r[f"{base}_m"]) * 1e3
-            elif f"{base}_mm" in r:
-                d[base] = _float(r[f"{base}_mm"])
-            else:
-                d[base] = math.nan
-        for k in ("fit_time_s", "score_time_s"):
-            d[k] = _float(r.get(k))
-        d["raw"] = r
-        out.append(d)
-    if out and all(d["rank"] for d in out):
-        out.sort(key=lambda d: d["rank"])
-    return out
-
-
-def family_summary(rows: list[dict]) -> list[dict]:
-    """Per model family: n candidates, n failed, best and median mean-CV RMSE (mm), best name;
-    sorted by best RMSE."""
-    fam: dict[str, list[dict]] = {}
-    for r in rows:
-        fam.setdefault(r["family"], []).append(r)
-    out = []
-    for f, rs in fam.items():
-        v = np.array([r["mean_rmse"] for r in rs], dtype=np.float64)
-        ok = np.isfinite(v)
-        best = rs[int(np.nanargmin(np.where(ok, v, np.nan)))] if ok.any() else None
-        out.append({"family": f, "n": len(rs), "n_failed": int((~ok).sum()),
-                    "best_rmse": float(v[ok].min()) if ok.any() else math.nan,
-                    "median_rmse": float(np.median(v[ok])) if ok.any() else math.nan,
-                    "best_name": best["name"] if best else ""})
-    out.sort(key=lambda d: (not math.isfinite(d["best_rmse"]), d["best_rmse"]))
-    return out
-
-
-# ======================================================================================
 # Figures (matplotlib's object API with the Agg canvas: no pyplot, thread-safe)
 # ======================================================================================
 def _figure(w: float, h: float, layout: str | None = "constrained"):
-    from matplotlib.figure import Figure  # deferred: matplotlib is heavy, the report's only user
+    from matplotlib.figure import (
+        Figure,  # deferred: matplotlib is heavy, the report's only user
+    )
 
     return Figure(figsize=(w, h), layout=layout)
 
@@ -290,7 +246,7 @@ def _fig_pdp(pd: list[dict]) -> bytes:
             y0, y1 = ax.get_ylim()
             ax.vlines(d["deciles"], y0, y0 + 0.04 * (y1 - y0), color="k", lw=0.8)
             ax.set_ylim(y0, y1)
-            ax.set_xlabel(f"{FEATURE_TEX[j]} [{FEATURE_UNIT[j]}]")
+            ax.set_xlabel(f"{FEATURE_TEX[j]} [{FEATURE_UNITS[j]}]")
             if j == 0:
                 ax.set_ylabel(f"{TARGET_TEX[t]} [{_UM}]")
             ax.set_title(f"({'abcdefgh'[4 * t + j]}) {TARGET_TEX[t]} vs {FEATURE_TEX[j]}", fontsize=10)
@@ -314,8 +270,8 @@ def _fig_pdp2(pd2: list[dict], t: int) -> bytes:
         ax.contour(d["grid_i"], d["grid_j"], Z, levels=7, colors="k", linewidths=0.4)
         cb = fig.colorbar(cs, ax=ax)
         cb.set_label(f"{TARGET_TEX[t]} [{_UM}]")
-        ax.set_xlabel(f"{FEATURE_TEX[i]} [{FEATURE_UNIT[i]}]")
-        ax.set_ylabel(f"{FEATURE_TEX[j]} [{FEATURE_UNIT[j]}]")
+        ax.set_xlabel(f"{FEATURE_TEX[i]} [{FEATURE_UNITS[i]}]")
+        ax.set_ylabel(f"{FEATURE_TEX[j]} [{FEATURE_UNITS[j]}]")
         ax.set_title(f"({'abcdef'[k]}) {FEATURE_TEX[i]} × {FEATURE_TEX[j]}", fontsize=10)
     fig.suptitle(f"Two-feature partial dependence of {TARGET_TEX[t]} (cf. paper Fig. {11 + t})")
     return _png(fig)
@@ -445,7 +401,7 @@ def _leaderboard_tables(fams, rows, top) -> str:
 def _ranges_table(doc: dict) -> str:
     tr = _get(doc, "error_model.trained_ranges") or {}
     out = ['<table><tr><th class="l">feature</th><th>min</th><th>max</th></tr>']
-    for name, tex, unit in zip(FEATURE_NAMES, ("x_s", "d_SZ", "α", "β"), FEATURE_UNIT):
+    for name, tex, unit in zip(FEATURE_NAMES, FEATURE_LABELS, FEATURE_UNITS):
         r = tr.get(name) or {}
         if unit == "mm":
             lo = _num(r.get("min_m"), f"error_model.trained_ranges.{name}.min_m", 1e3, "{:.3f}", "mm")

@@ -257,7 +257,6 @@ def bundled_scenarios(seed: int = 0, **kw: Any) -> list[Scenario]:
             + verification_scenarios(seed, **kw))
 
 
-
 # =========================================================================== planned paths
 
 
@@ -380,7 +379,6 @@ def artifacts_from_truth(d: dict[str, Any]) -> dict[str, Artifact]:
             art = _artifact_from_description(a)
             out[art.name] = art
     return out
-
 
 
 # =========================================================================== writing

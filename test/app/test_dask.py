@@ -17,7 +17,7 @@ import pytest
 distributed = pytest.importorskip("distributed")
 
 from iabc_ros import sim
-from iabc_ros.calibration.automl import run_automl  # noqa: E402
+from iabc_ros.calibration.automl import run_automl
 from iabc_ros.calibration.features import sphere_features_targets  # noqa: E402
 from iabc_ros.calibration.iabc import make_sphere_scorer  # noqa: E402
 from iabc_ros.app.calibrate import _dask_automl

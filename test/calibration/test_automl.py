@@ -18,7 +18,9 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import PolynomialFeatures
 
 from iabc_ros.calibration import automl
-from iabc_ros.calibration.automl import Candidate, RayConstrainedRegressor, make_folds, run_automl
+from iabc_ros.calibration.candidates import Candidate, get_preset, paper_candidates
+from iabc_ros.calibration.estimators import RayConstrainedRegressor
+from iabc_ros.calibration.automl import make_folds, run_automl
 from iabc_ros.sim.errorfield import DefaultField
 from iabc_ros.core.errors import CalibrationError, Cancelled
 from iabc_ros.calibration.fitting import fit_sphere
@@ -129,7 +131,7 @@ def _key(res):
 
 # ---------------------------------------------------------------------------------------
 def test_paper_preset_is_the_108_candidate_grid():
-    cands = automl.get_preset("paper")
+    cands = get_preset("paper")
     assert len(cands) == 108
     assert len({c.name for c in cands}) == 108
     assert Counter(c.family for c in cands) == {"linear": 24, "elasticnet": 36, "svr": 4,
@@ -179,12 +181,12 @@ def test_paper_preset_is_the_108_candidate_grid():
 
 
 def test_presets_and_errors():
-    fast = automl.get_preset("fast")
+    fast = get_preset("fast")
     assert 1 <= len(fast) <= 4 and all(isinstance(c.make(), RayConstrainedRegressor) for c in fast)
     with pytest.raises(ValueError, match="unknown AutoML preset"):
-        automl.get_preset("slow")
+        get_preset("slow")
     with pytest.raises(ValueError, match="duplicate"):
-        automl.get_preset(_cheap_preset() + _cheap_preset()[:1])
+        get_preset(_cheap_preset() + _cheap_preset()[:1])
 
 
 def test_fast_preset_on_sphere_scan_reduces_rmse_and_is_deterministic(scan):
@@ -196,7 +198,7 @@ def test_fast_preset_on_sphere_scan_reduces_rmse_and_is_deterministic(scan):
     assert baseline > 0.010 and perfect < 1e-9  # the field is tens of um; targets are exact
     calls = []
     res = run_automl(X, Y, scorer, preset="fast", seed=7, progress=lambda f, m: calls.append((f, m)))
-    k = len(automl.get_preset("fast")) * 3
+    k = len(get_preset("fast")) * 3
     assert len(calls) == k + 1 and calls[-1][0] == 1.0
     assert [f for f, _ in calls] == sorted(f for f, _ in calls)
     assert scorer.calls == k + 2  # + the two reference calls above
@@ -573,7 +575,7 @@ def test_declared_structural_duplicates_are_not_fitted_by_halving(scan):
 def test_paper_grid_declared_duplicates_are_bitwise_duplicates(scan):
     """The paper grid's ``same_as`` declarations (degree-1 interaction_only; HGBM bias column)
     hold: identical predictions, bit for bit, on a sphere scan."""
-    cands = {c.name: c for c in automl.paper_candidates()}
+    cands = {c.name: c for c in paper_candidates()}
     decl = {n: c.same_as for n, c in cands.items() if c.same_as}
     assert len(decl) == 31 and sum(n.startswith("hgbm") for n in decl) == 21
     names = list(cands)

@@ -15,9 +15,11 @@ from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.linear_model import LinearRegression
 
 from iabc_ros.calibration import calibfile
-from iabc_ros.calibration.automl import RayConstrainedRegressor, run_automl, Candidate
-from iabc_ros.calibration.calibfile import (Calibration, ErrorModelInfo, IterationRecord, SourceInfo,
-                                feature_ranges, load_calibration, save_calibration)
+from iabc_ros.calibration.estimators import RayConstrainedRegressor
+from iabc_ros.calibration.automl import run_automl
+from iabc_ros.calibration.candidates import Candidate
+from iabc_ros.calibration.calibfile import (Calibration, ErrorModelInfo, feature_ranges,
+    IterationRecord, load_calibration, save_calibration, SourceInfo)
 from iabc_ros.core.errors import CalibrationFileError
 from iabc_ros.core.types import HandEye
 

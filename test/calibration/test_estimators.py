@@ -9,7 +9,8 @@ from sklearn.base import clone
 from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
 
-from iabc_ros.calibration.automl import RayConstrainedRegressor, fast_candidates
+from iabc_ros.calibration.estimators import RayConstrainedRegressor
+from iabc_ros.calibration.candidates import fast_candidates
 from iabc_ros.sim.errorfield import DefaultField
 from iabc_ros.calibration.estimators import TrendBoostRegressor
 from test_automl import sphere_scan

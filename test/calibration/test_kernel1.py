@@ -8,7 +8,8 @@ from iabc_ros import sim
 from iabc_ros.sim.errorfield import NoError
 from iabc_ros.core.errors import CalibrationError
 from iabc_ros.core.geometry import euler_xyz_to_matrix, wrap_angle
-from iabc_ros.calibration.kernel1 import rotation_derivatives, solve_hand_eye
+from iabc_ros.calibration.kernel1_model import rotation_derivatives
+from iabc_ros.calibration.kernel1 import solve_hand_eye
 from iabc_ros.core.types import HandEye
 
 from synth_lds import HE_A, HE_B, HE_C, Plane, Sphere, calibration_scan, scan, sphere_path

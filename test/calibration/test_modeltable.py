@@ -12,9 +12,9 @@ import pytest
 import yaml
 from sklearn.linear_model import LinearRegression
 
-from iabc_ros.calibration.automl import RayConstrainedRegressor
-from iabc_ros.calibration.calibfile import (TABLE_FILE, Calibration, ErrorModelInfo, feature_ranges,
-                                load_calibration, save_calibration)
+from iabc_ros.calibration.estimators import RayConstrainedRegressor
+from iabc_ros.calibration.calibfile import (Calibration, ErrorModelInfo, feature_ranges,
+    load_calibration, save_calibration, TABLE_FILE)
 from iabc_ros.compensation.compensate import compensate_points
 from iabc_ros.core.errors import CalibrationFileError
 from iabc_ros.calibration.modeltable import ModelTable, TableError, tabulate_model, tabulation_error

@@ -17,7 +17,7 @@ from sklearn.ensemble import HistGradientBoostingRegressor
 from threadpoolctl import threadpool_limits
 
 from iabc_ros import sim
-from iabc_ros.calibration import timeoffset
+from iabc_ros.calibration import kernel1
 from iabc_ros.compensation.compensate import compensate_points
 from iabc_ros.sim.errorfield import NoError
 from iabc_ros.core.errors import CalibrationError
@@ -25,8 +25,9 @@ from iabc_ros.calibration.iabc import IabcConfig, run_iabc
 from iabc_ros.calibration.kernel1 import _multiple_correlation, solve_hand_eye
 from iabc_ros.core.sync import synchronise
 from iabc_ros.core.sync import central_velocity, interpolate_positions, tool_positions
-from iabc_ros.calibration.timeoffset import (PointMotion, check_observability, solve_hand_eye_time_offset,
-                                 tool_velocity, velocity_from_positions)
+from iabc_ros.calibration.timeoffset import (PointMotion, solve_hand_eye_time_offset,
+    tool_velocity, velocity_from_positions)
+from iabc_ros.calibration.motion import check_observability
 from iabc_ros.core.types import EncoderTrack
 from iabc_ros.quality.verify import parse_artifact, verify_points
 
@@ -299,7 +300,7 @@ def test_kernel1_jacobian_check_catches_an_offset_correlated_with_translation(mo
     translation columns → multiple correlation ≈ 1 → not observable, six-parameter result."""
     pts, m, truth, sc = cell(0.0)
     c, r = sc.scene[0].center, sc.scene[0].radius
-    monkeypatch.setattr(timeoffset, "check_observability", lambda v, **kw: (True, ""))
+    monkeypatch.setattr(kernel1, "check_observability", lambda v, **kw: (True, ""))
     v = np.tile([0.0, 20.0, 0.0], (pts.n_points, 1))
     res = solve_hand_eye(pts.x_s, pts.z_s, pts.tool_position, radius=r, center=c, tool_velocity=v,
                          estimate_time_offset=True)

@@ -9,7 +9,7 @@ import re
 import pytest
 
 from iabc_ros.io.bag import read_cell_bag
-from iabc_ros.cli.main import main
+from iabc_ros.cli.parser import main
 from iabc_ros.core.errors import IabcError, SyncError
 from iabc_ros.app.inputs import load_cell_points
 

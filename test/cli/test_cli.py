@@ -10,7 +10,7 @@ from rosbags.rosbag2 import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from iabc_ros.io.bag import write_cell_bag
-from iabc_ros.cli.main import build_parser, main
+from iabc_ros.cli.parser import build_parser, main
 from iabc_ros.sim.errorfield import NoError
 from iabc_ros.sim.scenarios import calibration_scenario, verification_scenarios
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import pytest
 
-from iabc_ros.cli.main import main
-from iabc_ros.cli.commands import bundled_bags_dir, format_demo_table, run_demo
+from iabc_ros.cli.parser import main
+from iabc_ros.cli.demo import bundled_bags_dir, format_demo_table, run_demo
 
 
 @pytest.fixture(scope="module")

@@ -7,22 +7,23 @@ import argparse
 import pytest
 
 from iabc_ros.cli import plan as planning
+from iabc_ros.cli.parser import add_plan_arguments
 from iabc_ros.plan.planning import PlanningError, load_waypoints
 
 
 def test_cli_plan_path(tmp_path, capsys):
     ap = argparse.ArgumentParser()
-    planning.add_arguments(ap)
+    add_plan_arguments(ap)
     out = tmp_path / "plan"
     args = ap.parse_args(["--sphere-radius", "0.0099969", "--translation", "0.002", "-0.001", "-0.130",
                           "--angles", "0", "0", "0", "--layers", "5", "5", "--out", str(out), "--check"])
     stages = []
-    assert planning.run(args, lambda s, f, m: stages.append(s)) == 0
+    assert planning.cmd_plan_path(args, lambda s, f, m: stages.append(s)) == 0
     text = capsys.readouterr().out
     assert "verdict: OK" in text and "planning" in stages
     assert (out / "calibration_path.ngc").is_file()
     wp = load_waypoints(out / "calibration_path.csv")
     assert wp.n_sweeps == 25
     with pytest.raises(PlanningError, match="looks wrong"):
-        planning.run(ap.parse_args(["--sphere-radius", "9.9969", "--translation", "0", "0", "-0.13",
+        planning.cmd_plan_path(ap.parse_args(["--sphere-radius", "9.9969", "--translation", "0", "0", "-0.13",
                                     "--out", str(tmp_path / "x")]))

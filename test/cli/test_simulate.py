@@ -5,7 +5,8 @@ import argparse
 import numpy as np
 import pytest
 
-from iabc_ros.cli.simulate import add_simulate_arguments, run_simulate
+from iabc_ros.cli.parser import add_simulate_arguments
+from iabc_ros.cli.simulate import cmd_simulate as run_simulate
 from iabc_ros.sim import SimulationError, load_truth
 
 

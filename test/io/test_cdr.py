@@ -50,6 +50,7 @@ def test_rclpy_serialized_joint_state_with_empty_velocity(tmp_path):
                                np.column_stack([np.full(30, 100.0), np.full(30, 200.0),
                                                 50 + 0.01 * k]), atol=1e-9)
 
+
 def test_joint_state_decoder_big_endian_and_velocity():
     m = T[JS](header=header(EPOCH + 3, "f"), name=["a", "bb"], position=np.array([1.5, -2.0]),
               velocity=np.array([0.25]), effort=np.array([7.0, 8.0, 9.0]))

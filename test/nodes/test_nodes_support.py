@@ -242,8 +242,10 @@ def offline_calibrate(bag, out, radius: float, solve: list[str]):
     the HTML report the command adds)."""
     from threadpoolctl import threadpool_limits
 
-    from iabc_ros.cli.main import build_parser
-    from iabc_ros.cli.commands import _input_kwargs, _settings_from_args, calibrate_bags
+    from iabc_ros.cli.parser import build_parser
+    from iabc_ros.cli.calibrate import calibrate_bags
+    from iabc_ros.app.settings import input_kwargs as _input_kwargs
+    from iabc_ros.cli.calibrate import settings_from_args as _settings_from_args
 
     args = build_parser().parse_args(["calibrate", str(bag), "--sphere-radius", str(radius),
                                       *solve, "--out", str(out)])
@@ -287,7 +289,7 @@ def test_parameter_validation_rejects_bad_values():
 def test_tools_parser_and_handlers():
     import argparse
 
-    from iabc_ros.cli.main import build_parser
+    from iabc_ros.cli.parser import build_parser
 
     ap = build_parser()
     a = ap.parse_args(["play", "some_bag", "--fast", "--topics", "/a", "/b", "--loop"])

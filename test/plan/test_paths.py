@@ -18,7 +18,6 @@ def test_trajectory_is_continuous_and_paced():
     assert path.record_windows() == [(0.5, 1.5)]
 
 
-
 def test_unidirectional_sweeps_all_go_the_same_way():
     he = default_hand_eye()
     for uni, expect_both in ((True, False), (False, True)):
@@ -27,7 +26,6 @@ def test_unidirectional_sweeps_all_go_the_same_way():
         vy = (path.position(t + 1e-4) - path.position(t - 1e-4))[:, 1]
         both = (vy > 0).any() and (vy < 0).any()
         assert both == expect_both
-
 
 
 def test_straight_sweeps_serpentine():

@@ -10,8 +10,9 @@ import pytest
 from sklearn.ensemble import HistGradientBoostingRegressor
 from threadpoolctl import threadpool_limits
 
-from iabc_ros.calibration.automl import RayConstrainedRegressor
-from iabc_ros.calibration.calibfile import Calibration, ErrorModelInfo, IterationRecord, SourceInfo, feature_ranges
+from iabc_ros.calibration.estimators import RayConstrainedRegressor
+from iabc_ros.calibration.calibfile import (Calibration, ErrorModelInfo, feature_ranges,
+    IterationRecord, SourceInfo)
 from iabc_ros.calibration.features import apply_delta, sphere_features_targets
 from iabc_ros.calibration.kernel1 import solve_hand_eye
 from iabc_ros.core.sync import synchronise

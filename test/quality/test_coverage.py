@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from iabc_ros.cli import quality as cli_quality
-from iabc_ros.quality.coverage import CoverageConfig, check_coverage, coverage_report
+from iabc_ros.cli.parser import add_coverage_arguments
+from iabc_ros.quality.coverage import check_coverage, coverage_report, CoverageConfig
 from iabc_ros.app.inputs import load_cell_points
 from iabc_ros.core.sync import synchronise
 from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS, calibration_scenario, default_hand_eye
@@ -98,7 +99,7 @@ def test_coverage_report_on_features():
 
 def test_cli_coverage(tmp_path, capsys):
     ap = argparse.ArgumentParser()
-    cli_quality.add_coverage_arguments(ap)
+    add_coverage_arguments(ap)
     args = ap.parse_args([str(BAG), "--sphere-radius", "0.0099969", "--json", str(tmp_path / "c.json"),
                           "--png", str(tmp_path / "c.png")])
     assert cli_quality.cmd_coverage(args, lambda *a: None) == 0

@@ -14,6 +14,7 @@ import yaml
 
 from iabc_ros.calibration.calibfile import Calibration, load_calibration, save_calibration
 from iabc_ros.cli import quality as cli_quality
+from iabc_ros.cli.parser import add_report_arguments
 from iabc_ros.core.errors import CalibrationFileError
 from iabc_ros.quality.report import write_report
 from iabc_ros.quality.residuals import load_residuals, write_residuals
@@ -141,7 +142,7 @@ def test_cli_report(cal_dir, tmp_path, capsys):
     d = tmp_path / "cal"
     shutil.copytree(cal_dir, d, ignore=shutil.ignore_patterns("residuals.npz", "report*"))
     ap = argparse.ArgumentParser()
-    cli_quality.add_report_arguments(ap)
+    add_report_arguments(ap)
     out = tmp_path / "elsewhere" / "r.html"
     args = ap.parse_args([str(d), "--out", str(out), "--no-pdp", "--top", "3"])
     assert cli_quality.cmd_report(args, lambda *a: None) == 0

@@ -8,7 +8,7 @@ import pytest
 from sklearn.ensemble import HistGradientBoostingRegressor
 from threadpoolctl import threadpool_limits
 
-from iabc_ros.calibration.automl import RayConstrainedRegressor
+from iabc_ros.calibration.estimators import RayConstrainedRegressor
 from iabc_ros.core.errors import CalibrationFileError
 from iabc_ros.quality import residuals
 from iabc_ros.quality.residuals import Residuals, load_residuals, write_residuals

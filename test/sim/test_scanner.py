@@ -36,7 +36,6 @@ def test_hand_made_feature_configurations():
     np.testing.assert_allclose([a[0], b[0], inc[0]], [0.0, 0.4, 0.4], atol=1e-12)
 
 
-
 def test_fan_spans_the_field_of_view():
     d = pixel_directions(800)
     assert d.shape == (800, 3)
@@ -45,7 +44,6 @@ def test_fan_spans_the_field_of_view():
     np.testing.assert_allclose(x0[[0, -1]], [-7.5, 7.5])
     x_far = 88.0 * d[:, 0] / -d[:, 2]
     assert 7.8 < x_far.max() < 8.5
-
 
 
 def test_empty_or_blind_inputs():
