@@ -46,8 +46,9 @@ from ..core.errors import IabcError
 from ..calibration.features import features_from_normals
 from ..core.geometry import lds_to_workpiece
 from ..calibration.modeltable import ModelTable
-from .normals import _run_spans, laser_emitter_positions, normals_open3d, normals_organised
+from .normals import laser_emitter_positions, normals_open3d, normals_organised
 from .normals import warm_up_kernels as _warm_normals
+from ..core.parallel import chunk_spans, run_spans
 from ..core.types import HandEye
 
 __all__ = ["CompensationResult", "compensate_points", "POLICIES", "NORMALS", "warm_up_kernels"]
@@ -102,11 +103,11 @@ def _fused_predict(x_s, z_s, p, n_W, hand_eye, z_l, table, feature_ranges, polic
         sl = slice(*span)
         _cjit.features_table_forward(
             x_s[sl], z_s[sl], p[sl], n_W[sl], t, R, float(z_l), fr, has_fr, code, ma, has_ma,
-            table.lo, table._scale, nmax, table.values, bool(table.ray), int(table.x_col),
+            table.lo, table.scale, nmax, table.values, bool(table.ray), int(table.x_col),
             int(table.d_col), P[sl], Xc[sl], delta[sl], oor[sl], no_normal[sl])
 
     step = max(-(-n // max(int(threads), 1)), 1)
-    _run_spans(run, [(s0, min(s0 + step, n)) for s0 in range(0, n, step)], int(threads))
+    run_spans(run, chunk_spans(n, step), int(threads))
     return P, Xc, delta, oor, no_normal
 
 
@@ -227,11 +228,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
     # a tabulated model: features, policy, lookup and output in one compiled loop
     fused = _cjit.AVAILABLE and isinstance(error_model, ModelTable)
     P_est = P_ideal
-    for it in range(max(int(passes), 1)):
-        if it:
-            # the next pass estimates the normals on the points compensated by this one: they
-            # lie on the true surface to ~µm, the ideal-model points are off by the field
-            P_est = lds_to_workpiece(x_s + delta[:, 0], z_s + delta[:, 1], p, hand_eye)
+    n_passes = max(int(passes), 1)
+    for it in range(n_passes):
         t0 = time.perf_counter()
         if normals == "open3d":
             n_W = normals_open3d(P_est, L_W, **opts)
@@ -252,6 +250,10 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
                 delta[predict] = np.asarray(error_model.predict(Xc[predict]),
                                             dtype=np.float64).reshape(-1, 2)
         timings["predict_s"] += time.perf_counter() - t0
+        if it + 1 < n_passes:
+            # the next pass estimates the normals on the points compensated by this one: they
+            # lie on the true surface to ~µm, the ideal-model points are off by the field
+            P_est = lds_to_workpiece(x_s + delta[:, 0], z_s + delta[:, 1], p, hand_eye)
     if not fused:
         P = lds_to_workpiece(x_s + delta[:, 0], z_s + delta[:, 1], p, hand_eye)
         if policy == "nan":

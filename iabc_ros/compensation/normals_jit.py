@@ -1,12 +1,13 @@
 """Compiled (Numba) kernels of the organised normals' separable path.
 
-The same estimator as :func:`iabc_ros.compensation.normals._separable_chunk` (1-D geometric tangent fits
-along the profiles and across them, regressed to the centre) and as the 2-D fallback of
-sparse windows (:func:`iabc_ros.compensation.normals._window_kernel` with the height-field refit), in
-float64 scalars: no temporaries, no gathers, no GIL (``nogil``), so row spans run truly in
-parallel threads. The NumPy implementation stays the reference and the fallback where Numba
-is missing or ``IABC_NO_JIT=1`` is set (:mod:`iabc_ros.core.jit`); the two agree to float32
-rounding except at the edges of gaps (``test/test_normals_jit.py``).
+The same estimator as :func:`iabc_ros.compensation.normals_separable._separable_chunk` (1-D
+geometric tangent fits along the profiles and across them, regressed to the centre) and as
+the 2-D fallback of sparse windows (:func:`iabc_ros.compensation.normals_dense._window_kernel`
+with the height-field refit), in float64 scalars: no temporaries, no gathers, no GIL
+(``nogil``), so row spans run truly in parallel threads. The NumPy implementation stays the
+reference and the fallback where Numba is missing or ``IABC_NO_JIT=1`` is set
+(:mod:`iabc_ros.core.jit`); the two agree to float32 rounding except at the edges of gaps
+(``test/compensation/test_normals_jit.py``).
 
 The tangent fits and the regressions (:func:`row_tangents`, :func:`separable_rows`) run
 column-wise over tiles of ``TILE`` columns of a grid row: per-column accumulators, one
@@ -17,9 +18,15 @@ order as the cell-by-cell form they replaced, so the results are the same bits. 
 across matches beyond half a pixel (Newton steps on data-dependent columns) run cell by
 cell.
 
-Grid layout (``normals._dense_grid``): ``G`` (3, rows + 2m, cols + 2k) float32 coordinates
+Grid layout (``grid.dense_grid``): ``G`` (3, rows + 2m, cols + 2k) float32 coordinates
 relative to the scan's mean, ``E`` (rows + 2m, cols + 2k) bool, True where a point exists;
 padded cells are empty.
+
+One module on purpose: the entry kernels call the helpers here, all ``cache=True``, and
+Numba's cache notices only edits of the caller's own source file — a helper edited in another
+module would leave the callers' cached machine code stale (checked with Numba 0.68: an
+entry kernel kept returning the old helper's result after the helper's file changed). Split
+across files, every helper edit would need a manual cache purge.
 """
 
 from __future__ import annotations
@@ -32,9 +39,10 @@ __all__ = ["AVAILABLE", "fill_grid", "sorted_organised", "sample_spacing", "emit
            "row_tangents", "separable_rows", "window_cells", "grid_to_points",
            "fallback_and_orient", "PATH_PAIRS", "PATH_ONE_SIDED", "PATH_NONE"]
 
-#: Newton steps of the across neighbours' along-profile matching (normals._MATCH_NEWTON)
+#: Newton steps of the across neighbours' along-profile matching (normals_separable._MATCH_NEWTON)
 MATCH_NEWTON = 1
-#: minimum valid along tangents / across tangents of a separable normal (normals._SEP_MIN_*)
+#: minimum valid along tangents / across tangents of a separable normal
+#: (normals_separable._SEP_MIN_*)
 SEP_MIN_ROWS = 2
 SEP_MIN_COLS = 7
 
@@ -129,13 +137,13 @@ def _fit_moments(A, i, ok, ex, ey, ez, iL):
 
 @njit(**_JIT)
 def _fit_frame(A, L, gx, gy, gz, planar):
-    """Stage 2 of the column-wise tangent fit (``normals._tangent_fits``: a quadratic space
-    curve through a cell and its neighbours) of ``L`` cells. ``A`` (FIT_ROWS, TILE): rows 0-3
-    hold the first moments Σ off·d and the count (stage 1, the caller's neighbour loop).
-    Writes the chord direction t and the frame m1, m2 (rows 4-12): m1 ⟂ t in the laser plane
-    (``planar``: (gx, gy, gz) is the plane's normal) or towards the view direction g; zeroes
-    the moments of stage 3 (rows 13-22: with s = d·t/L, h = d·m1/L, g = d·m2/L, S1 … S4 = Σ s …
-    s⁴, a0 … a2 = Σ h, h·s, h·s², b0 … b2 likewise of g)."""
+    """Stage 2 of the column-wise tangent fit (``normals_separable._tangent_fits``: a
+    quadratic space curve through a cell and its neighbours) of ``L`` cells. ``A`` (FIT_ROWS,
+    TILE): rows 0-3 hold the first moments Σ off·d and the count (stage 1, the caller's
+    neighbour loop). Writes the chord direction t and the frame m1, m2 (rows 4-12): m1 ⟂ t in
+    the laser plane (``planar``: (gx, gy, gz) is the plane's normal) or towards the view
+    direction g; zeroes the moments of stage 3 (rows 13-22: with s = d·t/L, h = d·m1/L, g =
+    d·m2/L, S1 … S4 = Σ s … s⁴, a0 … a2 = Σ h, h·s, h·s², b0 … b2 likewise of g)."""
     for i in range(L):
         cx = A[0, i]
         cy = A[1, i]
@@ -259,8 +267,8 @@ REG_ROWS = 13
 @njit(**_JIT)
 def _regress_start(R, L, t0x, t0y, t0z, w0, o, DIR):
     """Stage 1 of the column-wise regression of tangents on their offsets
-    (``normals._regress_tangents``) of ``L`` cells: ``DIR`` (3, TILE) the directions, made unit
-    (unchanged where 0) in place; cell i's own tangent ``t0*[o + i]`` with weight
+    (``normals_separable._regress_tangents``) of ``L`` cells: ``DIR`` (3, TILE) the directions,
+    made unit (unchanged where 0) in place; cell i's own tangent ``t0*[o + i]`` with weight
     ``w0[o + i]`` starts the sums in ``R`` (REG_ROWS, TILE) rows 3-12. The caller adds the
     neighbours (tangent t, weight w > 0, offset d; s = d·DIR): W0 += w, count += 1, Ws += w·s,
     Wss += w·s², St += w·t, S += w·s·t."""
@@ -640,7 +648,7 @@ def _solve6m(A, B, X, nrhs):
 
 @njit(**_JIT)
 def _pair_slopes(G, r, c, m, k, md2, ab):
-    """Mirrored-pair slopes of the cell (normals._window_kernel): ``ab[0:3]`` = a (along the
+    """Mirrored-pair slopes of the cell (normals_dense._window_kernel): ``ab[0:3]`` = a (along the
     profile), ``ab[3:6]`` = b (across); False where pairs are missing in a direction."""
     x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
     puu = 0.0
@@ -691,7 +699,7 @@ def _pair_slopes(G, r, c, m, k, md2, ab):
 @njit(**_JIT)
 def _patch_slopes(G, r, c, m, k, md2, ab, A, B, X):
     """Slopes of a quadratic patch P(u, v) = c0 + a u + b v + c_uu u² + c_vv v² + c_uv uv over
-    the window in grid coordinates (normals._quadratic_slopes, the one-sided windows): ``ab``
+    the window in grid coordinates (normals_dense.quadratic_slopes, the one-sided windows): ``ab``
     as in :func:`_pair_slopes`; False where the used grid positions are collinear."""
     x0, y0, z0 = G[0, r, c], G[1, r, c], G[2, r, c]
     for p in range(6):
@@ -753,7 +761,7 @@ def _patch_slopes(G, r, c, m, k, md2, ab, A, B, X):
 @njit(**_JIT)
 def _refit(G, r, c, m, k, md2, stride, iL, ab, A, B, X, out):
     """The quadratic height field in the frame (unit(a), n0 × unit(a), n0 = unit(a × b)) over
-    the window (normals._window_refit / _heightfield_refine) → ``out`` (3): the refined
+    the window (normals_dense._window_refit / heightfield_refine) → ``out`` (3): the refined
     normal, n0 where fewer than 8 points or a singular fit, NaN where a × b vanishes."""
     ax, ay, az, bx, by, bz = ab[0], ab[1], ab[2], ab[3], ab[4], ab[5]
     out[0] = np.nan
@@ -770,7 +778,8 @@ def _refit(G, r, c, m, k, md2, stride, iL, ab, A, B, X, out):
     ia = 1.0 / la if la > 0.0 else 0.0
     t1x, t1y, t1z = ax * ia, ay * ia, az * ia
     t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
-    # moment sums of the quadratic height fit h ~ (1, u, v, u², uv, v²) (normals._add_moments)
+    # moment sums of the quadratic height fit h ~ (1, u, v, u², uv, v²)
+    # (normals_dense._add_moments)
     cnt = 1.0                        # the point itself: s = 0, h = 0
     Su = Sv = Suu = Suv = Svv = 0.0
     Suuu = Suuv = Suvv = Svvv = 0.0
@@ -932,7 +941,7 @@ def fallback_and_orient(normals, a, e, has_e, P, V):
 
 @njit(**_JIT)
 def fill_grid(P, r, c, m, k, o, G, E):
-    """normals._dense_grid's scatter: ``G[:, r + m, c + k] = P − o`` (float32) and
+    """grid.dense_grid's scatter: ``G[:, r + m, c + k] = P − o`` (float32) and
     ``E[r + m, c + k] = True`` (G pre-filled with the empty sentinel, E with False)."""
     for i in range(P.shape[0]):
         rr = r[i] + m
