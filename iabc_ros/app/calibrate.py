@@ -151,6 +151,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                                    "warning": res.time_offset_warning}},
         ),
         error_model=model_info, model=res.error_model, model_table=table,
+        frames=dict(settings.frames),
     )
     summary = {
         "final": _he_summary(res.hand_eye, best.std_errors),

@@ -30,10 +30,16 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     directory written without a table always uses the model itself).
     """
     he = calibration.hand_eye_for(traditional)
-    model = None if (traditional or not use_error_model) else calibration.model
     table = getattr(calibration, "model_table", None)
-    if model is not None and table is not None and not exact_model:
-        model = table
+    has_model = calibration.model is not None or getattr(calibration, "model_loader", None) is not None
+    if traditional or not use_error_model:
+        model = None
+    elif table is not None and has_model and not exact_model:
+        model = table  # the fast path: the model object itself is never loaded
+    elif hasattr(calibration, "get_model"):
+        model = calibration.get_model()
+    else:
+        model = calibration.model
     info = calibration.error_model
     ranges = None
     policy, max_angle = "clip", None

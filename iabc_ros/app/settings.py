@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -42,6 +42,9 @@ POLICIES = ("clip", "zero", "nan")
 CAL, COMP = "calibration", "compensation"
 BOTH = (CAL, COMP)
 M = 1000.0  # metres -> mm
+#: calibration.yaml's frames and the options that name them
+_FRAMES = (("base", "base_frame"), ("tool", "tool_frame"), ("sensor", "sensor_frame"),
+           ("workpiece", "workpiece_frame"))
 
 
 class SettingsError(IabcError):
@@ -316,8 +319,15 @@ OPTIONS: tuple[Option, ...] = (
            "--output-topic", ("compensate",), (COMP,), check=_string, read_only=True,
            metavar="TOPIC"),
     Option("workpiece_frame", "workpiece",
-           "frame_id of the compensated clouds (and of the calibration node's sphere marker "
-           "and capture cloud)", "--workpiece-frame", ("compensate",), BOTH, check=_frame, metavar="FRAME"),
+           "TF frame of the workpiece: frame_id of the compensated clouds (and of the "
+           "calibration node's sphere marker and capture cloud)", "--workpiece-frame",
+           ("calibrate", "compensate"), BOTH, check=_frame, metavar="FRAME"),
+    Option("base_frame", "base", "TF frame of the robot base (the axes' frame B)",
+           "--base-frame", ("calibrate",), BOTH, check=_frame, metavar="FRAME"),
+    Option("tool_frame", "tool", "TF frame of the tool flange (moved by the axes, parallel to B)",
+           "--tool-frame", ("calibrate",), BOTH, check=_frame, metavar="FRAME"),
+    Option("sensor_frame", "lds", "TF frame of the laser-line sensor (the profiles' frame S)",
+           "--sensor-frame", ("calibrate",), BOTH, check=_frame, metavar="FRAME"),
     Option("use_error_model", True,
            "true: the final hand-eye + the error model (IABC); false: the final hand-eye only "
            "(also the compensation node's ~/set_error_model)", "--error-model", _COMP_CMDS,
@@ -606,6 +616,8 @@ class CalibrationSettings:
     tabulate: bool = _d("tabulate")
     #: the table's grid; None = :data:`iabc_ros.calibration.modeltable.DEFAULT_SHAPE`
     table_shape: tuple | None = None
+    #: TF frame names recorded in calibration.yaml (base, tool, sensor, workpiece)
+    frames: dict = field(default_factory=lambda: {k: option(n).default for k, n in _FRAMES})
 
     @classmethod
     def from_values(cls, values: Mapping[str, Any]) -> "CalibrationSettings":
@@ -627,7 +639,8 @@ class CalibrationSettings:
             time_offset_s=0.0 if math.isnan(off) else off,
             estimate_time_offset=bool(v["estimate_time_offset"]), policy=str(v["policy"]),
             max_angle=float(v["max_angle"]) or None,
-            min_improvement=float(v["min_improvement"]), tabulate=bool(v["tabulate"]))
+            min_improvement=float(v["min_improvement"]), tabulate=bool(v["tabulate"]),
+            frames={k: str(v[n]) for k, n in _FRAMES})
 
     def validate(self) -> None:
         """Raise CalibrationError with a one-line reason for an impossible setting."""

@@ -32,6 +32,7 @@ state (no directory, or the old one) and no temporary files.
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import tempfile
@@ -55,7 +56,8 @@ from ..core.geometry import (
 from ..core.types import HandEye
 from .features import FEATURE_NAMES, FEATURE_UNITS, TARGET_NAMES
 from .leaderboard import write_leaderboard_csv
-from .modelfile import load_model, save_model
+from .modelfile import load_model as load_model_file
+from .modelfile import save_model
 from .modeltable import ModelTable, TableError
 
 __all__ = [
@@ -83,6 +85,9 @@ SCHEMA_VERSION = 1
 CALIBRATION_YAML = "calibration.yaml"
 MODEL_FILE = "error_model.skops"
 TABLE_FILE = "error_table.npz"
+#: TF frames recorded in calibration.yaml (the nodes' base_frame, tool_frame, sensor_frame,
+#: workpiece_frame parameters); files without a ``frames`` section get these
+DEFAULT_FRAMES = {"base": "base", "tool": "tool", "sensor": "lds", "workpiece": "workpiece"}
 LEADERBOARD_FILE = "leaderboard.csv"
 
 _MM = 1e-3  # mm -> m
@@ -189,6 +194,18 @@ class Calibration:
     created: "str | None" = None
     software_version: "str | None" = None
     path: "str | None" = None
+    #: TF frame names of the cell (``base``, ``tool``, ``sensor``, ``workpiece``)
+    frames: dict = field(default_factory=lambda: dict(DEFAULT_FRAMES))
+    #: loads ``model`` on first use (``load_calibration(load_model="lazy")``), else None
+    model_loader: Any = field(default=None, repr=False, compare=False)
+
+    def get_model(self) -> Any:
+        """The error model object, loaded now if the calibration was read lazily (the
+        sha256 was checked when it was read; the skops allow-list is checked here)."""
+        if self.model is None and self.model_loader is not None:
+            self.model = self.model_loader()
+            self.model_loader = None
+        return self.model
 
     def __post_init__(self) -> None:
         self.sphere_center = np.asarray(self.sphere_center, dtype=np.float64).reshape(3)
@@ -295,6 +312,7 @@ def _to_yaml_dict(calib: Calibration, created: str, model_info: "dict | None",
             **({"extra": dict(src.extra)} if src.extra else {}),
         },
         "sensor": {"emitter_z_m": _m(calib.emitter_z)},
+        "frames": {k: str(calib.frames.get(k, v)) for k, v in DEFAULT_FRAMES.items()},
         "artifact": {"type": "sphere", "radius_m": _m(calib.sphere_radius),
                      "center_m": _mv(calib.sphere_center)},
         "hand_eye": {
@@ -520,13 +538,16 @@ def _mm(v: "float | None") -> "float | None":
     return None if v is None else v * 1000.0
 
 
-def load_calibration(cal_dir: "str | os.PathLike", load_model: bool = True) -> Calibration:
+def load_calibration(cal_dir: "str | os.PathLike", load_model: "bool | str" = True) -> Calibration:
     """Read a calibration directory (see module docstring).
 
     Args:
         cal_dir: the directory written by :func:`save_calibration`.
-        load_model: also verify and load the error model (otherwise ``model`` is None but
-            ``error_model`` still describes it).
+        load_model: True: also verify and load the error model; False: ``model`` is None
+            but ``error_model`` still describes it; ``"lazy"``: check the model file's sha256
+            and load the table now, deserialise the model only when ``get_model()`` is
+            called (the tabulated compensation never calls it, so skops and scikit-learn
+            are not imported).
     Raises:
         CalibrationFileError with a one-line reason.
     """
@@ -611,8 +632,14 @@ def load_calibration(cal_dir: "str | os.PathLike", load_model: bool = True) -> C
         error_model=info, model=None, leaderboard_file=doc.get("leaderboard"),
         created=doc.get("created"), software_version=_get(doc, "software.version", None),
         path=str(d.absolute()))
-    if info is not None and load_model:
+    frames = doc.get("frames") if isinstance(doc.get("frames"), dict) else {}
+    calib.frames = {k: str(frames.get(k) or v) for k, v in DEFAULT_FRAMES.items()}
+    if info is not None and load_model == "lazy":
+        path = _bound_file(d, info.file, info.sha256, "error_model.file", "model file")
+        calib.model_loader = functools.partial(load_model_file, path, info.sha256)
+    elif info is not None and load_model:
         calib.model = _load_model(d, info)
+    if info is not None and load_model:
         tinfo = em.get("table") if isinstance(em, dict) else None
         if tinfo is not None:
             table = _load_table(d, tinfo)
@@ -701,5 +728,5 @@ def _bound_file(d: Path, name: str, sha: str, key: str, what: str) -> Path:
 
 
 def _load_model(d: Path, info: ErrorModelInfo) -> Any:
-    return load_model(_bound_file(d, info.file, info.sha256, "error_model.file", "model file"),
+    return load_model_file(_bound_file(d, info.file, info.sha256, "error_model.file", "model file"),
                       info.sha256)

@@ -39,7 +39,7 @@ def cmd_compensate(args: argparse.Namespace, progress: Any = None) -> int:
     if Path(args.out).exists() and not args.overwrite:
         raise IabcError(f"{args.out} exists; choose another --out or pass --overwrite")
     comp = CompensationSettings.from_values(values_from_args(args, "compensate"))
-    cal = load_calibration(comp.calibration, load_model=not comp.traditional)
+    cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
     points, P = compensate_bag(args.bag, cal, traditional=comp.traditional,
                                input_kwargs=input_kwargs(args, cal), normals=comp.normals,
                                progress=progress, exact_model=comp.exact_model,

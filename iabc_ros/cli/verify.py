@@ -45,7 +45,7 @@ def _ratio(a: float, b: float) -> float | None:
 def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
     spec = parse_artifact(args.artifact)
     comp = CompensationSettings.from_values(values_from_args(args, "verify"))
-    cal = load_calibration(comp.calibration, load_model=not comp.traditional)
+    cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
     methods = ("traditional",) if comp.traditional else ("traditional", "iabc")
     box = [v * M for v in args.box] if args.box else None
     res = verify_bag(args.bag, cal, spec, input_kwargs=input_kwargs(args, cal), methods=methods,

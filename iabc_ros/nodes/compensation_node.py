@@ -195,7 +195,7 @@ class CompensationNode(Node):
     def _load(self, path: str, params: dict | None = None) -> _Active:
         """Load a calibration completely (model verified) into a new _Active."""
         p = self.p if params is None else params
-        calib = load_calibration(Path(path).expanduser())
+        calib = load_calibration(Path(path).expanduser(), load_model="lazy")
         return _Active(calib, bool(p["use_error_model"]), p["normals"] or None, str(path),
                        bool(p["traditional"]))
 
