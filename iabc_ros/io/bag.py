@@ -6,12 +6,21 @@ happens here, once: :func:`read_cell_bag` returns a :class:`~iabc_ros.core.types
 
 Header stamps (not bag receive times) are used for both topics.
 
+Messages are parsed in batches (:mod:`iabc_ros.io.bagread`): the first message of a layout
+goes through the reference path (rosbags' deserialiser, :func:`~iabc_ros.io.cloud.parse_profile`,
+the tolerant JointState decoder, with every check), the rest of that layout is read from
+its bytes with a few NumPy calls per batch — the same arrays, report and errors as the
+reference path (``fast=False``), bit for bit. :class:`CellBagReader` is
+:func:`read_cell_bag` in steps, for readers that keep the points elsewhere (the streaming
+replay spools them to disk). Output clouds are written from byte templates in batches
+(:mod:`iabc_ros.io.bagwrite`).
+
 rosbags quirks handled here:
 - Messages serialised by rclpy / rmw_fastrtps (i.e. every bag recorded with
   ``ros2 bag record``) may carry more than 3 bytes of trailing alignment padding, e.g. a
   JointState with empty velocity/effort gets 8 extra bytes. ``Typestore.deserialize_cdr``
   rejects those with "CDR message size mismatch". JointState is therefore decoded by the
-  small CDR parser :func:`decode_joint_state_cdr` (always), and PointCloud2 falls back to
+  small CDR parser :func:`iabc_ros.io.cdr.decode_joint_state_cdr` (always), and PointCloud2 falls back to
   rosbags' generated deserialiser without the trailing-size check.
 - ``rosbags.rosbag2.Writer`` needs ``version=`` and refuses existing paths; writes go to a
   temporary sibling directory that is renamed into place at the end (atomic).
@@ -19,11 +28,7 @@ rosbags quirks handled here:
 
 from __future__ import annotations
 
-import functools
 import os
-import shutil
-import struct
-import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -33,24 +38,29 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import BagError, CloudError, IabcError, SyncError
-from .cdr import decode_joint_state_cdr
-from .joints import AxisMapper, check_axis_names
-from .units import check_axis_units, check_profile_units
+from ..core.sync import validate_encoders
+from ..core.types import EncoderTrack, Scan
+from .bagread import EncoderBatcher, ProfileBatcher
+from .bagwrite import PointsBagWriter, atomic_bag_writer
 from .cloud import (
     build_cloud_fields_xyz32,
     ns_to_stamp,
-    parse_profile,
     parse_xyz,
     stamp_to_ns,
     xyz_cloud_kwargs,
 )
-from ..core.sync import validate_encoders
-from ..core.types import EncoderTrack, Scan
+from .joints import AxisMapper, check_axis_names
+from .rostypes import JOINTSTATE, POINTCLOUD2
+from .rostypes import deserialize_cloud as _deserialize_cloud
+from .rostypes import typestore as _typestore
+from .units import check_axis_units, check_profile_units
 
 __all__ = [
     "POINTCLOUD2",
     "JOINTSTATE",
     "BagReport",
+    "CellAccumulator",
+    "CellBagReader",
     "read_cell_bag",
     "write_cell_bag",
     "write_points_bag",
@@ -58,20 +68,7 @@ __all__ = [
     "bag_topics",
 ]
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
-JOINTSTATE = "sensor_msgs/msg/JointState"
-_STORAGES = ("sqlite3", "mcap")
-_COMPRESSIONS = (None, "message", "file", "storage")
-
 ProgressFn = Callable[[int, int], None]
-
-
-@functools.cache
-def _typestore() -> Any:
-    """The pinned ROS 2 Jazzy typestore (built once)."""
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_JAZZY)
 
 
 # --------------------------------------------------------------------------- report
@@ -121,24 +118,6 @@ class BagReport:
             f"({self.n_encoder_duplicates} duplicates, {self.n_encoder_nonfinite} non-finite "
             "dropped)"
         )
-
-
-def _deserialize_cloud(raw: bytes | memoryview) -> Any:
-    """Deserialise a PointCloud2, tolerating the trailing padding rmw may add."""
-    from rosbags.serde import SerdeError
-
-    ts = _typestore()
-    try:
-        return ts.deserialize_cdr(raw, POINTCLOUD2)
-    except SerdeError as exc:
-        if "size mismatch" not in str(exc):
-            raise BagError(f"cannot deserialise PointCloud2: {exc}") from None
-    msgdef = ts.get_msgdef(POINTCLOUD2)
-    func = msgdef.deserialize_cdr_le if raw[1] else msgdef.deserialize_cdr_be
-    try:
-        return func(memoryview(raw)[4:], 0, msgdef.cls, ts)[0]
-    except (struct.error, ValueError, UnicodeDecodeError) as exc:
-        raise BagError(f"cannot deserialise PointCloud2: {exc}") from None
 
 
 # --------------------------------------------------------------------------- opening
@@ -210,11 +189,12 @@ def _topics_text(topics: dict[str, str]) -> str:
 # --------------------------------------------------------------------------- reading
 
 
-class _Accum:
-    """Per-message arrays of the profile and encoder topics, joined at the end."""
+class CellAccumulator:
+    """The sink of :func:`read_cell_bag` (:class:`iabc_ros.io.bagread.CellSink`): every
+    array in lists, joined at the end. Subclasses keep the points elsewhere
+    (:meth:`keep_points`); the per-profile metadata and the encoder samples stay here."""
 
-    def __init__(self, axis_names: Sequence[str]) -> None:
-        self.axis_names = tuple(axis_names)
+    def __init__(self) -> None:
         self.x: list[np.ndarray] = []
         self.z: list[np.ndarray] = []
         self.pixel: list[np.ndarray] = []
@@ -224,15 +204,42 @@ class _Accum:
         self.width: list[int] = []
         self.frames: dict[str, None] = {}
         self.n_invalid = 0
-        self.enc_stamp: list[int] = []
+        self.enc_stamp: list[np.ndarray] = []
         self.enc_pos: list[np.ndarray] = []
-        self.mapper: AxisMapper | None = None
+
+    def keep_points(self, x_m: np.ndarray, z_m: np.ndarray, pixel: np.ndarray) -> None:
+        self.x.append(x_m)
+        self.z.append(z_m)
+        self.pixel.append(pixel)
+
+    def profiles(self, x_m, z_m, pixel, counts, stamps, heights, widths, frames,
+                 n_invalid) -> None:
+        self.keep_points(x_m, z_m, pixel)
+        self.count += counts
+        self.stamp += stamps
+        self.height += heights
+        self.width += widths
+        for f in frames:
+            self.frames[f] = None
+        self.n_invalid += int(n_invalid)
+
+    def encoders(self, stamps: np.ndarray, positions: np.ndarray) -> None:
+        self.enc_stamp.append(stamps)
+        self.enc_pos.append(positions)
+
+    def encoder_track(self, start: int = 0) -> EncoderTrack:
+        """The samples of the encoder batches ``start:`` (metres, in reading order)."""
+        st = self.enc_stamp[start:]
+        if not st:
+            return EncoderTrack(np.zeros(0, np.int64), np.zeros((0, 3)))
+        return EncoderTrack(np.concatenate(st).astype(np.int64, copy=False),
+                            np.concatenate(self.enc_pos[start:]).astype(np.float64, copy=False))
 
 
-def _read_one(src: Path, acc: _Accum, profile_topic: str, encoder_topic: str,
-              report: BagReport, progress: ProgressFn | None, done: list[int],
-              total: int) -> tuple[int, int]:
-    """Read one storage source into acc; returns (profile, encoder) message counts."""
+def _read_one(src: Path, sink: CellAccumulator, mapper: AxisMapper, profile_topic: str,
+              encoder_topic: str, report: BagReport, progress: ProgressFn | None,
+              done: list[int], total: int, fast: bool = True) -> tuple[int, int]:
+    """Read one storage source into sink; returns (profile, encoder) message counts."""
     n_prof = n_enc = 0
     with _open_reader(src) as reader:
         conns = [c for c in reader.connections if c.topic in (profile_topic, encoder_topic)]
@@ -242,45 +249,34 @@ def _read_one(src: Path, acc: _Accum, profile_topic: str, encoder_topic: str,
                 raise BagError(f"topic {c.topic} in {src} has type {c.msgtype}, expected {want}")
         if not conns:
             return 0, 0
-        enc_start = len(acc.enc_stamp)
+        enc_start = len(sink.enc_stamp)
+        prof_ids = {c.id for c in conns if c.topic == profile_topic}
+        profiles = ProfileBatcher(sink, fast=fast)
+        encoders = EncoderBatcher(sink, mapper, fast=fast)
         try:
             for conn, _t, raw in reader.messages(connections=conns):
-                if conn.topic == profile_topic:
+                if conn.id in prof_ids:
                     try:
-                        prof = parse_profile(_deserialize_cloud(raw))
+                        profiles.add(raw)
                     except CloudError as exc:
                         raise CloudError(f"profile {n_prof} on {profile_topic} in {src}: {exc}"
                                          ) from None
-                    acc.x.append(prof.x_m)
-                    acc.z.append(prof.z_m)
-                    acc.pixel.append(prof.pixel)
-                    acc.count.append(prof.n_points)
-                    acc.stamp.append(prof.stamp_ns)
-                    acc.height.append(prof.height)
-                    acc.width.append(prof.width)
-                    acc.frames[prof.frame_id] = None
-                    acc.n_invalid += prof.n_invalid
                     n_prof += 1
                 else:
-                    js = decode_joint_state_cdr(raw)
-                    if acc.mapper is None:
-                        acc.mapper = AxisMapper(acc.axis_names, topic=encoder_topic)
-                    idx = acc.mapper.index(js.name)
-                    acc.mapper.check_count(js.name, js.position)
-                    acc.enc_stamp.append(js.stamp_ns)
-                    acc.enc_pos.append(js.position[idx])
+                    encoders.add(raw)
                     n_enc += 1
                 done[0] += 1
                 if progress is not None and done[0] % 1000 == 0:
                     progress(done[0], total)
+            profiles.flush()
+            encoders.flush()
         except IabcError:
             raise
         except Exception as exc:  # storage-level read errors
             raise BagError(f"cannot read messages of {src}: {exc}") from None
     # encoder order is checked per bag, in recorded order
     if n_enc:
-        track = EncoderTrack(np.array(acc.enc_stamp[enc_start:], np.int64),
-                             np.array(acc.enc_pos[enc_start:]))
+        track = sink.encoder_track(enc_start)
         if n_enc > 1 and not np.any(track.stamp_ns):
             raise BagError(f"all header stamps on {encoder_topic} in {src} are zero; the "
                            "encoder driver does not stamp its JointState messages")
@@ -301,6 +297,131 @@ def _finite_track(track: EncoderTrack, report: BagReport | None = None) -> Encod
     return EncoderTrack(track.stamp_ns[good], track.position[good])
 
 
+class CellBagReader:
+    """:func:`read_cell_bag` in steps (same checks, same order, same messages).
+
+    The constructor checks the bags (they exist, open, hold the two topics with their types
+    and some messages); :meth:`read` parses every message into a sink
+    (:class:`CellAccumulator` or a subclass); :meth:`profile_counts`, :meth:`profile_stamps`,
+    :meth:`note_profiles` and :meth:`encoder_track` are the checks and conversions after
+    reading that need no point (the units check of the points is
+    :func:`iabc_ros.io.units.check_profile_units`).
+    """
+
+    def __init__(self, paths: str | Path | Sequence[str | Path], profile_topic: str,
+                 encoder_topic: str, axis_names: Sequence[str]) -> None:
+        if isinstance(paths, (str, os.PathLike)):
+            paths = [paths]
+        bag_paths = [Path(p) for p in paths]
+        if not bag_paths:
+            raise BagError("no bag given")
+        self.axis_names = check_axis_names(axis_names)
+        self.profile_topic, self.encoder_topic = profile_topic, encoder_topic
+        report = self.report = BagReport()
+        self.sources: list[Path] = []
+        counts: dict[str, int] = {}
+        types: dict[str, set[str]] = {}
+        total_messages = 0
+        for p in bag_paths:
+            srcs = _bag_sources(p)
+            if srcs != [p]:
+                report.notes.append(f"{p} has no metadata.yaml; read its storage files directly")
+            for src in srcs:
+                with _open_reader(src) as reader:
+                    for c in reader.connections:
+                        report.topics.setdefault(c.topic, c.msgtype)
+                        types.setdefault(c.topic, set()).add(c.msgtype)
+                        counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+                    total_messages += reader.message_count
+                self.sources.append(src)
+                report.storage_ids.append(_storage_id(src))
+            report.paths.append(str(p))
+        names = self.names = ", ".join(str(p) for p in bag_paths)
+        if total_messages == 0:
+            raise BagError(f"empty bag: {names} contains no messages")
+        for topic, what, msgtype in ((profile_topic, "profile", POINTCLOUD2),
+                                     (encoder_topic, "encoder", JOINTSTATE)):
+            if topic not in report.topics:
+                raise BagError(f"{what} topic {topic} is not in {names}; topics: "
+                               f"{_topics_text(report.topics)}")
+            if wrong := sorted(types[topic] - {msgtype}):
+                raise BagError(f"{what} topic {topic} has type {', '.join(wrong)}, expected "
+                               f"{msgtype}")
+            if counts.get(topic, 0) == 0:
+                raise BagError(f"{what} topic {topic} has no messages in {names}")
+        #: messages on the two topics (what the progress counts)
+        self.n_messages = counts[profile_topic] + counts[encoder_topic]
+        self.n_profile_messages = counts[profile_topic]
+
+    def read(self, sink: CellAccumulator, progress: ProgressFn | None = None,
+             fast: bool = True) -> None:
+        """Parse every message of the two topics into ``sink``."""
+        mapper = AxisMapper(self.axis_names, topic=self.encoder_topic)
+        done = [0]
+        for src in self.sources:
+            n_prof, n_enc = _read_one(src, sink, mapper, self.profile_topic, self.encoder_topic,
+                                      self.report, progress, done, self.n_messages, fast)
+            self.report.n_profiles += n_prof
+            self.report.n_encoder_messages += n_enc
+        if progress is not None:
+            progress(done[0], self.n_messages)
+
+    def profile_counts(self, sink: CellAccumulator) -> np.ndarray:
+        """(P,) int64 valid points per profile; the report's profile counts. BagError if
+        there is no profile or no valid point at all."""
+        report = self.report
+        count = np.array(sink.count, dtype=np.int64)
+        report.n_empty_profiles = int(np.count_nonzero(count == 0))
+        report.n_invalid_points = int(sink.n_invalid)
+        report.profile_frame_ids = list(sink.frames)
+        if report.n_profiles == 0:
+            raise BagError(f"no messages on the profile topic {self.profile_topic} in "
+                           f"{self.names}")
+        if int(count.sum()) == 0:
+            raise BagError(f"no valid points: all {report.n_profiles} profiles on "
+                           f"{self.profile_topic} are empty or NaN/Inf")
+        return count
+
+    def profile_stamps(self, sink: CellAccumulator, time_offset_s: float = 0.0) -> np.ndarray:
+        """(P,) int64 header stamps + the time offset, in reading order."""
+        stamps = np.array(sink.stamp, dtype=np.int64)
+        if stamps.shape[0] > 1 and not np.any(stamps):
+            raise BagError(f"all header stamps on {self.profile_topic} are zero; the driver "
+                           "does not stamp its profiles")
+        return stamps + int(round(float(time_offset_s) * 1e9))
+
+    def note_profiles(self, n_points: int, sorted_: bool) -> None:
+        report = self.report
+        if sorted_:
+            report.notes.append("profiles were not in stamp order; sorted by header stamp")
+        report.n_points = int(n_points)
+        if len(report.profile_frame_ids) > 1:
+            report.notes.append(
+                f"profiles have several frame ids: {', '.join(report.profile_frame_ids)}")
+
+    def encoder_track(self, sink: CellAccumulator) -> EncoderTrack:
+        """The validated encoder track in mm (duplicates and non-finite samples dropped)."""
+        report, topic = self.report, self.encoder_topic
+        if report.n_encoder_messages == 0:
+            raise BagError(f"no messages on the encoder topic {topic} in {self.names}")
+        track = _finite_track(sink.encoder_track())  # counted per bag in _read_one
+        if len(track) == 0:
+            raise BagError(f"no finite axis positions on {topic}")
+        check_axis_units(track.position, topic)
+        if len(self.sources) > 1:  # join bags in time order, then check across bag boundaries
+            order = np.argsort(track.stamp_ns, kind="stable")
+            track = EncoderTrack(track.stamp_ns[order], track.position[order])
+        n_before = len(track)
+        try:
+            track = validate_encoders(track)
+        except SyncError as exc:
+            raise SyncError(f"{topic}: {exc}") from None
+        report.n_encoder_duplicates = n_before - len(track)
+        track.position *= 1000.0
+        report.n_encoder_samples = len(track)
+        return track
+
+
 def read_cell_bag(
     paths: str | Path | Sequence[str | Path],
     profile_topic: str = "/lds/profile",
@@ -308,6 +429,8 @@ def read_cell_bag(
     axis_names: Sequence[str] = ("x", "y", "z"),
     time_offset_s: float = 0.0,
     progress: ProgressFn | None = None,
+    *,
+    fast: bool = True,
 ) -> tuple[Scan, EncoderTrack, BagReport]:
     """Read laser profiles and axis encoders from one or more rosbag2 bags.
 
@@ -319,6 +442,9 @@ def read_cell_bag(
             joints ignored).
         time_offset_s: added to every profile header stamp (drivers that stamp on receipt).
         progress: optional ``progress(messages_done, messages_total)``, every 1000 messages.
+        fast: parse same-layout messages in batches (the default); False sends every
+            message through rosbags and :func:`~iabc_ros.io.cloud.parse_profile` (the
+            reference path; the same result).
 
     Returns:
         (scan, encoders, report): Scan in mm with profiles sorted by stamp; EncoderTrack
@@ -331,161 +457,38 @@ def read_cell_bag(
         SyncError: encoder stamps going backwards or conflicting repeats.
         InputUnitsError: millimetres on a metre topic.
     """
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    bag_paths = [Path(p) for p in paths]
-    if not bag_paths:
-        raise BagError("no bag given")
-    axis_names = check_axis_names(axis_names)
-    offset_ns = int(round(float(time_offset_s) * 1e9))
-
-    report = BagReport()
-    sources: list[Path] = []
-    counts: dict[str, int] = {}
-    types: dict[str, set[str]] = {}
-    total_messages = 0
-    for p in bag_paths:
-        srcs = _bag_sources(p)
-        if srcs != [p]:
-            report.notes.append(f"{p} has no metadata.yaml; read its storage files directly")
-        for src in srcs:
-            with _open_reader(src) as reader:
-                for c in reader.connections:
-                    report.topics.setdefault(c.topic, c.msgtype)
-                    types.setdefault(c.topic, set()).add(c.msgtype)
-                    counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
-                total_messages += reader.message_count
-            sources.append(src)
-            report.storage_ids.append(_storage_id(src))
-        report.paths.append(str(p))
-    names = ", ".join(str(p) for p in bag_paths)
-    if total_messages == 0:
-        raise BagError(f"empty bag: {names} contains no messages")
-    for topic, what, msgtype in ((profile_topic, "profile", POINTCLOUD2),
-                                 (encoder_topic, "encoder", JOINTSTATE)):
-        if topic not in report.topics:
-            raise BagError(
-                f"{what} topic {topic} is not in {names}; topics: {_topics_text(report.topics)}"
-            )
-        if wrong := sorted(types[topic] - {msgtype}):
-            raise BagError(f"{what} topic {topic} has type {', '.join(wrong)}, expected "
-                           f"{msgtype}")
-        if counts.get(topic, 0) == 0:
-            raise BagError(f"{what} topic {topic} has no messages in {names}")
-
-    acc = _Accum(axis_names)
-    done = [0]
-    want = counts[profile_topic] + counts[encoder_topic]
-    for src in sources:
-        n_prof, n_enc = _read_one(src, acc, profile_topic, encoder_topic, report, progress,
-                                  done, want)
-        report.n_profiles += n_prof
-        report.n_encoder_messages += n_enc
-    if progress is not None:
-        progress(done[0], want)
+    bags = CellBagReader(paths, profile_topic, encoder_topic, axis_names)
+    sink = CellAccumulator()
+    bags.read(sink, progress, fast=fast)
 
     # ---- profiles
-    count = np.array(acc.count, dtype=np.int64)
-    report.n_empty_profiles = int(np.count_nonzero(count == 0))
-    report.n_invalid_points = int(acc.n_invalid)
-    report.profile_frame_ids = list(acc.frames)
-    if report.n_profiles == 0:
-        raise BagError(f"no messages on the profile topic {profile_topic} in {names}")
-    if int(count.sum()) == 0:
-        raise BagError(
-            f"no valid points: all {report.n_profiles} profiles on {profile_topic} are empty "
-            "or NaN/Inf"
-        )
-    x_s = np.concatenate(acc.x)
-    acc.x.clear()
-    z_s = np.concatenate(acc.z)
-    acc.z.clear()
-    pixel = np.concatenate(acc.pixel)
-    acc.pixel.clear()
+    count = bags.profile_counts(sink)
+    x_s = np.concatenate(sink.x)
+    sink.x.clear()
+    z_s = np.concatenate(sink.z)
+    sink.z.clear()
+    pixel = np.concatenate(sink.pixel)
+    sink.pixel.clear()
     check_profile_units(x_s, z_s, profile_topic)
     np.multiply(x_s, 1000.0, out=x_s)
     np.multiply(z_s, 1000.0, out=z_s)
-    stamps = np.array(acc.stamp, dtype=np.int64)
-    if stamps.shape[0] > 1 and not np.any(stamps):
-        raise BagError(f"all header stamps on {profile_topic} are zero; the driver does not "
-                       "stamp its profiles")
-    stamps = stamps + offset_ns
+    stamps = bags.profile_stamps(sink, time_offset_s)
     offsets = np.zeros(count.shape[0] + 1, dtype=np.int64)
     np.cumsum(count, out=offsets[1:])
-    scan = Scan(stamps, offsets, x_s, z_s, pixel, np.array(acc.height, np.int32),
-                np.array(acc.width, np.int32),
-                frame_id=report.profile_frame_ids[0] if report.profile_frame_ids else "lds")
-    if np.any(np.diff(stamps) < 0):
+    frames = bags.report.profile_frame_ids
+    scan = Scan(stamps, offsets, x_s, z_s, pixel, np.array(sink.height, np.int32),
+                np.array(sink.width, np.int32), frame_id=frames[0] if frames else "lds")
+    unsorted = bool(np.any(np.diff(stamps) < 0))
+    if unsorted:
         scan = scan.sorted_by_stamp()
-        report.notes.append("profiles were not in stamp order; sorted by header stamp")
-    report.n_points = scan.n_points
-    if len(report.profile_frame_ids) > 1:
-        report.notes.append(
-            f"profiles have several frame ids: {', '.join(report.profile_frame_ids)}")
+    bags.note_profiles(scan.n_points, unsorted)
 
     # ---- encoders
-    if report.n_encoder_messages == 0:
-        raise BagError(f"no messages on the encoder topic {encoder_topic} in {names}")
-    enc_stamp = np.array(acc.enc_stamp, dtype=np.int64)
-    track = EncoderTrack(enc_stamp, np.array(acc.enc_pos, dtype=np.float64))
-    track = _finite_track(track)  # counted per bag in _read_one
-    if len(track) == 0:
-        raise BagError(f"no finite axis positions on {encoder_topic}")
-    check_axis_units(track.position, encoder_topic)
-    if len(sources) > 1:  # join bags in time order, then check across bag boundaries
-        order = np.argsort(track.stamp_ns, kind="stable")
-        track = EncoderTrack(track.stamp_ns[order], track.position[order])
-    n_before = len(track)
-    try:
-        track = validate_encoders(track)
-    except SyncError as exc:
-        raise SyncError(f"{encoder_topic}: {exc}") from None
-    report.n_encoder_duplicates = n_before - len(track)
-    track.position *= 1000.0
-    report.n_encoder_samples = len(track)
-    return scan, track, report
+    track = bags.encoder_track(sink)
+    return scan, track, bags.report
 
 
 # --------------------------------------------------------------------------- writing
-
-
-def _storage_plugin(storage: str) -> Any:
-    from rosbags.rosbag2 import StoragePlugin
-
-    if storage not in _STORAGES:
-        raise BagError(f"unknown storage {storage!r}; use one of {', '.join(_STORAGES)}")
-    return StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
-
-
-@contextmanager
-def _atomic_writer(path: str | Path, storage: str, compression: str | None,
-                   overwrite: bool) -> Iterator[Any]:
-    """A rosbags Writer on a temp sibling directory, moved to ``path`` on success."""
-    from rosbags.rosbag2 import CompressionFormat, CompressionMode, Writer
-
-    path = Path(path)
-    plugin = _storage_plugin(storage)
-    if compression not in _COMPRESSIONS:
-        raise BagError(f"unknown compression {compression!r}; use None, 'message', 'file' "
-                       "or 'storage' (mcap only)")
-    if compression == "storage" and storage != "mcap":
-        raise BagError("compression 'storage' needs the mcap storage")
-    if path.exists() and not overwrite:
-        raise BagError(f"{path} exists; refusing to overwrite (overwrite=True to replace)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        writer = Writer(tmpdir / path.name, version=9, storage_plugin=plugin)
-        if compression is not None:
-            writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
-        with writer:
-            yield writer
-        if path.exists():  # overwrite: move the old one aside first
-            old = tmpdir / ".old"
-            os.replace(path, old)
-        os.replace(tmpdir / path.name, path)
-    finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
 
 
 def _header(stamp_ns: int, frame_id: str) -> Any:
@@ -550,7 +553,7 @@ def write_cell_bag(
     empty = np.zeros(0, np.float64)
     n_p = scan.n_profiles
     order = np.argsort(np.concatenate([scan.stamp_ns, encoders.stamp_ns]), kind="stable")
-    with _atomic_writer(path, storage, compression, overwrite) as writer:
+    with atomic_bag_writer(path, storage, compression, overwrite) as writer:
         c_prof = writer.add_connection(profile_topic, POINTCLOUD2, typestore=ts)
         c_enc = writer.add_connection(encoder_topic, JOINTSTATE, typestore=ts)
         for k in order:
@@ -584,8 +587,12 @@ def write_points_bag(
     storage: str = "sqlite3",
     compression: str | None = None,
     overwrite: bool = False,
+    batch: int = 512,
 ) -> int:
     """Write compensated clouds as the compensation node publishes them.
+
+    The messages are built from byte templates and written in batches
+    (:class:`~iabc_ros.io.bagwrite.PointsBagWriter`): the bytes rosbags' serialiser gives.
 
     Args:
         path: bag directory to create.
@@ -593,27 +600,45 @@ def write_points_bag(
         clouds: (height, width, xyz) with xyz (H*W, 3) metres, NaN where invalid.
         topic, frame_id: output topic and header frame.
         storage, compression, overwrite: as in :func:`write_cell_bag`.
+        batch: messages handed to the storage at a time.
 
     Returns:
         number of messages written.
 
     Raises:
         BagError: path exists, stamps and clouds disagree in number.
+        CloudError: a cloud whose xyz is not (height*width, 3).
     """
-    ts = _typestore()
     n = 0
     stamp_iter = iter(stamps_ns)
-    with _atomic_writer(path, storage, compression, overwrite) as writer:
-        conn = writer.add_connection(topic, POINTCLOUD2, typestore=ts)
+    with PointsBagWriter(path, topic=topic, frame_id=frame_id, storage=storage,
+                         compression=compression, overwrite=overwrite) as out:
+        enc = out.encoder
+        ts: list[int] = []
+        bs: list[bytes] = []
         for h, w, xyz in clouds:
             try:
                 stamp = int(next(stamp_iter))
             except StopIteration:
                 raise BagError("write_points_bag: fewer stamps than clouds") from None
-            writer.write(conn, stamp, _cloud_raw(stamp, frame_id, int(h), int(w), xyz))
+            h, w = int(h), int(w)
+            arr = np.asarray(xyz)
+            if arr.ndim != 2 or arr.shape[0] != h * w:
+                raise CloudError(f"xyz has {arr.shape[0] if arr.ndim else 0} rows, "
+                                 f"cloud is {h}x{w}")
+            if arr.shape[1] != 3:
+                raise CloudError(f"xyz points must have shape (N, 3), got {arr.shape}")
+            f32 = np.ascontiguousarray(arr, dtype="<f4").reshape(-1)
+            ts.append(stamp)
+            bs.append(enc.encode(stamp, h, w, memoryview(f32).cast("B") if f32.size else b"",
+                                 bool(np.isfinite(arr).all())))
             n += 1
+            if len(ts) >= batch:
+                out.write(ts, bs)
+                ts, bs = [], []
         if next(stamp_iter, None) is not None:
             raise BagError("write_points_bag: more stamps than clouds")
+        out.write(ts, bs)
     return n
 
 
