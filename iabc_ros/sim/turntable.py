@@ -1,0 +1,540 @@
+"""The synthetic cell's rotary table: artifacts fixed in the turning workpiece frame W, the
+table angle a function of time, the rotary joint in the bags (DESIGN, "Rotary workpiece axis").
+
+Geometry: the table turns about the axis (u, a) of B — u not exactly vertical, a not at B's
+origin; an artifact fixed on the table is at ``P_B = a + Rot(u, θ(t)) P_W``
+(:mod:`iabc_ros.core.rotary`), W's axes are B's at θ = 0, and a is the foot on the axis of the
+calibration sphere's centre (so the sphere's centre in W is ⟂ u).
+
+Motion: :class:`TableMotion` is θ(t) built from holds, rest-to-rest moves and constant-speed
+turns with smooth (half-cosine velocity) ramps, so θ is C¹ and the encoders' linear
+interpolation stays exact to nanoradians. :func:`rotary_session` builds one recording in
+which the table stands still at each station while the tool sweeps over the sphere (the
+sweeps planned, as an operator would, from a rough guess of the axis), turns between
+stations while the tool waits, and finally turns at constant speed under a resting tool, so
+that the turn itself sweeps the sphere through the laser plane (the scan while turning).
+
+Sensor: :func:`simulate_turntable` is the scanner of :func:`iabc_ros.sim.scanner.simulate_scan`
+(same clocks, random streams, error field, noise, dropouts and spikes, in the same order)
+with one change: each profile's rays are cast against the scene moved by the table angle at
+its exposure (the rays are taken into W, the normals back into B). With the table at θ ≡ 0
+and a = 0 it returns exactly what ``simulate_scan`` returns. The rotary joint is sampled on
+the encoders' clock and written into the same JointState messages (:func:`write_rotary_bag`).
+Lengths mm, angles rad, stamps int64 ns.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..core.errors import SimulationError
+from ..core.rotary import RotaryAxis, axis_rotation, unit_vector
+from ..core.types import EncoderTrack, HandEye, Scan
+from ..io.cdr import encode_xyz_cloud
+from ..plan.paths import (
+    CALIBRATION_SPHERE_RADIUS,
+    PathBuilder,
+    Trajectory,
+    default_hand_eye,
+    laser_axes_in_workpiece,
+    nominal_hand_eye,
+)
+from .errorfield import DefaultField, ErrorField
+from .scanner import SimConfig, cast_rays, incidence_features, pixel_directions
+from .scene import Artifact, Sphere
+
+__all__ = ["TableMotion", "RotarySession", "rotary_session", "simulate_turntable",
+           "write_rotary_bag", "DEFAULT_AXIS_DIRECTION", "DEFAULT_AXIS_POINT"]
+
+#: the simulated table's axis: 2.5 mrad off vertical, through a point away from B's origin
+DEFAULT_AXIS_DIRECTION = (0.002, -0.0015, 1.0)
+DEFAULT_AXIS_POINT = (20.0, 35.0, -3.0)
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+# =========================================================================== motion
+@dataclass
+class _Seg:
+    t0: float
+    T: float
+    th0: float
+    v0: float
+    v1: float
+
+
+class TableMotion:
+    """θ(t) (rad, t in s from the recording's start): segments in which the angular velocity
+    blends from v0 to v1 as a half cosine (holds have v0 = v1 = 0). Built in time order by
+    :meth:`hold`, :meth:`move_to`, :meth:`ramp` and :meth:`cruise`; θ holds its last value
+    after the end."""
+
+    def __init__(self, theta0: float = 0.0) -> None:
+        self.segments: list[_Seg] = []
+        self.t = 0.0
+        self.theta = float(theta0)
+        self.v = 0.0
+
+    def _add(self, T: float, v1: float) -> "TableMotion":
+        if T < 0:
+            raise SimulationError("table motion: negative duration")
+        if T > 0:
+            self.segments.append(_Seg(self.t, float(T), self.theta, self.v, float(v1)))
+            self.theta += T * (self.v + v1) / 2.0
+            self.t += T
+        self.v = float(v1)
+        return self
+
+    def hold(self, T: float) -> "TableMotion":
+        if self.v != 0.0:
+            raise SimulationError("table motion: ramp to rest before holding")
+        return self._add(T, 0.0)
+
+    def ramp(self, v1: float, T: float) -> "TableMotion":
+        """Blend the speed from the current one to ``v1`` (rad/s) over ``T`` s."""
+        return self._add(T, v1)
+
+    def cruise(self, T: float) -> "TableMotion":
+        return self._add(T, self.v)
+
+    def move_to(self, theta: float, T: float) -> "TableMotion":
+        """Rest-to-rest move to ``theta`` in ``T`` s (peak speed 2 Δθ / T)."""
+        if self.v != 0.0:
+            raise SimulationError("table motion: moves start at rest")
+        if T <= 0:
+            raise SimulationError("table motion: a move needs a positive duration")
+        vp = 2.0 * (float(theta) - self.theta) / T
+        self._add(T / 2, vp)._add(T / 2, 0.0)
+        self.theta = float(theta)  # exact end angle (no rounding drift)
+        return self
+
+    @property
+    def duration(self) -> float:
+        return self.t
+
+    def angle(self, t: ArrayLike) -> np.ndarray:
+        """(N,) seconds -> (N,) table angle, rad."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        out = np.full(t.shape, self.theta)
+        if not self.segments:
+            return out
+        t0 = np.array([s.t0 for s in self.segments])
+        idx = np.searchsorted(t0, t, side="right") - 1
+        out[idx < 0] = self.segments[0].th0
+        for i in np.unique(idx[idx >= 0]):
+            s = self.segments[i]
+            m = idx == i
+            x = np.clip((t[m] - s.t0) / s.T, 0.0, 1.0)
+            out[m] = s.th0 + s.T * (s.v0 * x + (s.v1 - s.v0) * 0.5 * (x - np.sin(np.pi * x) / np.pi))
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {"duration_s": self.duration, "n_segments": len(self.segments),
+                "final_angle_rad": self.theta}
+
+
+# =========================================================================== the scanner
+def _clock_stamps(t_start_ns: int, period_ns: float, phase_ns: float,
+                  windows_ns: list[tuple[int, int]]) -> np.ndarray:
+    """int64 stamps t_start + phase + k·period inside any [a, b) window (the scanner's clock)."""
+    out = []
+    for a, b in windows_ns:
+        k0 = math.ceil((a - t_start_ns - phase_ns) / period_ns)
+        k1 = math.ceil((b - t_start_ns - phase_ns) / period_ns)
+        if k1 > k0:
+            k = np.arange(k0, k1, dtype=np.float64)
+            out.append(t_start_ns + np.round(phase_ns + k * period_ns).astype(np.int64))
+    if not out:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.concatenate(out))
+
+
+def simulate_turntable(scene: Sequence[Artifact], path: Trajectory, motion: TableMotion,
+                       table: RotaryAxis, config: SimConfig | None = None,
+                       chunk_rays: int = 1_000_000) -> tuple[Scan, EncoderTrack, np.ndarray, dict]:
+    """Simulate a scan of ``scene`` (fixed in W) on the turning table.
+
+    Args:
+        scene: artifacts in W, mm.
+        path: the tool trajectory p_T(t); motion: the table angle θ(t) on the same time axis.
+        table: the true axis (u, a) in B.
+        config: sensor, clocks, truth (:class:`~iabc_ros.sim.scanner.SimConfig`).
+    Returns:
+        (scan, encoders, theta, truth): ``theta`` (M,) is the rotary joint at the encoder
+        stamps (rad); ``truth`` is :func:`~iabc_ros.sim.scanner.simulate_scan`'s (its
+        'p_w_true' are the true points in B, as there) plus 'table' (RotaryAxis),
+        per-profile 'theta' and per-point 'p_workpiece_true' (the true points in W).
+    """
+    cfg = config if config is not None else SimConfig()
+    arts = list(scene)
+    if not arts:
+        raise SimulationError("empty scene")
+    ss = np.random.SeedSequence([0x51AB, int(cfg.seed)])
+    rng_clock, rng_enc, rng_drop, rng_noise, rng_spike = (np.random.default_rng(s) for s in ss.spawn(5))
+    he = cfg.hand_eye
+    R = he.rotation
+    t_TS = he.translation
+    L_S = np.array([0.0, 0.0, cfg.z_L])
+    d_S = pixel_directions(cfg.n_pixels, cfg.z_L, cfg.half_width_ref)
+    D_B = d_S @ R.T
+    npx = d_S.shape[0]
+    if cfg.profile_rate_hz <= 0 or cfg.encoder_rate_hz <= 0:
+        raise SimulationError("rates must be positive")
+    if cfg.n_pixels < 1 or cfg.noise_mm < 0 or cfg.noise_x_mm < 0 or not cfg.z_range[0] < cfg.z_range[1]:
+        raise SimulationError("bad sensor settings (n_pixels >= 1, noise >= 0, z_range low < high)")
+    # ---- clocks (as the scanner's)
+    t0_ns = int(cfg.epoch_ns) + int(rng_clock.integers(0, 10**9))
+    dur_ns = int(round(path.duration * 1e9))
+    windows = path.record_windows(cfg.record_transitions)
+    win_ns = [(t0_ns + int(round(a * 1e9)), t0_ns + int(round(b * 1e9))) for a, b in windows]
+    p_period = 1e9 / cfg.profile_rate_hz
+    e_period = 1e9 / cfg.encoder_rate_hz
+    exp_ns = _clock_stamps(t0_ns, p_period, float(rng_clock.uniform(0, p_period)), win_ns)
+    enc_ns = _clock_stamps(t0_ns, e_period, float(rng_clock.uniform(0, e_period)),
+                           [(t0_ns, t0_ns + dur_ns + 1)])
+    if cfg.encoder_jitter_s > 0 and enc_ns.size:
+        j = rng_enc.normal(0.0, cfg.encoder_jitter_s * 1e9, enc_ns.size)
+        j = np.clip(j, -0.45 * e_period, 0.45 * e_period)
+        enc_ns = enc_ns + np.round(j).astype(np.int64)
+    enc_pos = path.position((enc_ns - t0_ns) * 1e-9)
+    if cfg.encoder_noise_mm > 0:
+        enc_pos = enc_pos + rng_enc.normal(0.0, cfg.encoder_noise_mm, enc_pos.shape)
+    encoders = EncoderTrack(enc_ns, enc_pos)
+    enc_theta = motion.angle((enc_ns - t0_ns) * 1e-9)
+
+    P = exp_ns.shape[0]
+    tool = path.position((exp_ns - t0_ns) * 1e-9) if P else np.zeros((0, 3))
+    theta_p = motion.angle((exp_ns - t0_ns) * 1e-9) if P else np.zeros(0)
+    Rp = axis_rotation(table.direction, theta_p) if P else np.zeros((0, 3, 3))
+    O_B = tool + t_TS + R @ L_S
+    O_W = np.einsum("pji,pj->pi", Rp, O_B - table.origin)       # R_pᵀ (O − a)
+
+    per_chunk = max(1, chunk_rays // npx)
+    keep_prof: list[np.ndarray] = []
+    keep_pix: list[np.ndarray] = []
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "x_s", "z_s", "x_s_true", "z_s_true", "dsz", "alpha", "beta", "incidence", "dx", "dz",
+        "spike", "artifact")}
+    counts = {"profiles": int(P), "rays": int(P * npx), "hits": 0, "in_range": 0,
+              "dropped_incidence": 0, "spikes": 0, "spikes_out_of_range": 0, "points": 0}
+    z_lo, z_hi = cfg.z_range
+    th_s, th_f = math.radians(cfg.dropout_start_deg), math.radians(cfg.dropout_full_deg)
+    for p0 in range(0, P, per_chunk):
+        p1 = min(P, p0 + per_chunk)
+        O = np.repeat(O_W[p0:p1], npx, axis=0)
+        D = np.einsum("kj,pji->pki", D_B, Rp[p0:p1]).reshape(-1, 3)   # R_pᵀ D per profile
+        t, n_w, which = cast_rays(arts, O, D)
+        hit = np.isfinite(t)
+        counts["hits"] += int(hit.sum())
+        pix = np.tile(np.arange(npx, dtype=np.int32), p1 - p0)
+        prof = np.repeat(np.arange(p0, p1, dtype=np.int64), npx)
+        t = t[hit]
+        pix, prof, n_w, which = pix[hit], prof[hit], n_w[hit], which[hit]
+        xs_t = t * d_S[pix, 0]
+        zs_t = cfg.z_L + t * d_S[pix, 2]
+        rng_ok = (zs_t >= z_lo) & (zs_t <= z_hi)
+        counts["in_range"] += int(rng_ok.sum())
+        xs_t, zs_t, pix, prof, n_w, which, t = (a[rng_ok] for a in (xs_t, zs_t, pix, prof, n_w, which, t))
+        n_b = np.einsum("nij,nj->ni", Rp[prof], n_w)                   # back into B
+        n_s = n_b @ R
+        dsz, alpha, beta, inc = incidence_features(xs_t, zs_t, n_s, cfg.z_L)
+        frac = np.clip((inc - th_s) / max(th_f - th_s, 1e-12), 0.0, 1.0)
+        p_drop = np.where(inc >= th_f, 1.0, cfg.dropout_base + (1 - cfg.dropout_base) * frac ** 2)
+        keep = rng_drop.random(inc.shape[0]) >= p_drop
+        counts["dropped_incidence"] += int((~keep).sum())
+        xs_t, zs_t, pix, prof, which, dsz, alpha, beta, inc = (
+            a[keep] for a in (xs_t, zs_t, pix, prof, which, dsz, alpha, beta, inc))
+        dx, dz = cfg.error_field.delta(xs_t, dsz, alpha, beta)
+        xs_m = xs_t - dx
+        zs_m = zs_t - dz
+        k = xs_m.shape[0]
+        if cfg.noise_mm > 0:
+            zs_m = zs_m + rng_noise.normal(0.0, cfg.noise_mm, k)
+        if cfg.noise_x_mm > 0:
+            xs_m = xs_m + rng_noise.normal(0.0, cfg.noise_x_mm, k)
+        spike = np.zeros(k, dtype=bool)
+        if cfg.spike_fraction > 0:
+            spike = rng_spike.random(k) < cfg.spike_fraction
+            ns = int(spike.sum())
+            if ns:
+                amp = rng_spike.uniform(cfg.spike_range_mm[0], cfg.spike_range_mm[1], ns)
+                amp *= rng_spike.choice([-1.0, 1.0], ns)
+                xs_m[spike] += amp * d_S[pix[spike], 0]
+                zs_m[spike] += amp * d_S[pix[spike], 2]
+            counts["spikes"] += ns
+        ok = (zs_m >= z_lo) & (zs_m <= z_hi)
+        counts["spikes_out_of_range"] += int((~ok & spike).sum())
+        for name, arr in (("x_s", xs_m), ("z_s", zs_m), ("x_s_true", xs_t), ("z_s_true", zs_t),
+                          ("dsz", dsz), ("alpha", alpha), ("beta", beta), ("incidence", inc),
+                          ("dx", dx), ("dz", dz), ("spike", spike), ("artifact", which)):
+            cols[name].append(arr[ok])
+        keep_prof.append(prof[ok])
+        keep_pix.append(pix[ok])
+
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cols.items()}
+    prof = np.concatenate(keep_prof) if keep_prof else np.zeros(0, np.int64)
+    pix = np.concatenate(keep_pix) if keep_pix else np.zeros(0, np.int32)
+    counts["points"] = int(prof.shape[0])
+    offsets = np.zeros(P + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(np.bincount(prof, minlength=P)) if P else []
+    stamp_ns = exp_ns + int(round(cfg.stamp_latency_s * 1e9))
+    scan = Scan(stamp_ns, offsets, cat["x_s"], cat["z_s"], pix,
+                np.ones(P, np.int32), np.full(P, npx, np.int32), cfg.frame_id)
+    p_b_true = (tool[prof] + t_TS + np.outer(cat["x_s_true"], R[:, 0])
+                + np.outer(cat["z_s_true"], R[:, 2])) if P else np.zeros((0, 3))
+    p_w_true = table.to_workpiece(p_b_true, theta_p[prof]) if P else np.zeros((0, 3))
+    truth = {
+        "hand_eye": HandEye(he.translation.copy(), he.angles.copy()),
+        "error_field": cfg.error_field, "artifacts": arts, "config": cfg,
+        "path": path.describe(), "counts": counts, "start_ns": t0_ns,
+        "table": table, "motion": motion.describe(),
+        "per_profile": {"exposure_ns": exp_ns, "tool_position": tool, "theta": theta_p,
+                        "sweep": path.sweep_index((exp_ns - t0_ns) * 1e-9) if P else np.zeros(0, int)},
+        "per_point": {**{k: cat[k] for k in ("x_s_true", "z_s_true", "dsz", "alpha", "beta",
+                                              "incidence", "dx", "dz")},
+                      "spike": cat["spike"].astype(bool), "artifact": cat["artifact"].astype(np.int32),
+                      "p_w_true": p_b_true, "p_workpiece_true": p_w_true},
+    }
+    return scan, encoders, enc_theta, truth
+
+
+# =========================================================================== the session
+@dataclass
+class RotarySession:
+    """One recording on the turning table: scene (W), tool path, table motion, the true axis,
+    the sensor; ``windows`` names the time spans (s) of each part: ``station_<k>`` (table
+    still at ``station_angles[k]``) and ``turn_<j>`` (the constant-speed turns recorded)."""
+
+    scene: list
+    path: Trajectory
+    motion: TableMotion
+    table: RotaryAxis
+    config: SimConfig
+    station_angles: list[float]
+    windows: dict[str, tuple[float, float]]
+    sphere_center_w: np.ndarray
+    sphere_radius: float
+    name: str = "rotary"
+    meta: dict = field(default_factory=dict)
+
+    def run(self) -> tuple[Scan, EncoderTrack, np.ndarray, dict]:
+        scan, enc, theta, truth = simulate_turntable(self.scene, self.path, self.motion,
+                                                     self.table, self.config)
+        truth.update(scenario=self.name, windows=dict(self.windows),
+                     station_angles=list(self.station_angles),
+                     sphere_center_w=self.sphere_center_w.copy(),
+                     sphere_radius=self.sphere_radius, **self.meta)
+        return scan, enc, theta, truth
+
+    def window_mask(self, truth: dict, prefix: str) -> np.ndarray:
+        """(P,) profiles exposed inside the windows whose name starts with ``prefix``."""
+        t = (truth["per_profile"]["exposure_ns"] - truth["start_ns"]) * 1e-9
+        m = np.zeros(t.shape, dtype=bool)
+        for name, (a, b) in self.windows.items():
+            if name.startswith(prefix):
+                m |= (t >= a) & (t <= b)
+        return m
+
+
+def rotary_session(seed: int = 0, *, station_angles: Sequence[float] = (0.0, 2.0944, 4.1888),
+                   turn: bool = True, axis_direction: ArrayLike = DEFAULT_AXIS_DIRECTION,
+                   axis_point: ArrayLike = DEFAULT_AXIS_POINT, circle_radius: float = 40.0,
+                   sphere_azimuth: float = 0.3, sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
+                   hand_eye: HandEye | None = None, error_field: ErrorField | None = None,
+                   plan_error: ArrayLike = (0.6, -0.4, 0.2),
+                   sphere_plan_error: ArrayLike = (1.5, -1.0, 0.0), line_offset: float = 4.5,
+                   n_pixels: int = 128, profile_rate_hz: float = 200.0,
+                   encoder_rate_hz: float = 500.0, speed: float = 20.0, table_speed: float = 1.0,
+                   ramp_s: float = 0.3, **config_overrides: Any) -> RotarySession:
+    """The calibration sphere fixed on the table, scanned at each station and while turning.
+
+    Args:
+        seed: noise / dropout / clock seed.
+        station_angles: table angles of the stations (rad); the table stands still at each
+            while two straight sweeps (±``line_offset`` mm along the laser line, through the
+            crown 4 mm above the range centre) cross the sphere.
+        turn: add the scan while turning: two passes at ±``line_offset`` with the table at
+            constant speed (forward, then back) under a resting tool, the sphere passing
+            across the laser line at ``speed`` mm/s.
+        axis_direction, axis_point: the true axis in B (u normalised; a = the foot of the
+            sphere centre on it); circle_radius: the sphere centre's distance from the axis,
+            mm; sphere_azimuth: its direction in W about u (rad, from B's X axis).
+        plan_error, sphere_plan_error: the operator's errors when planning the sweeps (mm):
+            the planned axis is vertical through a + plan_error and the sphere at
+            c_w + sphere_plan_error on the table, so each station's sweeps miss the crown
+            differently (as in a real cell).
+        table_speed: peak speed of the moves between stations, rad/s; ramp_s: the turning
+            passes' speed ramps, s.
+        config_overrides: any other :class:`SimConfig` field.
+    """
+    he = hand_eye if hand_eye is not None else default_hand_eye()
+    cfg = replace(SimConfig(seed=seed), hand_eye=he,
+                  error_field=error_field if error_field is not None else DefaultField(),
+                  n_pixels=n_pixels, profile_rate_hz=profile_rate_hz,
+                  encoder_rate_hz=encoder_rate_hz,
+                  **{k: v for k, v in config_overrides.items() if v is not None})
+    u = unit_vector(axis_direction)
+    e1 = np.array([1.0, 0.0, 0.0]) - u[0] * u
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    c_w = circle_radius * (math.cos(sphere_azimuth) * e1 + math.sin(sphere_azimuth) * e2)
+    # c_w ⟂ u, so the axis point is the foot of the sphere centre (a_B + c_w) on the axis
+    table = RotaryAxis("c", u, np.asarray(axis_point, dtype=np.float64).reshape(3))
+    sphere = Sphere(c_w, sphere_radius, "table_sphere")
+    guess = nominal_hand_eye(he)
+    line, sweep = laser_axes_in_workpiece(guess)
+    offs = -guess.translation
+    a_plan = table.origin + np.asarray(plan_error, dtype=np.float64)
+    c_plan = c_w + np.asarray(sphere_plan_error, dtype=np.float64)
+
+    def planned(theta: float) -> np.ndarray:  # where the operator expects the sphere centre
+        return a_plan + axis_rotation(_EZ, theta) @ c_plan
+
+    def crown(c: np.ndarray) -> np.ndarray:
+        return c + (sphere_radius - 4.0) * _EZ
+
+    L = 2.0 * sphere_radius + 2.0
+    windows: dict[str, tuple[float, float]] = {}
+    motion = TableMotion(float(station_angles[0]) if len(station_angles) else 0.0)
+    b: PathBuilder | None = None
+
+    def tool_at(target: np.ndarray) -> np.ndarray:
+        return target + offs
+
+    def sync(t_before: float) -> None:  # the table holds while the tool does its part
+        motion.hold(b.t - t_before)
+
+    for k, th in enumerate(station_angles):
+        c = crown(planned(th))
+        if b is None:
+            b = PathBuilder(tool_at(c - line_offset * line - 0.5 * L * sweep), speed)
+            b.dwell(0.1)
+            motion.hold(0.1)
+        else:  # the table moves while the tool waits, then the tool transits
+            T = max(abs(th - motion.theta) / table_speed * 2.0, 0.4)
+            motion.move_to(th, T)
+            b.dwell(T)
+        t_before = b.t
+        for i, s in enumerate((-1.0, 1.0)):
+            d = 1.0 if i % 2 == 0 else -1.0
+            a0 = tool_at(c + s * line_offset * line - d * 0.5 * L * sweep)
+            b.line_to(a0)
+            if i == 0:
+                t_rec = b.t
+            b.line_to(a0 + d * L * sweep, record=True)
+        windows[f"station_{k}"] = (t_rec, b.t)
+        b.dwell(0.1)
+        sync(t_before)
+    if turn:
+        if b is None:
+            raise SimulationError("a turning scan needs at least one station first")
+        # at θ_s the sphere's centre is on B's +X side of the axis: the laser line (≈ machine
+        # X) is radial there and the turn carries the sphere across it
+        th_s = -sphere_azimuth
+        omega = speed / circle_radius
+        half = (0.5 * L) / circle_radius
+        ramp_angle = 0.5 * omega * ramp_s
+        for j, (s, d) in enumerate(((-1.0, 1.0), (1.0, -1.0))):
+            c = crown(planned(th_s))
+            rest = tool_at(c + s * line_offset * line)
+            start = th_s - d * (half + ramp_angle)
+            T = max(abs(start - motion.theta) / table_speed * 2.0, 0.4)
+            t_before = b.t
+            b.line_to(rest)
+            b.dwell(max(T - (b.t - t_before), 0.0))
+            motion.move_to(start, b.t - t_before)
+            motion.ramp(d * omega, ramp_s)
+            b.dwell(ramp_s)
+            t_rec = b.t
+            T_rec = 2.0 * half / omega
+            motion.cruise(T_rec)
+            b.line_to(rest + 0.2 * sweep, record=True, speed=0.2 / T_rec)
+            windows[f"turn_{j}"] = (t_rec, b.t)
+            motion.ramp(0.0, ramp_s)
+            b.dwell(ramp_s)
+    if b is None:
+        raise SimulationError("a rotary session needs stations or a turn")
+    b.dwell(0.1)
+    motion.hold(max(b.t - motion.t, 0.0))
+    path = b.build("rotary", {"kind": "rotary", "n_stations": len(station_angles), "turn": bool(turn)})
+    return RotarySession([sphere], path, motion, table, cfg, [float(t) for t in station_angles],
+                         windows, c_w, float(sphere_radius),
+                         meta={"plan_error_mm": list(map(float, plan_error)),
+                               "sphere_plan_error_mm": list(map(float, sphere_plan_error))})
+
+
+# =========================================================================== bags
+def write_rotary_bag(path: str | Path, scan: Scan, encoders: EncoderTrack, theta: np.ndarray, *,
+                     joint: str = "c", axis_names: Sequence[str] = ("x", "y", "z"),
+                     storage: str = "sqlite3", profile_topic: str = "/lds/profile",
+                     encoder_topic: str = "/axes/joint_states", frame_id: str | None = None,
+                     overwrite: bool = False) -> Path:
+    """A rosbag2 in the layouts of DESIGN §2 whose JointState also carries the rotary joint
+    (names ``axis_names + [joint]``, positions x, y, z in metres and θ in radians), written
+    into a temporary sibling directory and renamed into place.
+
+    Raises:
+        SimulationError: ``path`` exists (without overwrite), bad names or lengths.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    path = Path(path)
+    names = [str(a) for a in axis_names] + [str(joint)]
+    if len(set(names)) != 4 or not all(names):
+        raise SimulationError(f"joint names must be 4 different names, got {names}")
+    theta = np.asarray(theta, dtype=np.float64).reshape(-1)
+    if theta.shape[0] != len(encoders):
+        raise SimulationError("rotary angles and encoder samples differ in number")
+    if path.exists() and not overwrite:
+        raise SimulationError(f"{path} exists; refusing to overwrite")
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    frame = scan.frame_id if frame_id is None else frame_id
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}.get(storage)
+    if plugin is None:
+        raise SimulationError(f"unknown storage {storage!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    n_p = scan.n_profiles
+    order = np.argsort(np.concatenate([scan.stamp_ns, encoders.stamp_ns]), kind="stable")
+    empty = np.zeros(0, np.float64)
+    try:
+        with Writer(tmp / path.name, version=9, storage_plugin=plugin) as w:
+            c_prof = w.add_connection(profile_topic, "sensor_msgs/msg/PointCloud2", typestore=ts)
+            c_enc = w.add_connection(encoder_topic, "sensor_msgs/msg/JointState", typestore=ts)
+            for k in order:
+                if k < n_p:
+                    h, wd = int(scan.height[k]), int(scan.width[k])
+                    a, e = int(scan.offsets[k]), int(scan.offsets[k + 1])
+                    xyz = np.full((h * wd, 3), np.nan)
+                    pix = scan.pixel[a:e]
+                    xyz[pix, 0] = scan.x_s[a:e] * 1e-3
+                    xyz[pix, 1] = 0.0
+                    xyz[pix, 2] = scan.z_s[a:e] * 1e-3
+                    stamp = int(scan.stamp_ns[k])
+                    w.write(c_prof, stamp, encode_xyz_cloud(stamp, frame, h, wd, xyz))
+                else:
+                    j = k - n_p
+                    stamp = int(encoders.stamp_ns[j])
+                    sec, nsec = divmod(stamp, 1_000_000_000)
+                    hdr = T["std_msgs/msg/Header"](
+                        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="")
+                    pos = np.concatenate([encoders.position[j] * 1e-3, [theta[j]]])
+                    msg = T["sensor_msgs/msg/JointState"](header=hdr, name=names, position=pos,
+                                                          velocity=empty, effort=empty)
+                    w.write(c_enc, stamp, ts.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+        if path.exists():
+            os.replace(path, tmp / ".old")
+        os.replace(tmp / path.name, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
