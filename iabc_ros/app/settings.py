@@ -216,7 +216,7 @@ class Option:
         return self.check(self.name, value)
 
 
-_INPUT_CMDS = ("calibrate", "compensate", "verify", "coverage")
+_INPUT_CMDS = ("calibrate", "compensate", "verify", "coverage", "calibrate-axis")
 _COMP_CMDS = ("compensate", "verify")
 
 OPTIONS: tuple[Option, ...] = (
@@ -239,10 +239,16 @@ OPTIONS: tuple[Option, ...] = (
            "largest gap (s) between the two encoder samples bracketing a profile; profiles "
            "across a longer gap are dropped and counted", "--max-encoder-gap", _INPUT_CMDS,
            BOTH, check=_positive(" s"), constraints="> 0", metavar="S"),
+    Option("rotary_axis", "",
+           "joint name of the rotary table's axis in the JointState (radians, right-handed "
+           "about the axis direction); empty = none: a 3-axis cell, or the joint a rotary "
+           "calibration names", "--rotary-axis", ("calibrate-axis",), BOTH, check=_string,
+           metavar="NAME"),
     # ---- the calibration (calibration node, iabc calibrate)
     Option("sphere_radius", 0.0,
            "calibration sphere radius in metres (e.g. 0.0099969); 0 = not set, ~/calibrate "
-           "refuses until it is", "--sphere-radius", ("calibrate", "coverage"), (CAL,), check=_radius,
+           "refuses until it is", "--sphere-radius", ("calibrate", "coverage", "calibrate-axis"), (CAL,),
+           check=_radius,
            constraints="0 < r <= 1 m", metavar="R", required=True),
     Option("sphere_center", [0.0, 0.0, 0.0],
            "calibration sphere centre in the workpiece frame, metres [x, y, z]",
@@ -312,8 +318,8 @@ OPTIONS: tuple[Option, ...] = (
     # ---- the compensation (compensation node, iabc compensate / verify)
     Option("calibration", "",
            "calibration directory (written by iabc calibrate / the calibration node); empty "
-           "= none yet", "--calibration", _COMP_CMDS, (COMP,), check=_string, required=True,
-           metavar="DIR"),
+           "= none yet", "--calibration", (*_COMP_CMDS, "calibrate-axis"), (COMP,), check=_string,
+           required=True, metavar="DIR"),
     Option("output_topic", "/iabc/points",
            "compensated clouds (sensor_msgs/PointCloud2, x y z float32 metres)",
            "--output-topic", ("compensate",), (COMP,), check=_string, read_only=True,

@@ -318,6 +318,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing calibration directory")
     p.set_defaults(func=_handler("iabc_ros.cli.calibrate", "cmd_calibrate"))
 
+    # calibrate-axis ----------------------------------------------------------------
+    p = sub.add_parser("calibrate-axis", help="calibrate a rotary table's axis from sphere stations",
+                       description="Measure the calibration sphere fixed on the rotary table at "
+                                   "each station (table still) with a calibration's hand-eye and "
+                                   "error model, fit the axis (direction, origin of the turning "
+                                   "workpiece frame) and write a new calibration directory with a "
+                                   "rotary_axis section; the input calibration is not changed.")
+    p.add_argument("bags", nargs="+", type=Path, help="rosbag2 directories or .mcap/.db3 files")
+    add_cli_options(p, "calibrate-axis", _GROUPS)
+    p.add_argument("--out", type=Path, required=True, help="calibration directory to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
+    p.set_defaults(func=_handler("iabc_ros.cli.rotary", "cmd_calibrate_axis"))
+
     # compensate --------------------------------------------------------------------
     p = sub.add_parser("compensate", help="write /iabc/points (workpiece frame) for a bag",
                        description="Apply a calibration to the profiles of a bag and write the "
