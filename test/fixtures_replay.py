@@ -101,6 +101,25 @@ def restamp(raw: bytes, stamp_ns: int) -> bytes:
     return raw[:4] + struct.pack("<iI", sec, nsec) + raw[12:]
 
 
+def repeat_bag(src, dst, reps: int, storage: str = "sqlite3"):
+    """A bag of ``reps`` copies of a scan, each shifted by the scan's span + 1 ms (header
+    stamps and log times; every other byte is the source's)."""
+    with _open_reader(src) as reader:
+        msgs = [(c.topic, c.msgtype, int(t), bytes(raw)) for c, t, raw in reader.messages()]
+    stamps = [struct.unpack_from("<iI", m[3], 4) for m in msgs]
+    stamps = [s * 1_000_000_000 + ns for s, ns in stamps]
+    period = max(max(stamps), max(m[2] for m in msgs)) - min(min(stamps), min(m[2] for m in msgs))
+    period += 1_000_000
+    with atomic_bag_writer(dst, storage, None, False) as w:
+        conns = {}
+        for r in range(reps):
+            for (topic, typ, t, raw), st in zip(msgs, stamps):
+                if topic not in conns:
+                    conns[topic] = w.add_connection(topic, typ, typestore=typestore())
+                w.write(conns[topic], t + r * period, restamp(raw, st + r * period))
+    return Path(dst)
+
+
 @pytest.fixture(scope="module")
 def sim_bags(tmp_path_factory):
     """A 64-px verification scan (big sphere) as sqlite3 and mcap bags, and a 'messy' copy:

@@ -19,7 +19,8 @@ __all__ = ["compensate_cell_points"]
 
 def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
                            normals: str | None = None, use_error_model: bool = True,
-                           exact_model: bool = False, threads: int = 1) -> np.ndarray:
+                           exact_model: bool = False, threads: int = 1,
+                           normal_options: dict | None = None) -> np.ndarray:
     """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
 
     ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
@@ -28,6 +29,8 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     The error model is the calibration's tabulated model (``calibration.model_table``, the
     fast path) when there is one, unless ``exact_model`` asks for the model itself (a
     directory written without a table always uses the model itself).
+    ``normal_options``: passed to the normal estimator (the streaming replay gives each window
+    the whole scan's statistics this way, :mod:`iabc_ros.app.scanplan`).
     """
     he = calibration.hand_eye_for(traditional)
     table = getattr(calibration, "model_table", None)
@@ -51,6 +54,8 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     kw = {}
     if normals:
         kw["normals"] = normals
+    if normal_options is not None:
+        kw["normal_options"] = normal_options
     res = compensate_points(points.x_s, points.z_s, points.tool_position, points.scan.profile_index(),
                             points.scan.pixel, he, model, z_l=calibration.emitter_z,
                             feature_ranges=ranges, policy=policy, max_angle=max_angle,

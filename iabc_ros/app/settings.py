@@ -288,12 +288,16 @@ OPTIONS: tuple[Option, ...] = (
            constraints="0 <= f < 1", metavar="F"),
     Option("seed", 0, "random seed (same seed, same data -> same numbers)", "--seed",
            ("calibrate",), (CAL,), check=_int_at_least(0), constraints=">= 0"),
-    Option("workers", 1, "parallel AutoML workers (-1 = all cores)", "--workers",
-           ("calibrate",), (CAL,), check=_int_at_least(1, extra=(-1,)),
+    Option("workers", 1, "parallel worker processes: AutoML candidates (calibrate), windows "
+           "of a bag (compensate, verify); -1 = all cores", "--workers",
+           ("calibrate", *_COMP_CMDS), (CAL,), check=_int_at_least(1, extra=(-1,)),
            constraints=">= 1 or -1"),
     Option("dask_scheduler", "",
-           "Dask scheduler address for Kernel 2 (e.g. tcp://10.0.0.5:8786); empty = local",
-           "--dask-scheduler", ("calibrate",), (CAL,), check=_string, metavar="ADDRESS"),
+           "Dask scheduler address (e.g. tcp://10.0.0.5:8786) for Kernel 2 (calibrate), the "
+           "windows of a bag or a fleet of bags (compensate, verify: bags, outputs and spools "
+           "on a filesystem the workers share); empty = local",
+           "--dask-scheduler", ("calibrate", *_COMP_CMDS), (CAL,), check=_string,
+           metavar="ADDRESS"),
     Option("residual", "tls", "Kernel 1 residual: tls or lls", "--residual", ("calibrate",),
            (CAL,), choices=("tls", "lls"), constraints="tls | lls"),
     Option("loss", "linear", "Kernel 1 loss: linear or huber", "--loss", ("calibrate",),

@@ -294,6 +294,14 @@ def add_ros_subcommands(sub: Any) -> None:
     p.set_defaults(func=_handler("iabc_ros.nodes.tools", "cmd_status"))
 
 
+def _add_window_argument(parser: argparse.ArgumentParser) -> None:
+    """``--window-points``: how ``iabc compensate / verify`` run (memory), not a setting."""
+    parser.add_argument("--window-points", type=int, default=None, metavar="N",
+                        help="profiles are compensated in windows of about N points: the peak "
+                             "memory (~0.3 kB per point of a window); 0 = the whole scan at once "
+                             "(default: 1000000, iabc_ros.app.replay.DEFAULT_WINDOW_POINTS)")
+
+
 # ------------------------------------------------------------------ the parser
 
 
@@ -334,11 +342,16 @@ def build_parser() -> argparse.ArgumentParser:
     # compensate --------------------------------------------------------------------
     p = sub.add_parser("compensate", help="write /iabc/points (workpiece frame) for a bag",
                        description="Apply a calibration to the profiles of a bag and write the "
-                                   "compensated clouds, exactly as the compensation node publishes them.")
-    p.add_argument("bag", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="output bag")
+                                   "compensated clouds, exactly as the compensation node publishes them. "
+                                   "Any length in bounded memory: the scan is compensated in windows "
+                                   "of profiles (the same output as the whole scan at once).")
+    p.add_argument("bag", type=Path, nargs="+",
+                   help="input bag; several: each compensated on its own into OUT/<its name>")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output bag (several input bags: a directory for their output bags)")
     p.add_argument("--storage", choices=["sqlite3", "mcap"], default="mcap", help="output storage (default: mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
+    _add_window_argument(p)
     add_cli_options(p, "compensate", _GROUPS)
     p.set_defaults(func=_handler("iabc_ros.cli.compensate", "cmd_compensate"))
 
@@ -352,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="crop to this workpiece-frame box first, metres")
     p.add_argument("--json", type=Path, help="also write the results as JSON here")
+    _add_window_argument(p)
     add_cli_options(p, "verify", _GROUPS)
     p.set_defaults(func=_handler("iabc_ros.cli.verify", "cmd_verify"))
 

@@ -1,20 +1,23 @@
 """``iabc verify``: compensate a verification scan with IABC and with the traditional
-hand-eye, fit the reference artifact (:mod:`iabc_ros.quality.verify`), print both."""
+hand-eye, fit the reference artifact (:mod:`iabc_ros.quality.verify`), print both.
+
+The compensation runs in windows of profiles (:func:`iabc_ros.app.replay.replay_points`),
+one method after the other, keeping only the points the fit takes (finite, inside
+``--box``): the fits see the arrays of the whole scan compensated at once."""
 
 from __future__ import annotations
 
 import argparse
+from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
-
-from ..app.compensate import compensate_cell_points
-from ..app.inputs import load_cell_points
+from ..app.replay import ReplayOptions, replay_points
 from ..app.settings import CompensationSettings, input_kwargs, values_from_args
 from ..calibration.calibfile import load_calibration
 from ..core.fsutil import atomic_write_json
-from ..quality.verify import ArtifactSpec, parse_artifact, verify_points
+from ..quality.verify import ArtifactSpec, crop_box, parse_artifact, verify_points
+from .compensate import replay_options, sigterm_interrupts
 
 __all__ = ["cmd_verify", "verify_bag"]
 
@@ -23,21 +26,28 @@ M = 1000.0  # metres -> mm
 
 def verify_bag(bag: Path, calibration: Any, spec: ArtifactSpec, *, input_kwargs: dict,
                methods: Sequence[str] = ("traditional", "iabc"), box_mm: Any = None,
-               progress: Any = None, exact_model: bool = False, threads: int = 1) -> dict:
-    """Fit ``spec`` to the bag compensated by each method; {method: ArtifactResult}."""
-    points, _ = load_cell_points([bag], progress=getattr(progress, "bag", None), **input_kwargs)
+               progress: Any = None, exact_model: bool = False, threads: int = 1,
+               options: ReplayOptions | None = None) -> dict:
+    """Fit ``spec`` to the bag compensated by each method; {method: ArtifactResult}.
+    ``options``: the replay (windows, workers); None = the default windows, ``exact_model``
+    and ``threads`` as given."""
+    opts = options or ReplayOptions(exact_model=exact_model, threads=threads)
+    kw = {}
+    if box_mm is not None:
+        kw = {"box_min": box_mm[:3], "box_max": box_mm[3:]}
     out = {}
-    for m in methods:
-        P = compensate_cell_points(points, calibration, traditional=(m == "traditional"),
-                                   exact_model=exact_model, threads=threads)
-        P = P[np.all(np.isfinite(P), axis=1)]
-        kw = {}
-        if box_mm is not None:
-            kw = {"box_min": box_mm[:3], "box_max": box_mm[3:]}
+    for m, P in replay_points(bag, calibration, methods, select=partial(crop_box, **kw),
+                              input_kwargs=input_kwargs, options=opts, progress=progress):
         out[m] = verify_points(P, spec, **kw)
         if progress:
             progress("verify", 1.0, f"{bag.name} {m}: {spec.kind} deviation {out[m].deviation_mm * 1000:+.2f} um")
     return out
+
+def _verify_options(args: argparse.Namespace) -> ReplayOptions:
+    opts = replay_options(args, "verify")
+    opts.use_error_model = True   # as before: "iabc" is the calibration with its error model
+    return opts
+
 
 def _ratio(a: float, b: float) -> float | None:
     return None if b == 0 else abs(a) / abs(b)
@@ -48,9 +58,10 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
     cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
     methods = ("traditional",) if comp.traditional else ("traditional", "iabc")
     box = [v * M for v in args.box] if args.box else None
-    res = verify_bag(args.bag, cal, spec, input_kwargs=input_kwargs(args, cal), methods=methods,
-                     box_mm=box, progress=progress, exact_model=comp.exact_model,
-                     threads=comp.threads)
+    with sigterm_interrupts():
+        res = verify_bag(args.bag, cal, spec, input_kwargs=input_kwargs(args, cal),
+                         methods=methods, box_mm=box, progress=progress,
+                         options=_verify_options(args))
     size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height"}[spec.kind]
     print(f"{args.bag}: {spec.kind}, nominal {size_name} {spec.nominal_mm:.4f} mm")
     print(f"  {'method':<12} {size_name + ' mm':>12} {'deviation um':>13} {'form RMSE um':>13} {'points':>8}")

@@ -35,12 +35,15 @@ def dense_grid(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int)
     return G, r, c, n_rows, n_cols
 
 
-def dense_grid_jit(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int):
+def dense_grid_jit(P: np.ndarray, prof: np.ndarray, pix: np.ndarray, m: int, k: int,
+                   origin: np.ndarray | None = None):
     """:func:`dense_grid`'s layout with the compiled scatter, plus the existence mask E of
     the padded grid; the origin is the mean of a strided sample (float32 coordinates relative
-    to it, so the grid differs from :func:`dense_grid`'s by rounding only). Returns G, E
+    to it, so the grid differs from :func:`dense_grid`'s by rounding only; ``origin``
+    replaces it: the one of a larger scan these points are a window of). Returns G, E
     (n_rows + 2m, n_cols + 2k) bool, r, c, n_rows, n_cols."""
-    o = P[:: max(1, P.shape[0] // 4096)].mean(axis=0)     # any origin near the scan will do
+    o = (P[:: max(1, P.shape[0] // 4096)].mean(axis=0) if origin is None   # any origin near
+         else np.asarray(origin, dtype=np.float64))                         # the scan will do
     p0, c0 = int(prof.min()), int(pix.min())
     r = prof - p0
     c = pix - c0

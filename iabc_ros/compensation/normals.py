@@ -156,7 +156,8 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
                       half_window_profiles: int = 2, max_distance: float | None = None,
                       laser_plane_normal: np.ndarray | None = None, refine: str = "all",
                       refine_angle: float = 0.6, refine_stride: int = 1,
-                      return_info: bool = False, dense: bool = True, threads: int = 1):
+                      return_info: bool = False, dense: bool = True, threads: int = 1,
+                      scan_stats: dict | None = None):
     """Normals from the organised profile grid: ``n = ∂P/∂u × ∂P/∂v``, refined where needed.
 
     The two tangents are the least-squares slopes of the points over the window of ±k pixels
@@ -215,6 +216,11 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
             get the per-offset sums; ``'steep'`` is then ≈ 1.3x faster than ``'all'`` (CPU).
         threads: row chunks of the dense path run in this many threads (NumPy releases the
             GIL; the result does not depend on it); 1 = this thread only.
+        scan_stats: the scan-wide samples of the compiled separable path taken from a larger
+            scan that these points are a window of (``iabc_ros.app.scanplan``): ``origin``
+            (the float32 grid's origin) and ``view_mean`` (the mean view direction before
+            normalising); with ``max_distance`` of the same scan, a window with its context
+            profiles gets the whole scan's normals bit for bit. None: from these points.
     Returns:
         (N, 3) unit normals (and the info dict when ``return_info``).
     """
@@ -283,7 +289,8 @@ def normals_organised(points_W: np.ndarray, profile_index: np.ndarray, pixel: np
     if use_dense:
         return _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc,
                                        m, k, md2, refine, refine_angle, refine_stride,
-                                       laser_plane_normal, info, return_info, threads)
+                                       laser_plane_normal, info, return_info, threads,
+                                       scan_stats)
 
     # mirrored-pair sums: S_uu, S_vv, S_uv and Σ u ΔP, Σ v ΔP with ΔP = P(+) − P(−)
     puu = np.zeros(n)
@@ -386,12 +393,13 @@ def _fallback_and_orient(normals, bad, a, P, viewpoints, laser_plane_normal, inf
 
 def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2,
                            refine, refine_angle, refine_stride, laser_plane_normal, info,
-                           return_info, threads):
+                           return_info, threads, scan_stats=None):
     """The rest of :func:`normals_organised` on the dense path (same steps and fallbacks)."""
     stride = max(int(refine_stride), 1)
     if viewpoints is not None and refine == "separable":
         return _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2,
-                                 stride, laser_plane_normal, info, return_info, threads)
+                                 stride, laser_plane_normal, info, return_info, threads,
+                                 scan_stats)
     if viewpoints is not None and refine != "none":
         # selective refit (the incidence is known): see _REFINE_ALL_ANGLE
         view = np.asarray(viewpoints, dtype=np.float64) - P
@@ -426,17 +434,21 @@ def _organised_dense_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Z
 
 
 def _separable_finish(P, prof, pix, viewpoints, lookup, X, Y, Z, Xc, Yc, Zc, m, k, md2, stride,
-                      laser_plane_normal, info, return_info, threads):
+                      laser_plane_normal, info, return_info, threads, scan_stats=None):
     """``refine='separable'``: :func:`normals_separable` for every point; where its fits lack
     support (sparse windows) the path of ``refine='all'`` for those points (mirrored pairs + the
     2-D height-field refit on gathered cells; the quadratic patch where pairs are missing in a
     direction), then the single-profile fallback."""
-    st = max(1, P.shape[0] // 4096)
-    view = np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape)[::st] - P[::st]
-    g = np.mean(view, axis=0)
+    if scan_stats is not None:
+        g = np.asarray(scan_stats["view_mean"], dtype=np.float64)
+    else:
+        st = max(1, P.shape[0] // 4096)
+        view = np.broadcast_to(np.asarray(viewpoints, dtype=np.float64), P.shape)[::st] - P[::st]
+        g = np.mean(view, axis=0)
     g = g / np.linalg.norm(g)
     normals, G, r, c = normals_separable(P, prof, pix, m, k, md2, g, threads=max(int(threads), 1),
-                                          plane=laser_plane_normal)
+                                          plane=laser_plane_normal,
+                                          origin=None if scan_stats is None else scan_stats["origin"])
     if _jit.AVAILABLE:
         normals = _separable_finish_jit(P, viewpoints, normals, G, r, c, m, k, md2, stride,
                                         laser_plane_normal, info, max(int(threads), 1))

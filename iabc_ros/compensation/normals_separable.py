@@ -299,16 +299,17 @@ def _regress_tangents(t0, w0, ts, ws, ds, other):
     return [np.where(reg, Wss * St[i] - Ws * Sst[i], St[i]) for i in range(3)], cnt
 
 
-def normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None):
+def normals_separable(P, prof, pix, m, k, md2, g, threads=1, plane=None, origin=None):
     """:func:`_separable_chunk` over the dense grid, chunk by chunk: points ``P`` (N, 3),
     ``prof``, ``pix`` (N,) int64, window ±``k`` pixels × ±``m`` profiles, squared distance gate
     ``md2``, ``g`` (3,) the unit mean direction towards the sensor, ``plane`` (3,) the laser
     plane's normal (planar along-profile fits) or None. Returns (N, 3) unit normals (float64,
     unoriented; NaN where the separable fits are undetermined), the padded grid G and the
-    points' (row, col) in it, r, c (N,) (:func:`~iabc_ros.compensation.grid.dense_grid`)."""
+    points' (row, col) in it, r, c (N,) (:func:`~iabc_ros.compensation.grid.dense_grid`).
+    ``origin``: the compiled grid's float32 origin (None: from ``P``, ``dense_grid_jit``)."""
     L = max(np.sqrt(md2) / 4.0, 1e-6) if np.isfinite(md2) else 1.0
     if _jit.AVAILABLE:
-        G, E, r, c, n_rows, n_cols = dense_grid_jit(P, prof, pix, m, k)
+        G, E, r, c, n_rows, n_cols = dense_grid_jit(P, prof, pix, m, k, origin)
         return _normals_separable_jit(G, E, r, c, n_rows, n_cols, m, k, md2, L, g, threads, plane)
     G, r, c, n_rows, n_cols = dense_grid(P, prof, pix, m, k)
     E = np.zeros(G.shape[1:], bool)

@@ -18,7 +18,9 @@ from iabc_ros.cli.parser import build_parser
 #: arguments of the subcommands that are not settings of the job but what to run it on
 #: (its input and output paths, the report format) or the dispatch itself
 NOT_SETTINGS = {"bags", "bag", "out", "overwrite", "storage", "json", "png", "box", "artifact",
-                "command", "quiet", "func"}
+                "command", "quiet", "func",
+                # how iabc compensate / verify run on this machine (memory), not what they do
+                "window_points"}
 #: ``iabc coverage``'s own thresholds (quality.coverage.CoverageConfig): they judge a scan,
 #: they are not settings of a calibration or a compensation
 COVERAGE_CONFIG = {"fov_half_width", "measuring_range", "angle_range", "bins", "min_count",
@@ -76,8 +78,11 @@ def _declared(node_cls, **params):
         overrides = [Parameter(k, value=v) for k, v in params.items()]
         node = node_cls(context=ctx, parameter_overrides=overrides)
         try:
+            # ROS's own parameters: use_sim_time, the type description service, and the
+            # standard QoS overrides (qos_overrides.<topic>.*) of the nodes' topics
             return {name: p.value for name, p in node._parameters.items()
-                    if name not in ("use_sim_time", "start_type_description_service")}
+                    if name not in ("use_sim_time", "start_type_description_service")
+                    and not name.startswith("qos_overrides.")}
         finally:
             node.close()
             node.destroy_node()

@@ -1,0 +1,341 @@
+"""Offline replay of a bag in bounded memory: ``iabc compensate`` and ``iabc verify`` of any
+length, in windows of profiles, over worker processes or a Dask cluster.
+
+:func:`compensate_bag` reads the bag once (:func:`iabc_ros.app.scanplan.plan_scan`: every
+check of the in-memory path; the points spooled to disk beyond one window), cuts the kept
+profiles into windows of about ``window_points`` points, compensates each window with the
+normals' context profiles on each side and the whole scan's normal statistics
+(:func:`~iabc_ros.app.scanplan.scan_normal_stats`) through
+:func:`iabc_ros.app.compensate.compensate_cell_points`, builds its clouds with
+:func:`iabc_ros.io.cloud.scatter_clouds` and writes them as they come, in order, to a
+temporary bag renamed into place at the end. The output equals the in-memory path's
+(load, compensate the whole scan, write) byte for byte. A scan that fits in one window is
+the in-memory path itself (no spool, no statistics pass). Estimators that see the whole
+scan at once (``normals='open3d'``, ``'organised-2d'``) and a machine without Numba get one
+window. Above the normals' dense-grid limit (20 M grid cells, ~25 k profiles of 800 px) the
+in-memory normals switch to their gather path; the windows keep the dense one (what every
+shorter bag gets).
+
+:func:`replay_points` is ``iabc verify``'s compensation in the same windows, one method at
+a time: only the compensated points a selection keeps (the artifact's: finite, inside
+``--box``) are kept for the fit, 24 bytes per point.
+
+Windows run in this process, in ``workers`` forked processes or as tasks of a Dask cluster
+(:func:`iabc_ros.app.distribute.ordered_map`; the spool must then be on a filesystem the
+workers share); :func:`compensate_bags` sends a fleet of bags to a Dask cluster as one task
+per bag.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..compensation import compensate_jit as _cjit
+from ..core.errors import IabcError
+from ..io.bagwrite import PointsBagWriter, XyzCloudEncoder
+from ..io.cloud import scatter_clouds
+from ..live.stream import default_context_profiles
+from .compensate import compensate_cell_points
+from .distribute import ordered_map, resolve_workers
+from .scanplan import ScanPlan, plan_scan, scan_normal_stats, window_spans
+
+__all__ = ["DEFAULT_WINDOW_POINTS", "ReplayOptions", "ReplayResult", "compensate_bag",
+           "compensate_bags", "replay_points"]
+
+#: points per window (see docs/PERFORMANCE.md: ~0.3 kB of peak memory per point of a window)
+DEFAULT_WINDOW_POINTS = 1_000_000
+
+
+@dataclass
+class ReplayOptions:
+    """How a replay compensates and runs (library units)."""
+
+    traditional: bool = False
+    use_error_model: bool = True
+    exact_model: bool = False
+    normals: str | None = None
+    threads: int = 2
+    window_points: int = DEFAULT_WINDOW_POINTS    # 0 = the whole scan in one window
+    workers: int = 1
+    dask_scheduler: str | None = None
+    spool_dir: str | Path | None = None           # None: beside the output
+
+    def compensate_kwargs(self, traditional: bool | None = None) -> dict:
+        t = self.traditional if traditional is None else traditional
+        return dict(traditional=t, use_error_model=self.use_error_model,
+                    exact_model=self.exact_model, normals=self.normals)
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did: counts, its summary line, seconds (and CPU seconds) per stage."""
+
+    n_clouds: int
+    n_points: int
+    n_windows: int
+    summary: str
+    report: Any
+    stats: dict | None = None
+    times: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Job:
+    """What a window needs (inherited by forked workers, scattered to Dask workers)."""
+
+    plan: ScanPlan
+    calibration: Any
+    kwargs: dict
+    threads: int
+    normal_options: dict | None
+    context: int
+    frame_id: str = "workpiece"
+    box: Callable | None = None       # replay_points' selection
+
+
+def _uses_normals(calibration: Any, kwargs: dict) -> bool:
+    if kwargs["traditional"] or not kwargs["use_error_model"]:
+        return False
+    return (getattr(calibration, "model_table", None) is not None or calibration.model is not None
+            or getattr(calibration, "model_loader", None) is not None)
+
+
+def _window(job: _Job, span: tuple[int, int]):
+    """CellPoints of the kept profiles [a, b) with their context, compensated: (points,
+    P (mm), the window's first own profile)."""
+    a, b = span
+    lo, hi = max(0, a - job.context), min(job.plan.n_profiles, b + job.context)
+    pts = job.plan.cell_points(lo, hi)
+    P = compensate_cell_points(pts, job.calibration, threads=job.threads,
+                               normal_options=job.normal_options, **job.kwargs)
+    return pts, P, a - lo
+
+
+def _compensate_window(job: _Job, span: tuple[int, int]) -> tuple[list, list, int]:
+    """(stamps, serialised output clouds, points) of the kept profiles [a, b)."""
+    pts, P, first = _window(job, span)
+    a, b = span
+    sizes = job.plan.height[a:b].astype(np.int64) * job.plan.width[a:b]
+    xyz, starts, n_valid = scatter_clouds(P, pts.scan.pixel, pts.scan.offsets,
+                                          np.arange(first, first + b - a), sizes)
+    del P, pts
+    stamps = job.plan.stamp[a:b]
+    blobs = XyzCloudEncoder(job.frame_id).encode_block(stamps, job.plan.height[a:b],
+                                                       job.plan.width[a:b], xyz, starts,
+                                                       n_valid == sizes)
+    return stamps.tolist(), blobs, int(job.plan.offsets[b] - job.plan.offsets[a])
+
+
+def _points_window(job: _Job, span: tuple[int, int]) -> np.ndarray:
+    """The compensated points of [a, b) (mm) that ``job.box`` selects (all), in order."""
+    pts, P, first = _window(job, span)
+    a, b = span
+    off = pts.scan.offsets
+    P = P[int(off[first]):int(off[first + b - a])]
+    return P if job.box is None else P[job.box(P)]
+
+
+def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict,
+             spool_base: Path, progress: Any, times: dict, traditional_only: bool = False):
+    """Read the bag, plan its windows, compute the normal statistics when needed."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    wp = int(opts.window_points)
+    kw = opts.compensate_kwargs()
+    one_window = (wp <= 0 or (opts.normals not in (None, "organised") and not traditional_only
+                              and _uses_normals(calibration, kw)))
+    memory = 2**62 if one_window else wp
+    sdir = None
+    if not one_window:
+        sdir = Path(tempfile.mkdtemp(prefix=f".{spool_base.name}.", suffix=".spool",
+                                     dir=spool_base.parent))
+    try:
+        plan = plan_scan(bag, spool_dir=sdir, memory_points=memory,
+                         progress=getattr(progress, "bag", None), **input_kwargs)
+    except BaseException:
+        if sdir is not None:
+            shutil.rmtree(sdir, ignore_errors=True)
+        raise
+    times["read_s"], times["read_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
+    t1, c1 = time.perf_counter(), time.process_time()
+    normals_needed = not traditional_only and _uses_normals(calibration, kw)
+    if kw["exact_model"] or (normals_needed and getattr(calibration, "model_table", None) is None):
+        if hasattr(calibration, "get_model"):
+            calibration.get_model()        # once here, not in every worker
+    if one_window or plan.n_points <= wp or (normals_needed and not _cjit.AVAILABLE):
+        spans = [(0, plan.n_profiles)]
+    else:
+        context = default_context_profiles() if normals_needed else 0
+        spans = window_spans(plan, wp, context=context)
+    stats = nopts = None
+    if normals_needed and len(spans) > 1:
+        stats = scan_normal_stats(plan, calibration.hand_eye, calibration.emitter_z,
+                                  half_window_profiles=default_context_profiles())
+        nopts = {"max_distance": stats["max_distance"],
+                 "scan_stats": {"origin": stats["origin"], "view_mean": stats["view_mean"]}}
+    times["plan_s"], times["plan_cpu_s"] = time.perf_counter() - t1, time.process_time() - c1
+    return plan, spans, stats, nopts, sdir
+
+
+def _threads(opts: ReplayOptions) -> int:
+    many = resolve_workers(opts.workers) > 1 or bool(opts.dask_scheduler)
+    return 1 if many else max(int(opts.threads), 1)
+
+
+def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
+                   options: ReplayOptions | None = None, input_kwargs: dict | None = None,
+                   storage: str = "mcap", topic: str = "/iabc/points",
+                   frame_id: str = "workpiece", overwrite: bool = False,
+                   progress: Any = None) -> ReplayResult:
+    """``iabc compensate`` of ``bag`` (a path or a list of them, read as one scan) into the
+    bag ``out``, in bounded memory (module docstring). An exception or KeyboardInterrupt
+    leaves neither ``out`` nor a temporary directory behind."""
+    opts = options or ReplayOptions()
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise IabcError(f"{out} exists; choose another --out or pass --overwrite")
+    times: dict = {}
+    t0 = time.perf_counter()
+    base = Path(opts.spool_dir) / out.name if opts.spool_dir else out
+    base.parent.mkdir(parents=True, exist_ok=True)
+    plan = None
+    sdir = None
+    try:
+        plan, spans, stats, nopts, sdir = _prepare(bag, calibration, opts, input_kwargs or {},
+                                                   base, progress, times)
+        job = _Job(plan, calibration, opts.compensate_kwargs(), _threads(opts),
+                   nopts, default_context_profiles() if nopts else 0, frame_id)
+        t2, c2 = time.perf_counter(), time.process_time()
+        n_out = n_pts = 0
+        t_write = 0.0
+        with PointsBagWriter(out, topic=topic, frame_id=frame_id, storage=storage,
+                             overwrite=overwrite) as writer:
+            results = ordered_map(_compensate_window, job, spans, workers=opts.workers,
+                                  dask_scheduler=opts.dask_scheduler)
+            for stamps, blobs, npts in results:
+                tw = time.perf_counter()
+                writer.write(stamps, blobs)
+                t_write += time.perf_counter() - tw
+                n_out += len(blobs)
+                n_pts += npts
+                _progress(progress, "compensate", n_out, plan, n_pts, t2)
+        times["compensate_write_s"] = time.perf_counter() - t2
+        times["compensate_write_cpu_s"] = time.process_time() - c2
+        times["write_s"] = t_write
+        times["total_s"] = time.perf_counter() - t0
+        return ReplayResult(n_out, plan.n_points, len(spans), plan.summary(), plan.report,
+                            stats, times)
+    finally:
+        if plan is not None:
+            plan.spool.close()
+        if sdir is not None:
+            shutil.rmtree(sdir, ignore_errors=True)
+
+
+def _progress(progress: Any, stage: str, done: int, plan: ScanPlan, n_pts: int,
+              t_start: float, what: str = "") -> None:
+    """``[t] stage  xx.x % k/P profiles, n points, r M points/s, ETA s``."""
+    if progress is None:
+        return
+    el = time.perf_counter() - t_start
+    rate = n_pts / el if el > 0 else 0.0
+    eta = (plan.n_points - n_pts) / rate if rate > 0 else float("nan")
+    progress(stage, n_pts / max(plan.n_points, 1),
+             f"{what}{done}/{plan.n_profiles} profiles, {n_pts} points, "
+             f"{rate / 1e6:.2f} M points/s, ETA {eta:.0f} s")
+
+
+def replay_points(bag: Any, calibration: Any, methods: Sequence[str], *,
+                  select: Callable[[np.ndarray], np.ndarray] | None = None,
+                  input_kwargs: dict | None = None, options: ReplayOptions | None = None,
+                  progress: Any = None):
+    """The bag compensated by each method (``'traditional'`` or anything else = the
+    calibration's own), windowed (module docstring), one method after the other:
+    yields (method, points (M, 3) mm) with only the points ``select(P) -> mask`` keeps (a
+    module-level function or a partial of one: the workers get it too), in scan order —
+    ``iabc verify``'s fits see the arrays the in-memory path gives them."""
+    opts = options or ReplayOptions()
+    times: dict = {}
+    first = Path(bag if not isinstance(bag, (list, tuple)) else bag[0])
+    base = (Path(opts.spool_dir) if opts.spool_dir else Path(tempfile.gettempdir())) / first.name
+    plan = None
+    sdir = None
+    try:
+        plan, spans, stats, nopts, sdir = _prepare(
+            bag, calibration, opts, input_kwargs or {}, base, progress, times,
+            traditional_only=tuple(methods) == ("traditional",))
+        for m in methods:
+            trad = m == "traditional"
+            job = _Job(plan, calibration, opts.compensate_kwargs(traditional=trad),
+                       _threads(opts), None if trad else nopts,
+                       default_context_profiles() if nopts and not trad else 0, box=select)
+            t2 = time.perf_counter()
+            parts, n_pts = [], 0
+            results = ordered_map(_points_window, job, spans, workers=opts.workers,
+                                  dask_scheduler=opts.dask_scheduler)
+            for (a, b), P in zip(spans, results):
+                parts.append(P)
+                n_pts += int(plan.offsets[b] - plan.offsets[a])
+                _progress(progress, "compensate", b, plan, n_pts, t2, f"{m}: ")
+            P = np.concatenate(parts) if parts else np.zeros((0, 3))
+            del parts
+            yield m, P
+    finally:
+        if plan is not None:
+            plan.spool.close()
+        if sdir is not None:
+            shutil.rmtree(sdir, ignore_errors=True)
+
+
+@dataclass
+class _FleetJob:
+    calibration: Any
+    options: ReplayOptions
+    input_kwargs: dict
+    out_kwargs: dict
+
+
+def _compensate_one(job: _FleetJob, task: tuple[str, str]) -> tuple[str, int, str]:
+    """A whole bag on a Dask worker (the worker writes the output bag itself)."""
+    bag, out = task
+    opts = ReplayOptions(**{**job.options.__dict__, "workers": 1, "dask_scheduler": None})
+    r = compensate_bag(bag, job.calibration, out, options=opts, input_kwargs=job.input_kwargs,
+                       **job.out_kwargs)
+    return out, r.n_clouds, r.summary
+
+
+def compensate_bags(pairs: Sequence[tuple[Any, Any]], calibration: Any, *,
+                    options: ReplayOptions | None = None, input_kwargs: dict | None = None,
+                    progress: Callable | None = None, **out_kwargs: Any) -> list[tuple]:
+    """Every (bag, out) pair compensated; [(out, clouds, summary)] in the pairs' order.
+
+    On a Dask cluster (``options.dask_scheduler``) each bag is one task, run by a worker
+    that reads the bag and writes its output itself (paths on a shared filesystem); else
+    the bags one after the other, each bag's windows over ``options.workers`` processes.
+    """
+    opts = options or ReplayOptions()
+    for _, out in pairs:
+        if Path(out).exists() and not out_kwargs.get("overwrite"):
+            raise IabcError(f"{out} exists; choose another --out or pass --overwrite")
+    if opts.dask_scheduler and len(pairs) > 1:
+        job = _FleetJob(calibration, opts, dict(input_kwargs or {}), dict(out_kwargs))
+        tasks = [(str(Path(b).resolve()), str(Path(o).resolve())) for b, o in pairs]
+        res = []
+        for k, r in enumerate(ordered_map(_compensate_one, job, tasks,
+                                          dask_scheduler=opts.dask_scheduler), start=1):
+            res.append(r)
+            if progress is not None:
+                progress("compensate", k / len(tasks), f"{k}/{len(tasks)} bags: {r[0]}")
+        return res
+    res = []
+    for bag, out in pairs:
+        r = compensate_bag(bag, calibration, out, options=opts, input_kwargs=input_kwargs,
+                           progress=progress, **out_kwargs)
+        res.append((str(out), r.n_clouds, r.summary))
+    return res
