@@ -436,9 +436,9 @@ def rotary_session(seed: int = 0, *, station_angles: Sequence[float] = (0.0, 2.0
     if turn:
         if b is None:
             raise SimulationError("a turning scan needs at least one station first")
-        # at θ_s the sphere's centre is on B's +X side of the axis: the laser line (≈ machine
-        # X) is radial there and the turn carries the sphere across it
-        th_s = -sphere_azimuth
+        # at θ_s the sphere's centre lies along the laser line from the axis: the line is
+        # radial there and the turn carries the sphere across it
+        th_s = math.atan2(line[1], line[0]) - sphere_azimuth
         omega = speed / circle_radius
         half = (0.5 * L) / circle_radius
         ramp_angle = 0.5 * omega * ramp_s
