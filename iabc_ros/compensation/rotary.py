@@ -10,7 +10,8 @@ neighbouring profiles), then rotated back into B and into the sensor frame for t
 vector; it turns with the table in W, so they run block by block over profiles whose table
 angles differ by at most ``max_block_turn`` (each block with its neighbours as context). With
 a still table (a station, or a 3-axis cell at θ ≡ 0) there is one block and the result is
-``compensate_points``' mapped into W. Lengths mm, angles rad.
+``compensate_points``' mapped into W. The out-of-range policy is ``compensate_points``' own
+(its ``_clip_features``), so both paths treat a point alike. Lengths mm, angles rad.
 """
 
 from __future__ import annotations

@@ -108,6 +108,7 @@ class RotaryAxis:
         origin: (3,) a, W's origin in B, mm.
         std_direction: (3,) standard errors of u's components (rad), or None.
         std_origin: (3,) standard errors of a, mm, or None.
+        info: further JSON-able facts of the fit (residual, ...), free-form.
     """
 
     joint: str

@@ -484,6 +484,7 @@ def write_rotary_bag(path: str | Path, scan: Scan, encoders: EncoderTrack, theta
     Raises:
         SimulationError: ``path`` exists (without overwrite), bad names or lengths.
     """
+    # deferred, as in io.bag: rosbags' writer and typestore only when a bag is written
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
