@@ -19,6 +19,8 @@ __all__ = [
     "quaternion_xyzw_to_matrix",
     "lds_to_workpiece",
     "wrap_angle",
+    "rpy_to_matrix",
+    "matrix_to_urdf_rpy",
 ]
 
 
@@ -124,3 +126,42 @@ def lds_to_workpiece(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray
     R = tool_T_lds.rotation
     return (np.asarray(tool_position, dtype=np.float64) + tool_T_lds.translation
             + np.outer(x_s, R[:, 0]) + np.outer(z_s, R[:, 2]))
+
+
+def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """(3,) URDF / tf2 (roll, pitch, yaw) -> (3, 3) R = Rz(yaw) @ Ry(pitch) @ Rx(roll).
+
+    This is URDF's ``<origin rpy>``, tf2's ``setRPY`` and ``static_transform_publisher
+    --roll --pitch --yaw``: rotations about the *fixed* parent axes x, then y, then z. It
+    is not the hand-eye's intrinsic ``Rx(a) @ Ry(b) @ Rz(c)``: the same matrix has other
+    angles in the two conventions (they agree only when two of the angles are 0).
+    """
+    r, p, y = np.asarray(rpy, dtype=np.float64)
+    return rot_z(y) @ rot_y(p) @ rot_x(r)
+
+
+def matrix_to_urdf_rpy(R: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+    """(3, 3) rotation -> (3,) URDF (roll, pitch, yaw) with ``rpy_to_matrix(rpy) == R``,
+    pitch in [-pi/2, pi/2].
+
+    For a hand-eye write ``matrix_to_urdf_rpy(euler_xyz_to_matrix((a, b, c)))`` — copying
+    (a, b, c) into ``rpy`` is wrong (for (0.1, 0.2, 0.3) the matrices differ by 0.06). At
+    gimbal lock (pitch = ±pi/2) only roll ∓ yaw is defined: yaw is set to 0.
+
+    Raises:
+        ValueError: ``R`` is not a rotation (orthonormal, determinant +1).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+            or np.linalg.det(R) < 0:
+        raise ValueError("not a rotation matrix")
+    cp = float(np.hypot(R[0, 0], R[1, 0]))  # |cos(pitch)|
+    pitch = float(np.arctan2(-R[2, 0], cp))
+    if cp > eps:
+        roll = float(np.arctan2(R[2, 1], R[2, 2]))
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    else:  # pitch = +-pi/2: R depends on roll -+ yaw only
+        yaw = 0.0
+        roll = float(np.arctan2(R[0, 1], R[1, 1]) if R[2, 0] < 0
+                     else np.arctan2(-R[0, 1], R[1, 1]))
+    return np.array([roll, pitch, yaw])
