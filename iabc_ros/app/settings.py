@@ -373,7 +373,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("max_capture_points", 50_000_000,
            "buffer limit (valid points); further profiles are dropped and counted",
            nodes=(CAL,), check=_int_at_least(1), constraints=">= 1"),
-    Option("capture_storage", "sqlite3", "rosbag2 storage of ~/save_capture", nodes=(CAL,),
+    Option("capture_storage", "mcap", "rosbag2 storage of ~/save_capture (mcap: Jazzy's "
+           "default)", nodes=(CAL,),
            choices=("sqlite3", "mcap"), constraints="sqlite3 | mcap"),
     Option("spool", True, "spool the capture to disk as it is buffered (recovered after a "
            "crash)", nodes=(CAL,), read_only=True),

@@ -86,8 +86,11 @@ CALIBRATION_YAML = "calibration.yaml"
 MODEL_FILE = "error_model.skops"
 TABLE_FILE = "error_table.npz"
 #: TF frames recorded in calibration.yaml (the nodes' base_frame, tool_frame, sensor_frame,
-#: workpiece_frame parameters); files without a ``frames`` section get these
-DEFAULT_FRAMES = {"base": "base", "tool": "tool", "sensor": "lds", "workpiece": "workpiece"}
+#: workpiece_frame parameters); files without a ``frames`` section get these.
+#: ``tf_hand_eye``: the hand-eye published under the TF names tool -> sensor — the
+#: traditional (iteration-0) one, valid for uncompensated points (iabc_ros.nodes.frames)
+DEFAULT_FRAMES = {"base": "base", "tool": "tool", "sensor": "lds", "workpiece": "workpiece",
+                  "tf_hand_eye": "traditional"}
 LEADERBOARD_FILE = "leaderboard.csv"
 
 _MM = 1e-3  # mm -> m

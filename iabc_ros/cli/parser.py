@@ -274,10 +274,12 @@ def add_ros_subcommands(sub: Any) -> None:
     p.add_argument("--timeout", type=float, default=10.0, metavar="S")
     p.set_defaults(func=_handler("iabc_ros.nodes.tools", "cmd_call"))
 
-    p = sub.add_parser("echo", help="print std_msgs/String messages of a topic (rclpy)",
+    p = sub.add_parser("echo", help="print the messages of a topic (rclpy)",
                        description="Print the data of std_msgs/String messages (the nodes' "
-                                   "status and result JSON), one per line. Transient-local "
-                                   "topics (~/result) deliver their last message.")
+                                   "status and result JSON), one per line, and any other "
+                                   "message type as one JSON object per line (~/hand_eye, "
+                                   "/tf_static). Transient-local topics (~/result, "
+                                   "~/hand_eye, /tf_static) deliver their last message.")
     p.add_argument("topic")
     p.add_argument("--once", action="store_true", help="exit after the first message")
     p.add_argument("--count", type=int, default=None, help="exit after N messages")

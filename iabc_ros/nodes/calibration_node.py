@@ -11,9 +11,12 @@ same result.
 Topics (``~`` = ``/iabc_calibration``)
     in   ``profile_topic`` (sensor_msgs/PointCloud2), ``encoder_topic`` (sensor_msgs/JointState)
     out  ``~/status`` (std_msgs/String JSON, 1 Hz and on change), ``/diagnostics``,
-         ``~/result`` (std_msgs/String JSON, transient local), ``~/sphere_marker``
-         (visualization_msgs/Marker SPHERE, transient local), ``~/capture_cloud``
-         (sensor_msgs/PointCloud2 in ``workpiece_frame``, transient local)
+         ``~/result`` (std_msgs/String JSON, transient local), ``~/hand_eye``
+         (geometry_msgs/TransformStamped ``tool_frame -> sensor_frame``, transient local:
+         the new calibration's TF hand-eye, published after each successful job, before
+         ``~/result``), ``~/sphere_marker`` (visualization_msgs/Marker SPHERE, transient
+         local), ``~/capture_cloud`` (sensor_msgs/PointCloud2 in ``workpiece_frame``,
+         transient local)
 Services (std_srvs/Trigger)
     ``~/start_capture``, ``~/stop_capture``, ``~/clear``, ``~/calibrate``, ``~/cancel``,
     ``~/save_capture``
@@ -44,6 +47,7 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TransformStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -77,7 +81,9 @@ from .common import (
     safe_service,
     xyz_cloud_msg,
 )
+from .frames import calibration_transforms, frames_from_params
 from .qos import AdaptiveSubscription, DirectReader, latched_qos, status_qos
+from .tf import transform_msg
 
 __all__ = ["CalibrationNode", "main", "PARAMS", "validate_parameter", "default_output_dir"]
 
@@ -136,6 +142,8 @@ class CalibrationNode(Node):
         self._pub_result = self.create_publisher(String, "~/result", latched_qos())
         self._pub_marker = self.create_publisher(Marker, "~/sphere_marker", latched_qos())
         self._pub_cloud = self.create_publisher(PointCloud2, "~/capture_cloud", latched_qos())
+        self._pub_hand_eye = self.create_publisher(TransformStamped, "~/hand_eye",
+                                                   latched_qos())
 
         # inputs are taken by their own thread, not the executor (see DirectReader)
         self._reader = DirectReader(self)
@@ -405,11 +413,19 @@ class CalibrationNode(Node):
             self.capture.stop()
             st = self.capture.status()
             preview = list(self.p["preview_hand_eye"] or [])
+            other = sorted(f for f in self.capture.profiles.frames
+                           if f != self.p["sensor_frame"])
         if len(preview) == 6 and st["points"]:
             threading.Thread(target=self._preview, args=(preview,), daemon=True).start()
+        note = ""
+        if other:  # the TF name of the hand-eye's child should be the driver's frame
+            note = (f"; the profiles' frame_id is {', '.join(repr(f) for f in other)}, not "
+                    f"sensor_frame {self.p['sensor_frame']!r} (~/hand_eye names "
+                    "sensor_frame: set it to the driver's frame_id)")
+            self.get_logger().warning(note[2:])
         return self._answer(response, True,
                             f"capture stopped: {st['profiles']} profiles, {st['points']} points, "
-                            f"{st['encoder_samples']} encoder samples buffered")
+                            f"{st['encoder_samples']} encoder samples buffered{note}")
 
     @safe_service
     def _srv_clear(self, request: Any, response: Any) -> Any:
@@ -534,6 +550,7 @@ class CalibrationNode(Node):
         log = self.get_logger()
         if state == "done":
             log.info(f"calibration done in {result['duration_s']:.1f} s: {result['output_dir']}")
+            self._publish_hand_eye(Path(result["output_dir"]), params)
         else:
             log.warning(f"calibration {state}: {result.get('error')}")
         try:
@@ -543,6 +560,16 @@ class CalibrationNode(Node):
         self.publish_status(force=True)
         if state == "done" and job.points is not None:
             self._visualise_calibrated(job.points, Path(result["output_dir"]), params)
+
+    def _publish_hand_eye(self, cal_dir: Path, params: dict) -> None:
+        """~/hand_eye: the new calibration's TF hand-eye (iabc_ros.nodes.frames) under the
+        job's frame parameters."""
+        try:
+            calib = load_calibration(cal_dir, load_model=False)
+            tf = calibration_transforms(calib, frames_from_params(params))[0]
+            self._pub_hand_eye.publish(transform_msg(tf, self.get_clock().now().to_msg()))
+        except Exception as exc:  # noqa: BLE001 - the calibration itself is done
+            self.get_logger().warning(f"~/hand_eye not published: {exc}")
 
     def _retire_spooled(self) -> None:
         """After a successful calibration: the calibrated part of the buffer leaves the

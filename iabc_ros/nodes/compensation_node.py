@@ -26,6 +26,11 @@ the clouds still waiting for neighbours are published), and
 without the error model; true = the full IABC calibration). The parameter
 ``traditional:=true`` gives the iteration-0 hand-eye without model instead, i.e. exactly
 ``iabc compensate --traditional``.
+TF (:mod:`iabc_ros.nodes.frames`): with a calibration loaded the node latches on
+``/tf_static`` ``tool_frame -> sensor_frame`` (the hand-eye valid for uncompensated points,
+``frames.tf_hand_eye`` of calibration.yaml) and ``base_frame -> workpiece_frame`` (the
+identity), and the same hand-eye on ``~/hand_eye`` (geometry_msgs/TransformStamped,
+transient local); again after ``~/reload`` and when a frame parameter changes.
 Status on ``~/status`` (std_msgs/String JSON) and ``/diagnostics``: input / output rates,
 latency, drops (outside the encoder record, encoder gaps, late, overload, stale, no
 calibration), rejected messages (malformed PointCloud2, refused encoder samples).
@@ -43,9 +48,11 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TransformStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -72,7 +79,14 @@ from .common import (
     safe_callback,
     safe_service,
 )
-from .qos import AdaptiveSubscription, DirectReader, output_qos, status_qos
+from .frames import (
+    FRAME_PARAMS,
+    calibration_transforms,
+    frames_from_params,
+    tf_hand_eye_choice,
+)
+from .qos import AdaptiveSubscription, DirectReader, latched_qos, output_qos, status_qos
+from .tf import StaticBroadcaster, transform_msg
 
 __all__ = ["CompensationNode", "main", "PARAMS", "validate_parameter"]
 
@@ -138,6 +152,11 @@ class CompensationNode(Node):
         self._flush_asked = 0   # ~/flush calls so far
         self._flush_done = 0    # ... served by the worker
         self._flush_result = ""
+        self._tf_state: dict = {"published": False, "hand_eye": None, "error": None}
+        # TF before the calibration is loaded: _activate publishes it
+        self._pub_hand_eye = self.create_publisher(TransformStamped, "~/hand_eye",
+                                                   latched_qos())
+        self._tf = StaticBroadcaster(self)
 
         if self.p["calibration"]:
             try:
@@ -152,8 +171,10 @@ class CompensationNode(Node):
 
         self._srv_group = MutuallyExclusiveCallbackGroup()
         self._timer_group = MutuallyExclusiveCallbackGroup()
-        self._pub_points = self.create_publisher(PointCloud2, self.p["output_topic"],
-                                                 output_qos(self.p["output_depth"]))
+        # qos_overrides./iabc/points.publisher.{depth,history,reliability} (read-only)
+        self._pub_points = self.create_publisher(
+            PointCloud2, self.p["output_topic"], output_qos(self.p["output_depth"]),
+            qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self._pub_status = self.create_publisher(String, "~/status", status_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", status_qos())
         # compile the compensation's kernels before the first scan arrives (Numba; cached on disk)
@@ -205,10 +226,43 @@ class CompensationNode(Node):
         if math.isnan(off):
             off = float(getattr(act.calibration, "time_offset_s", 0.0) or 0.0)
         self.comp.set_timing(time_offset_s=off)
+        new_calibration = self._active is None or self._active.calibration is not act.calibration
         self._active = act
         self._load_error = None
         self.get_logger().info(f"calibration {act.path} active: {act.mode()}, time offset "
                                f"{off:g} s")
+        if new_calibration:
+            self._publish_tf()
+
+    def _publish_tf(self) -> None:
+        """~/hand_eye and /tf_static of the active calibration under the frame parameters."""
+        act = self._active
+        if act is None:
+            return
+        frames = frames_from_params(self.p)
+        log = self.get_logger()
+        try:
+            which = tf_hand_eye_choice(act.calibration)
+            transforms = calibration_transforms(act.calibration, frames, which)
+        except IabcError as exc:
+            self._tf_state = {"published": False, "hand_eye": None, "error": str(exc)}
+            log.error(f"TF not published: {exc}")
+            return
+        stamp = self.get_clock().now().to_msg()
+        msgs = [transform_msg(t, stamp) for t in transforms]
+        self._pub_hand_eye.publish(msgs[0])
+        on_tf = self._tf.send(msgs)
+        recorded = getattr(act.calibration, "frames", None) or {}
+        other = {k: recorded[k] for k in FRAME_PARAMS if recorded.get(k, frames[k]) != frames[k]}
+        if other:
+            log.warning(f"calibration.yaml names other frames ({other}) than this node's "
+                        f"parameters; publishing under the parameters' names {frames}")
+        self._tf_state = {"published": on_tf, "hand_eye": which, "error": None,
+                          "backend": self._tf.backend, "frames": frames}
+        log.info(f"TF: {frames['tool']} -> {frames['sensor']} ({which} hand-eye) on "
+                 f"~/hand_eye{' and /tf_static' if on_tf else ''}"
+                 + (f", {frames['base']} -> {frames['workpiece']} (identity)"
+                    if on_tf and len(msgs) > 1 else ""))
 
     def _compensate(self, points: Any) -> np.ndarray:
         act = self._active  # read once: the whole block uses one calibration
@@ -260,6 +314,8 @@ class CompensationNode(Node):
                 self._active = None
             elif act is not self._active or "profile_time_offset" in new:
                 self._activate(act)
+            if any(p in new for p in FRAME_PARAMS.values()):
+                self._publish_tf()
         return SetParametersResult(successful=True)
 
     def _now_ns(self) -> int:
@@ -453,6 +509,7 @@ class CompensationNode(Node):
                                           "outside_no_track")},
             "last_error": self.comp.last_error or self._last_reject,
             "qos": [s.describe() for s in self._subs],
+            "tf": dict(self._tf_state),
         }
         return st
 

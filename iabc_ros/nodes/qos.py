@@ -17,6 +17,17 @@ A deep queue (``qos_depth``, default 10000 messages ≈ 10 s of a 1 kHz profiler
 as much as reliability: a RELIABLE reader with KEEP_LAST 10 still loses messages when the
 Python callback falls behind for a moment.
 
+The standard ROS 2 QoS overrides work too (``QoSOverridingOptions``; read-only parameters,
+read once when the subscription is created): ``qos_overrides.<topic>.subscription.depth``
+and ``.history`` always, ``.reliability`` only with ``qos_reliability`` ``reliable`` or
+``best_effort`` — in ``auto`` the reliability follows the publishers, and an override
+declared at the first creation would pin it. The topic in the name is the resolved one
+(``qos_overrides./lds/profile.subscription.depth``). ``BEST_AVAILABLE`` is not used for
+the inputs: it is resolved once, when the subscription is created, from the publishers
+known then — with none known yet (a node started with its driver) it resolves to
+RELIABLE and never hears a best-effort driver that appears later (measured: deaf in 7 of
+10 starts); ``auto`` re-checks every second.
+
 Outputs: status / diagnostics RELIABLE depth 10; ``~/result``, the sphere marker and the
 capture cloud TRANSIENT_LOCAL depth 1 (a late subscriber gets the last one); the
 compensated clouds RELIABLE with a deep queue (any subscriber can connect).
@@ -32,9 +43,11 @@ from typing import Any, Callable
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
+    QoSPolicyKind,
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.qos_overriding_options import QoSOverridingOptions
 
 from ..app.settings import RELIABILITY_CHOICES
 
@@ -236,10 +249,15 @@ class AdaptiveSubscription:
             self.node.destroy_subscription(self.sub)
             self.sub = None
             self.switches += 1
+        kinds = [QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH]
+        if self.policy != "auto":
+            kinds.append(QoSPolicyKind.RELIABILITY)
         self.sub = self.node.create_subscription(
             self.msg_type, self.topic, self._on_msg, input_qos(reliable, self.depth),
-            callback_group=self.group, raw=self.raw)
-        self.reliable = reliable
+            callback_group=self.group, raw=self.raw,
+            qos_overriding_options=QoSOverridingOptions(kinds))
+        q = self.sub.qos_profile
+        self.reliable = q.reliability != ReliabilityPolicy.BEST_EFFORT
 
     def _on_msg(self, msg: Any) -> None:
         self._last_msg = time.monotonic()
@@ -248,22 +266,21 @@ class AdaptiveSubscription:
     deliver = _on_msg
 
     def check(self) -> None:
-        if self.policy == "reliable":
-            want = True
-            if (not self._warned_best_effort and self.sub is not None
+        if self.policy != "auto":  # created once (a reliability override may apply)
+            if self.sub is None:
+                self._create(self.policy == "reliable")
+            if (self.reliable and not self._warned_best_effort
                     and "best_effort" in publishers_reliability(self.node, self.topic)):
                 self._warned_best_effort = True
                 self.node.get_logger().warning(
                     f"{self.topic}: a BEST_EFFORT publisher cannot connect to this RELIABLE "
                     "subscription (qos_reliability:=reliable); use auto or best_effort")
-        elif self.policy == "best_effort":
-            want = False
-        else:
-            pubs = publishers_reliability(self.node, self.topic)
-            want = "best_effort" not in pubs
-            if (want and self.reliable is False
-                    and time.monotonic() - self._last_msg < self.idle_before_reliable_s):
-                want = False  # back to RELIABLE only once the queue is surely drained
+            return
+        pubs = publishers_reliability(self.node, self.topic)
+        want = "best_effort" not in pubs
+        if (want and self.reliable is False
+                and time.monotonic() - self._last_msg < self.idle_before_reliable_s):
+            want = False  # back to RELIABLE only once the queue is surely drained
         if self.sub is None or want != self.reliable:
             if self.sub is not None:
                 self.node.get_logger().info(
@@ -272,7 +289,11 @@ class AdaptiveSubscription:
             self._create(want)
 
     def describe(self) -> dict[str, Any]:
+        q = self.sub.qos_profile if self.sub is not None else None
         return {"topic": self.topic, "policy": self.policy,
                 "reliability": "reliable" if self.reliable else "best_effort",
-                "depth": self.depth, "publishers": self.node.count_publishers(self.topic),
+                "depth": int(q.depth) if q is not None else self.depth,
+                "history": ("keep_all" if q is not None and q.history == HistoryPolicy.KEEP_ALL
+                            else "keep_last"),
+                "publishers": self.node.count_publishers(self.topic),
                 "switches": self.switches}

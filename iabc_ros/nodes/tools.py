@@ -7,12 +7,14 @@ PCs have rclpy but not ros2cli)::
     iabc call /iabc_calibration/calibrate            # std_srvs/Trigger (default)
     iabc call /iabc_compensation/set_error_model setbool --data false
     iabc echo /iabc_calibration/result --once --timeout 600
+    iabc echo /iabc_compensation/hand_eye --once     # any message type, as JSON
     iabc status [iabc_calibration | iabc_compensation]
 
 ``call`` prints the response as one JSON line and exits 0 if ``success`` is true, 1 if it
 is false, 3 if the service is not available / does not answer within ``--timeout``.
 ``echo`` prints each std_msgs/String ``data`` on its own line (the nodes' status and
-result JSON); exit 3 when nothing arrives within ``--timeout``.
+result JSON), any other message type as one JSON object per line (``/tf_static``,
+``~/hand_eye``); exit 3 when nothing arrives within ``--timeout``.
 
 Each handler is ``handler(args, progress) -> int``; their arguments are defined in
 :mod:`iabc_ros.cli.parser`, which imports this module (and rclpy) only when one runs.
@@ -325,6 +327,24 @@ def cmd_call(args: argparse.Namespace, progress: Any = None) -> int:
 # --------------------------------------------------------------------------- echo
 
 
+def message_to_dict(msg: Any) -> Any:
+    """A ROS message as plain JSON types (nested messages as dicts, arrays as lists)."""
+    if hasattr(msg, "get_fields_and_field_types"):
+        return {f: message_to_dict(getattr(msg, f)) for f in msg.get_fields_and_field_types()}
+    if isinstance(msg, (bytes, bytearray)):
+        return list(msg)
+    if isinstance(msg, (list, tuple)) or hasattr(msg, "tolist"):
+        return [message_to_dict(v) for v in (msg.tolist() if hasattr(msg, "tolist") else msg)]
+    return msg
+
+
+def _topic_type(node: Any, topic: str) -> str | None:
+    for name, types in node.get_topic_names_and_types():
+        if name == topic and types:
+            return types[0]
+    return None
+
+
 def _matching_qos(node: Any, topic: str, wait_s: float, stop: threading.Event) -> Any:
     """QoS compatible with the topic's publishers (transient local if they all are)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -348,24 +368,36 @@ def _matching_qos(node: Any, topic: str, wait_s: float, stop: threading.Event) -
 
 
 def cmd_echo(args: argparse.Namespace, progress: Any = None) -> int:
-    """Print std_msgs/String messages of a topic (one ``data`` per line)."""
+    """Print the messages of a topic: std_msgs/String ``data`` as it is, any other type as
+    one JSON line (the type is the publishers'; String when none is known yet)."""
     from std_msgs.msg import String
+
+    from .common import jsonable
 
     with _Ros() as ros:
         node = _node("iabc_echo")
         try:
             qos = _matching_qos(node, args.topic, min(args.timeout, 5.0) if args.timeout > 0
                                 else 5.0, ros.stop)
+            type_name = _topic_type(node, args.topic) or "std_msgs/msg/String"
+            try:
+                cls = _msg_class(type_name)
+            except (ImportError, AttributeError, ValueError):
+                print(f"iabc: error: {args.topic} has type {type_name}, which this Python "
+                      "cannot import", file=sys.stderr)
+                return 2
             got: list[str] = []
             want = 1 if args.once else (args.count or 0)
 
             def cb(msg: Any) -> None:
-                if args.match and args.match not in msg.data:
+                text = msg.data if cls is String else json.dumps(
+                    jsonable(message_to_dict(msg)), allow_nan=False)
+                if args.match and args.match not in text:
                     return
-                got.append(msg.data)
-                print(msg.data, flush=True)
+                got.append(text)
+                print(text, flush=True)
 
-            node.create_subscription(String, args.topic, cb, qos)
+            node.create_subscription(cls, args.topic, cb, qos)
             done = (lambda: len(got) >= want) if want else (lambda: False)
             _spin_until(node, done, args.timeout, ros.stop)
             if want and len(got) < want:

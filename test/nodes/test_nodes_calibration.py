@@ -11,6 +11,7 @@ oversubscribed.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,17 +53,17 @@ def _bag_counts(path):
 
 
 def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_factory):
-    """start → play → stop → calibrate (in the background) → ~/result; refusals with
-    reasons; capture keeps working during the job; save_capture re-solves offline to the
-    same hand-eye; SIGINT → exit 0."""
+    """start → play → stop → calibrate (in the background) → ~/hand_eye and ~/result;
+    refusals with reasons; capture keeps working during the job; save_capture (mcap)
+    re-solves offline to the same hand-eye; SIGINT → exit 0."""
     from iabc_ros.io.bag import read_cell_bag
     from iabc_ros.calibration.calibfile import load_calibration
 
     scan_ref, enc_ref = _bag_counts(bags["calibration"])
     out = tmp_path_factory.getbasetemp() / "node_calibrations"
     node = procs(node_exe("calibration_node") + ros_params(
-        sphere_radius=RADIUS, output_dir=str(out), **SOLVE), "calibration_node",
-        env=ONE_THREAD)
+        sphere_radius=RADIUS, output_dir=str(out), tool_frame="tool0", sensor_frame="lj",
+        **SOLVE), "calibration_node", env=ONE_THREAD)
     node.wait_for("ready:")
     status = Watch(procs, "/iabc_calibration/status")
 
@@ -78,7 +79,8 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
     r = call("/iabc_calibration/calibrate", check=False)
     assert r["success"] is False and "stop_capture" in r["message"]
     mark = status.count()
-    assert call("/iabc_calibration/stop_capture")["success"]
+    r = call("/iabc_calibration/stop_capture")
+    assert "frame_id is 'lds', not sensor_frame 'lj'" in r["message"]  # the bag's frame
     # (while capturing, the synchronisation counts are refreshed every 2 s only)
     st = status.wait(lambda s: not s["capturing"], timeout=30, since=mark)
     assert st["points_synchronised"] == scan_ref.n_points and st["drops"]["outside"] == 0
@@ -103,8 +105,20 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
                      timeout=60, what="showing the sphere fit")
     assert st["state"] == "done" and st["output_dir"] == res["output_dir"]
     assert abs(st["sphere_fit"]["radius_m"] - RADIUS) < 5e-5
+    # ~/hand_eye: the new calibration's TF hand-eye (the traditional one) under the frames
+    cal_live = load_calibration(res["output_dir"], load_model=False)
+    assert {k: cal_live.frames[k] for k in ("tool", "sensor", "tf_hand_eye")} == \
+        {"tool": "tool0", "sensor": "lj", "tf_hand_eye": "traditional"}
+    he = echo_once("/iabc_calibration/hand_eye", timeout=30)
+    assert (he["header"]["frame_id"], he["child_frame_id"]) == ("tool0", "lj")
+    tr, q = he["transform"]["translation"], he["transform"]["rotation"]
+    assert np.abs(np.array([tr["x"], tr["y"], tr["z"]])
+                  - cal_live.traditional.translation * 1e-3).max() < 1e-15
+    assert abs(np.linalg.norm([q["x"], q["y"], q["z"], q["w"]]) - 1) < 1e-12
 
     saved = call("/iabc_calibration/save_capture", timeout=60)["message"]
+    meta = (Path(saved) / "metadata.yaml").read_text()
+    assert "storage_identifier: mcap" in meta  # capture_storage's default
     # the saved bag holds the capture: the same data as the played bag
     scan_s, enc_s, _ = read_cell_bag(saved)
     for f in ("stamp_ns", "offsets", "x_s", "z_s", "pixel", "height", "width"):

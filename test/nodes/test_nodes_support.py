@@ -1,7 +1,7 @@
 """Helpers for the DDS tests of the nodes (real processes on localhost), plus quick
 checks of the helpers' own pieces that need no DDS traffic.
 
-Every process gets the environment of the test session (conftest: HOME, ROS_LOG_DIR,
+Every process gets the environment of the test run (conftest: HOME, ROS_LOG_DIR,
 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a random ROS_DOMAIN_ID).
 """
 
@@ -464,7 +464,7 @@ def assert_float32_equal(a, b, ulps: int = 2) -> None:
 
 def shared_calibration(tmp_path_factory) -> Path:
     """A calibration with an error model: the calibration node's from
-    test_nodes_calibration when it ran in this session, else one computed here."""
+    test_nodes_calibration when it ran earlier in this pytest run, else one computed here."""
     base = tmp_path_factory.getbasetemp()
     latest = base / "node_calibrations" / "latest"
     if (latest / "calibration.yaml").exists():
@@ -523,6 +523,55 @@ def _setparam_main(argv: list[str]) -> int:
     return 0
 
 
+def _getparams_main(argv: list[str]) -> int:
+    """``python test/test_nodes_support.py getparams NODE NAME...`` -> prints
+    {name: value} (None for a parameter that is not set) from the node's get_parameters
+    service."""
+    node_name, names = argv[0], argv[1:]
+    sys.path.insert(0, str(ROOT))
+    from rcl_interfaces.srv import GetParameters
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import parameter_value_to_python
+
+    from iabc_ros.nodes.common import jsonable, ros_context
+
+    with ros_context([]) as stop:
+        node = Node("test_getparams")
+        cli = node.create_client(GetParameters, f"{node_name}/get_parameters")
+        if not cli.wait_for_service(timeout_sec=20.0):
+            print(json.dumps({"error": "no parameter service"}))
+            node.destroy_node()
+            return 3
+        fut = cli.call_async(GetParameters.Request(names=names))
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        t_end = time.monotonic() + 20
+        while not fut.done() and time.monotonic() < t_end and not stop.is_set():
+            ex.spin_once(timeout_sec=0.1)
+        ex.shutdown()
+        out: dict = {"error": "timeout"}
+        if fut.done():
+            out = {}
+            for n, v in zip(names, fut.result().values):
+                value = parameter_value_to_python(v)
+                if isinstance(value, float) and value != value:
+                    value = "nan"  # JSON has no NaN
+                out[n] = {"type": int(v.type), "value": value}
+        print(json.dumps(jsonable(out)))
+        node.destroy_node()
+    return 0
+
+
+def get_params(node: str, names: list[str]) -> dict:
+    """{name: {"type": ParameterType, "value": python value ("nan" for NaN)}} of a running
+    node, over DDS (its get_parameters service)."""
+    r = run([PY, str(Path(__file__)), "getparams", node, *names], timeout=60)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert "error" not in out, out
+    return out
+
+
 def _badcloud_main(argv: list[str]) -> int:
     """``python test/test_nodes_support.py badcloud TOPIC``: publish two malformed
     PointCloud2 (no z field; data shorter than height*row_step) once a subscriber is
@@ -574,4 +623,6 @@ if __name__ == "__main__":
         sys.exit(_setparam_main(sys.argv[2:]))
     if len(sys.argv) > 1 and sys.argv[1] == "badcloud":
         sys.exit(_badcloud_main(sys.argv[2:]))
+    if len(sys.argv) > 1 and sys.argv[1] == "getparams":
+        sys.exit(_getparams_main(sys.argv[2:]))
     sys.exit(f"usage: {sys.argv[0]} collect TOPIC OUT.npz | setparam NODE NAME VALUE")
