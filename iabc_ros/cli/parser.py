@@ -32,6 +32,7 @@ examples:
   iabc calibrate bags/calibration --sphere-radius 0.0099969 --out /tmp/calib
   iabc compensate bags/big_sphere_pos1 --calibration /tmp/calib --out /tmp/big_iabc
   iabc verify bags/big_sphere_pos1 --calibration /tmp/calib --artifact sphere:0.0127075
+  iabc export /tmp/calib --format urdf
 
 All lengths are metres, angles radians, times seconds (REP 103). See README.md.
 """
@@ -412,6 +413,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, help="also write the table as JSON here")
 
     p.set_defaults(func=_handler("iabc_ros.cli.demo", "cmd_demo"))
+
+    # export ------------------------------------------------------------------------
+    p = sub.add_parser("export", help="a calibration's TF transforms: URDF, "
+                                      "static_transform_publisher or YAML",
+                       description="Write tool -> sensor (the hand-eye) and base -> workpiece "
+                                   "(identity) as the compensation node publishes them on "
+                                   "/tf_static: a URDF <joint> snippet (URDF rpy, converted: the "
+                                   "XYZ Euler angles are not rpy), the Jazzy "
+                                   "static_transform_publisher command lines, or plain YAML.")
+    p.add_argument("calibration", metavar="CAL", help="calibration directory")
+    p.add_argument("--format", choices=("urdf", "static-tf", "yaml"), default="yaml",
+                   help="output format (default: %(default)s)")
+    p.add_argument("--hand-eye", choices=("traditional", "final"), default=None,
+                   help="which hand-eye (default: the calibration's frames.tf_hand_eye, "
+                        "traditional: valid for uncompensated points; final only with the "
+                        "error model)")
+    for frame in ("base", "tool", "sensor", "workpiece"):
+        p.add_argument(f"--{frame}-frame", default=None, metavar="FRAME",
+                       help=f"{frame} frame name (default: calibration.yaml's)")
+    p.add_argument("--out", type=Path, default=None, help="write here instead of stdout")
+    p.set_defaults(func=_handler("iabc_ros.cli.export", "cmd_export"))
 
     # ROS helpers (rclpy, imported when they run) -------------------------------------
     add_ros_subcommands(sub)
