@@ -28,6 +28,16 @@ def _share(subdir, pattern='*'):
     return [(os.path.join('share', package_name, subdir), files)] if files else []
 
 
+def _share_tree(subdir):
+    """data_files entries for share/iabc_ros/<subdir> and every folder below it (the bags:
+    `ros2 run iabc_ros iabc demo` finds them there, iabc_ros.cli.demo.bundled_bags_dir)."""
+    out = []
+    for folder, dirs, _files in os.walk(subdir):  # top-down, in sorted order
+        dirs[:] = sorted(d for d in dirs if not d.startswith(('.', '__')))
+        out += _share(folder)
+    return out
+
+
 setup(
     name=package_name,
     version=_version(),
@@ -35,8 +45,10 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        *_share('launch'),
-        *_share('config'),
+        *_share('launch', '*.launch.py'),
+        *_share('config', '*.yaml'),
+        *_share('rosdep', '*.yaml'),
+        *_share_tree('bags'),
     ],
     install_requires=['setuptools'],
     zip_safe=False,

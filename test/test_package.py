@@ -1,4 +1,5 @@
-"""Packaging checks: package.xml, setup.py / setup.cfg, the ament marker, pinned requirements.
+"""Packaging checks: package.xml (every third-party import declared, under a rosdep key),
+setup.py / setup.cfg, the ament marker, the installed data files, pinned requirements.
 
 Everything is read statically (xml.etree, ast, configparser) so these tests need neither an
 installed package nor a ROS runtime.
@@ -6,15 +7,53 @@ installed package nor a ROS runtime.
 import ast
 import configparser
 import re
+import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = "iabc_ros"
 
-REQUIRED_ROS_DEPS = {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs"}
+REQUIRED_ROS_DEPS = {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs",
+                     "visualization_msgs", "geometry_msgs", "rcl_interfaces",
+                     "builtin_interfaces"}
+
+#: top-level module of a third-party import -> its dependency in package.xml. A new import
+#: fails test_every_import_is_declared until it is added here and to package.xml.
+IMPORT_DEPS = {
+    # ROS packages: the module is the package, except tf2_ros (the Python one is tf2_ros_py)
+    **{m: m for m in ("rclpy", "builtin_interfaces", "rcl_interfaces", "sensor_msgs",
+                      "std_msgs", "std_srvs", "diagnostic_msgs", "visualization_msgs",
+                      "geometry_msgs", "tf2_msgs", "launch", "launch_ros",
+                      "ament_index_python")},
+    "tf2_ros": "tf2_ros_py",
+    "numpy": "python3-numpy", "scipy": "python3-scipy", "sklearn": "python3-sklearn",
+    "joblib": "python3-joblib", "yaml": "python3-yaml", "matplotlib": "python3-matplotlib",
+    "numba": "python3-numba", "open3d": "python3-open3d-pip",
+    "rosbags": "python3-rosbags-pip",
+    # no rosdistro key: rosdep/iabc_ros.yaml (conditional in package.xml) + requirements.txt
+    "threadpoolctl": "python3-threadpoolctl-pip", "skops": "python3-skops-pip",
+    "dask": "python3-dask-pip", "distributed": "python3-distributed-pip",
+}
+#: rosdep keys of ros/rosdistro (rosdep/base.yaml, python.yaml; jazzy/distribution.yaml) as
+#: of HEAD 8468e88 (2026-08-22), each resolved with rosdep 0.27 for ubuntu:noble: the ones
+#: package.xml may use without rosdep/iabc_ros.yaml
+ROSDISTRO_KEYS = {
+    "python3-numpy", "python3-scipy", "python3-sklearn", "python3-joblib", "python3-yaml",
+    "python3-matplotlib", "python3-numba", "python3-open3d-pip", "python3-rosbags-pip",
+    "python3-pytest", "python3-hypothesis",
+    "rclpy", "builtin_interfaces", "rcl_interfaces", "sensor_msgs", "std_msgs", "std_srvs",
+    "diagnostic_msgs", "visualization_msgs", "geometry_msgs", "tf2_ros_py", "tf2_msgs",
+    "launch", "launch_ros", "ament_index_python",
+}
+PIP_KEYS_CONDITION = "$IABC_ROSDEP_PIP_KEYS == 1"
+#: ROS packages pinned as ros-jazzy-* wheels in requirements.txt (geometry_msgs,
+#: rcl_interfaces and builtin_interfaces come with ros-jazzy-rclpy / -common-interfaces)
+PINNED_ROS_WHEELS = {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs",
+                     "visualization_msgs"}
 # DESIGN.md section 2: "Executables (console scripts ...): calibration_node, compensation_node, iabc"
 DESIGN_SCRIPTS = {
     "iabc": "iabc_ros.cli.parser:main",
@@ -159,7 +198,8 @@ def _requirement_lines(path):
     return lines
 
 
-@pytest.mark.parametrize("name", ["requirements.txt", "requirements-dev.txt"])
+@pytest.mark.parametrize("name", ["requirements.txt", "requirements-dev.txt",
+                                  "requirements-build.txt"])
 def test_requirements_are_pinned(name):
     path = ROOT / name
     if name != "requirements.txt" and not path.exists():
@@ -179,6 +219,127 @@ def test_requirements_are_pinned(name):
 
 def test_runtime_requirements_cover_ros_dependencies():
     names = {re.split(r"[\[=]", line, 1)[0] for line in _requirement_lines(ROOT / "requirements.txt")}
-    for dep in REQUIRED_ROS_DEPS:
+    for dep in PINNED_ROS_WHEELS:
         wheel = "ros-jazzy-" + dep.replace("_", "-")
         assert wheel in names, f"requirements.txt lacks {wheel} for package.xml's {dep}"
+
+
+# ------------------------------------------------------------------------------ rosdep
+
+
+def _third_party_imports():
+    """{top-level module: [files]} of the imports in iabc_ros/ and launch/ (anywhere in a
+    file: top level or inside functions) that are neither stdlib nor iabc_ros."""
+    found = {}
+    files = sorted((ROOT / PKG).rglob("*.py")) + sorted((ROOT / "launch").glob("*.py"))
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            else:
+                continue
+            for name in names:
+                top = name.split(".")[0]
+                if top and top not in sys.stdlib_module_names and top != PKG:
+                    found.setdefault(top, []).append(str(path.relative_to(ROOT)))
+    return found
+
+
+def _depends(manifest):
+    """{name: condition or None} of the run dependencies."""
+    out = {}
+    for tag in ("exec_depend", "depend"):
+        for el in manifest.findall(tag):
+            out[el.text.strip()] = el.get("condition")
+    return out
+
+
+def test_every_import_is_declared(manifest):
+    imports = _third_party_imports()
+    unknown = {m: f[:3] for m, f in imports.items() if m not in IMPORT_DEPS}
+    assert not unknown, (f"third-party imports without a known dependency: {unknown}; add "
+                         "the module to IMPORT_DEPS and its rosdep key to package.xml")
+    declared = _depends(manifest)
+    missing = {m: IMPORT_DEPS[m] for m in imports if IMPORT_DEPS[m] not in declared}
+    assert not missing, f"package.xml lacks these dependencies (module: key): {missing}"
+    # the scan itself works: the main ones are found
+    assert {"numpy", "rclpy", "tf2_msgs", "launch_ros", "skops"} <= set(imports)
+
+
+def test_every_dependency_resolves_with_rosdep(manifest):
+    """rosdistro keys unconditionally; the others only from rosdep/iabc_ros.yaml, behind the
+    condition (so that a plain ``rosdep install --from-paths . -iy`` resolves everything)."""
+    own = yaml.safe_load((ROOT / "rosdep" / "iabc_ros.yaml").read_text(encoding="utf-8"))
+    tags = ("exec_depend", "depend", "build_depend", "test_depend", "buildtool_depend")
+    for el in (e for t in tags for e in manifest.findall(t)):
+        key, cond = el.text.strip(), el.get("condition")
+        if key in ROSDISTRO_KEYS:
+            assert cond is None, f"{key}: a rosdistro key needs no condition"
+        else:
+            assert key in own, f"{key}: neither a rosdistro key nor in rosdep/iabc_ros.yaml"
+            assert cond == PIP_KEYS_CONDITION, f"{key}: condition must be {PIP_KEYS_CONDITION!r}"
+    for key, rules in own.items():
+        assert key not in ROSDISTRO_KEYS
+        pips = {tuple(r["pip"]["packages"]) for r in rules.values()}
+        assert len(pips) == 1 and key == f"python3-{pips.pop()[0]}-pip", key
+    # every pip-only package is pinned in requirements.txt
+    pinned = {re.split(r"[\[=]", line, 1)[0].lower()
+              for line in _requirement_lines(ROOT / "requirements.txt")}
+    for key in own:
+        assert key[len("python3-"):-len("-pip")] in pinned, key
+
+
+def test_conditional_keys_are_evaluated_by_catkin_pkg(monkeypatch):
+    catkin_pkg = pytest.importorskip("catkin_pkg.package")
+    pkg = catkin_pkg.parse_package(str(ROOT / "package.xml"))
+    for env, present in (({}, False), ({"IABC_ROSDEP_PIP_KEYS": "1"}, True)):
+        pkg.evaluate_conditions(env)
+        names = {d.name for d in pkg.exec_depends if d.evaluated_condition}
+        assert ("python3-skops-pip" in names) is present and "rclpy" in names
+
+
+# ------------------------------------------------------------------------------ data files
+
+
+def _data_files():
+    """setup.py's data_files, computed by running its helpers (setup() itself stubbed)."""
+    import runpy
+
+    import setuptools
+
+    captured = {}
+    real = setuptools.setup
+    setuptools.setup = lambda **kw: captured.update(kw)
+    try:
+        import os
+
+        cwd = os.getcwd()
+        os.chdir(ROOT)
+        try:
+            runpy.run_path(str(ROOT / "setup.py"))
+        finally:
+            os.chdir(cwd)
+    finally:
+        setuptools.setup = real
+    return {dest: files for dest, files in captured["data_files"]}
+
+
+def test_setup_py_installs_launch_config_rosdep_and_bags():
+    df = _data_files()
+    share = f"share/{PKG}"
+    assert sorted(df[f"{share}/launch"]) == sorted(
+        str(p.relative_to(ROOT)) for p in (ROOT / "launch").glob("*.launch.py"))
+    assert sorted(df[f"{share}/config"]) == ["config/calibration.yaml", "config/compensation.yaml"]
+    assert df[f"{share}/rosdep"] == ["rosdep/iabc_ros.yaml"]
+    # every file of bags/, in the same folders under share/iabc_ros/bags (the demo's manifest
+    # names its bags relative to demo.yaml)
+    want = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "bags").rglob("*") if p.is_file())
+    got = sorted(f for dest, files in df.items() if dest.startswith(f"{share}/bags")
+                 for f in files)
+    assert got == want and "bags/demo.yaml" in got
+    for dest, files in df.items():
+        for f in files:
+            if dest.startswith(f"{share}/bags"):
+                assert dest == f"{share}/{Path(f).parent}", (dest, f)
