@@ -98,6 +98,8 @@ run_logged "installing iabc_ros (editable)" "${PIP[@]}" install --no-deps -e "$R
 # --- check ---------------------------------------------------------------------------
 [ -x "$VENV/bin/iabc" ] || die "$VENV/bin/iabc was not created"
 run_logged "checking imports (numpy, scipy, sklearn, open3d, rosbags, skops, numba, rclpy, iabc_ros)" \
-    "$VPY" -c 'import numpy, scipy, sklearn, open3d, rosbags, skops, yaml, numba, rclpy, sensor_msgs.msg, std_srvs.srv, diagnostic_msgs.msg, iabc_ros'
+    "$VPY" -c 'import numpy, scipy, sklearn, open3d, rosbags, skops, yaml, numba, rclpy, sensor_msgs.msg, std_srvs.srv, diagnostic_msgs.msg, geometry_msgs.msg, iabc_ros'
 cp "$LOG" "$VENV/setup.log" 2>/dev/null || true
 log "ready in $((SECONDS - START)) s: .venv/bin/iabc demo   |   tests: .venv/bin/python -m pytest -q"
+"$VPY" -c 'import tf2_msgs.msg' >/dev/null 2>&1 \
+    || log "optional: bash scripts/build_tf2_msgs.sh (tf2_msgs for /tf_static; cmake and a C++ compiler)"
