@@ -20,8 +20,8 @@ log() { printf '[tf2_msgs] %s\n' "$*"; }
 die() { printf '[tf2_msgs] error: %s\n' "$*" >&2; exit 1; }
 
 [ -x "$VPY" ] || die "$VPY not found: run scripts/setup.sh first"
-# the type support libraries must load, not only the Python module (see FINDINGS of issue 17:
-# without them create_publisher fails with UnsupportedTypeSupport)
+# the type support libraries must load, not only the Python module (without them,
+# create_publisher fails with UnsupportedTypeSupport)
 check='from rclpy.type_support import check_for_type_support; from tf2_msgs.msg import TFMessage; check_for_type_support(TFMessage)'
 if "$VPY" -c "$check" >/dev/null 2>&1; then
     log "tf2_msgs is importable in $VENV: nothing to build"

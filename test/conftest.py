@@ -1,4 +1,4 @@
-"""Session-wide test environment for iabc_ros.
+"""The environment of a test run of iabc_ros (every test, every process it starts).
 
 This runs before any test module is imported, so before anything imports rclpy:
 ROS must find a writable log directory, must not leave this host, and must not share a
@@ -14,7 +14,7 @@ if not os.environ.get("HOME"):
 if not os.environ.get("ROS_LOG_DIR"):
     os.environ["ROS_LOG_DIR"] = tempfile.mkdtemp(prefix="iabc_ros_log_")
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-# Random per session (1-100) unless pinned explicitly for debugging with IABC_TEST_ROS_DOMAIN_ID.
+# Random per test run (1-100) unless pinned explicitly for debugging with IABC_TEST_ROS_DOMAIN_ID.
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("IABC_TEST_ROS_DOMAIN_ID") or str(
     random.SystemRandom().randint(1, 100)
 )

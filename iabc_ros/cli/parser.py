@@ -300,9 +300,11 @@ def add_ros_subcommands(sub: Any) -> None:
 def _add_window_argument(parser: argparse.ArgumentParser) -> None:
     """``--window-points``: how ``iabc compensate / verify`` run (memory), not a setting."""
     parser.add_argument("--window-points", type=int, default=None, metavar="N",
-                        help="profiles are compensated in windows of about N points: the peak "
-                             "memory (~0.3 kB per point of a window); 0 = the whole scan at once "
-                             "(default: 1000000, iabc_ros.app.replay.DEFAULT_WINDOW_POINTS)")
+                        help="profiles are compensated in windows of about N points, which sets "
+                             "the peak memory (~0.3 GB at the default, +0.25 GB per million "
+                             "points); a bag of at most N points is compensated at once, as is "
+                             "any bag with 0 (default: 250000, "
+                             "iabc_ros.app.replay.DEFAULT_WINDOW_POINTS)")
 
 
 # ------------------------------------------------------------------ the parser
