@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,9 +39,11 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..compensation import compensate_jit as _cjit
+from ..compensation.compensate import warm_up_kernels as _warm_compensation
 from ..core.errors import IabcError
 from ..io.bagwrite import PointsBagWriter, XyzCloudEncoder
 from ..io.cloud import scatter_clouds
+from ..io.cloud import warm_up_kernels as _warm_clouds
 from ..live.stream import default_context_profiles
 from .compensate import compensate_cell_points
 from .distribute import ordered_map, resolve_workers
@@ -49,8 +52,9 @@ from .scanplan import ScanPlan, plan_scan, scan_normal_stats, window_spans
 __all__ = ["DEFAULT_WINDOW_POINTS", "ReplayOptions", "ReplayResult", "compensate_bag",
            "compensate_bags", "replay_points"]
 
-#: points per window (see docs/PERFORMANCE.md: ~0.3 kB of peak memory per point of a window)
-DEFAULT_WINDOW_POINTS = 1_000_000
+#: points per window: ~0.3 GB peak RSS (docs/PERFORMANCE.md, 2026-12-20: 100 k 0.30 GB, 250 k
+#: 0.31, 500 k 0.37, 1 M 0.50 GB on 12.6 M points; the CPU time is the same)
+DEFAULT_WINDOW_POINTS = 250_000
 
 
 @dataclass
@@ -142,12 +146,38 @@ def _points_window(job: _Job, span: tuple[int, int]) -> np.ndarray:
     return P if job.box is None else P[job.box(P)]
 
 
+def _prefetch_kernels(normals: bool) -> threading.Thread | None:
+    """Load the compiled kernels a replay uses from Numba's cache (~0.6 s of CPU, mostly
+    Numba's own start-up) in a thread while the bag is read, instead of at the first window;
+    the thread is joined before any worker is forked."""
+    if not _cjit.AVAILABLE:
+        return None
+
+    def run() -> None:
+        try:
+            if normals:
+                _warm_compensation()
+            else:
+                n = 2
+                _cjit.forward(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros(3),
+                              np.eye(3), np.empty((n, 3)))
+            _warm_clouds()
+        except Exception:  # pragma: no cover - the windows load them anyway
+            pass
+
+    th = threading.Thread(target=run, name="iabc-kernels", daemon=True)
+    th.start()
+    return th
+
+
 def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict,
              spool_base: Path, progress: Any, times: dict, traditional_only: bool = False):
     """Read the bag, plan its windows, compute the normal statistics when needed."""
     t0, c0 = time.perf_counter(), time.process_time()
     wp = int(opts.window_points)
     kw = opts.compensate_kwargs()
+    kernels = _prefetch_kernels(not traditional_only and _uses_normals(calibration, kw)
+                                and opts.normals in (None, "organised"))
     one_window = (wp <= 0 or (opts.normals not in (None, "organised") and not traditional_only
                               and _uses_normals(calibration, kw)))
     memory = 2**62 if one_window else wp
@@ -161,6 +191,8 @@ def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict
     except BaseException:
         if sdir is not None:
             shutil.rmtree(sdir, ignore_errors=True)
+        if kernels is not None:
+            kernels.join()
         raise
     times["read_s"], times["read_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     t1, c1 = time.perf_counter(), time.process_time()
@@ -176,9 +208,12 @@ def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict
     stats = nopts = None
     if normals_needed and len(spans) > 1:
         stats = scan_normal_stats(plan, calibration.hand_eye, calibration.emitter_z,
-                                  half_window_profiles=default_context_profiles())
+                                  half_window_profiles=default_context_profiles(),
+                                  chunk_points=max(wp, 100_000))
         nopts = {"max_distance": stats["max_distance"],
                  "scan_stats": {"origin": stats["origin"], "view_mean": stats["view_mean"]}}
+    if kernels is not None:
+        kernels.join()
     times["plan_s"], times["plan_cpu_s"] = time.perf_counter() - t1, time.process_time() - c1
     return plan, spans, stats, nopts, sdir
 

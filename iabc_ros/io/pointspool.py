@@ -136,7 +136,7 @@ class PointSpool(CellAccumulator):
             pos += hi - lo
         return out
 
-    def check_units(self, topic: str, chunk: int = 1 << 21) -> None:
+    def check_units(self, topic: str, chunk: int = 1 << 20) -> None:
         """:func:`~iabc_ros.io.units.check_profile_units` of all the points: its strided
         sample (step N // 1 M) read chunk by chunk, then the same median and message."""
         n = self.n_points
@@ -146,9 +146,11 @@ class PointSpool(CellAccumulator):
         chunk = max(step, chunk - chunk % step)       # chunks start on the sample's stride
         xs, zs = [], []
         for a in range(0, n, chunk):
-            x, z, _ = self.read_range(a, min(a + chunk, n))
-            xs.append(x[::step])
-            zs.append(z[::step])
+            b = min(a + chunk, n)
+            for k, keep in ((0, xs), (1, zs)):
+                buf = np.empty(b - a)
+                self._read(k, a, b, buf)
+                keep.append(buf[::step].copy())     # a copy: the chunk itself is freed
         # the sample has fewer than 2 M points, so the check takes all of it
         check_profile_units(np.concatenate(xs), np.concatenate(zs), topic)
 
