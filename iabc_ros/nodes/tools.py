@@ -369,7 +369,8 @@ def _matching_qos(node: Any, topic: str, wait_s: float, stop: threading.Event) -
 
 def cmd_echo(args: argparse.Namespace, progress: Any = None) -> int:
     """Print the messages of a topic: std_msgs/String ``data`` as it is, any other type as
-    one JSON line (the type is the publishers'; String when none is known yet)."""
+    one JSON line. The type and the QoS are the publishers'; while no publisher is known
+    the subscription is a String one, replaced once a publisher of another type appears."""
     from std_msgs.msg import String
 
     from .common import jsonable
@@ -377,28 +378,47 @@ def cmd_echo(args: argparse.Namespace, progress: Any = None) -> int:
     with _Ros() as ros:
         node = _node("iabc_echo")
         try:
-            qos = _matching_qos(node, args.topic, min(args.timeout, 5.0) if args.timeout > 0
-                                else 5.0, ros.stop)
-            type_name = _topic_type(node, args.topic) or "std_msgs/msg/String"
-            try:
-                cls = _msg_class(type_name)
-            except (ImportError, AttributeError, ValueError):
-                print(f"iabc: error: {args.topic} has type {type_name}, which this Python "
-                      "cannot import", file=sys.stderr)
-                return 2
+            wait = min(args.timeout, 5.0) if args.timeout > 0 else 5.0
             got: list[str] = []
             want = 1 if args.once else (args.count or 0)
+            current: dict = {"type": None, "sub": None}
 
-            def cb(msg: Any) -> None:
-                text = msg.data if cls is String else json.dumps(
-                    jsonable(message_to_dict(msg)), allow_nan=False)
-                if args.match and args.match not in text:
-                    return
-                got.append(text)
-                print(text, flush=True)
+            def subscribe(type_name: str, qos: Any) -> int:
+                try:
+                    cls = _msg_class(type_name)
+                except (ImportError, AttributeError, ValueError):
+                    print(f"iabc: error: {args.topic} has type {type_name}, which this Python "
+                          "cannot import", file=sys.stderr)
+                    return 2
 
-            node.create_subscription(cls, args.topic, cb, qos)
-            done = (lambda: len(got) >= want) if want else (lambda: False)
+                def cb(msg: Any) -> None:
+                    text = msg.data if cls is String else json.dumps(
+                        jsonable(message_to_dict(msg)), allow_nan=False)
+                    if args.match and args.match not in text:
+                        return
+                    got.append(text)
+                    print(text, flush=True)
+
+                if current["sub"] is not None:
+                    node.destroy_subscription(current["sub"])
+                current.update(type=type_name, sub=node.create_subscription(
+                    cls, args.topic, cb, qos))
+                return 0
+
+            qos = _matching_qos(node, args.topic, wait, ros.stop)
+            rc = subscribe(_topic_type(node, args.topic) or "std_msgs/msg/String", qos)
+            if rc:
+                return rc
+
+            def done() -> bool:
+                if want and len(got) >= want:
+                    return True
+                if current["type"] == "std_msgs/msg/String" and not got:
+                    found = _topic_type(node, args.topic)  # a publisher seen only now
+                    if found and found != current["type"]:
+                        subscribe(found, _matching_qos(node, args.topic, wait, ros.stop))
+                return False
+
             _spin_until(node, done, args.timeout, ros.stop)
             if want and len(got) < want:
                 print(f"iabc echo: {len(got)} of {want} message(s) on {args.topic} within "
