@@ -28,6 +28,8 @@ __all__ = [
     "fit_step",
     "verify_points",
     "crop_box",
+    "fit_plane",
+    "verify_plane",
 ]
 
 
@@ -37,16 +39,22 @@ class VerificationError(IabcError):
 
 @dataclass(frozen=True)
 class ArtifactSpec:
-    """A reference artifact: kind in {'sphere', 'cylinder', 'step'}; nominal size in mm.
+    """A reference artifact: kind in {'sphere', 'cylinder', 'step', 'plane'}; nominal size, mm.
 
-    sphere: radius; cylinder: diameter; step: height between the two planes.
+    sphere: radius; cylinder: diameter; step: height between the two planes; plane: a flat
+    plate (nominal 0; ``plane_point`` (3,) mm + ``plane_normal`` (3,) = the true plane its
+    offset is measured against, optional: without them only the form is measured).
     """
 
     kind: str
     nominal_mm: float
+    plane_point: tuple | None = None
+    plane_normal: tuple | None = None
 
     @property
     def label(self) -> str:
+        if self.kind == "plane":
+            return "plane"
         name = {"sphere": "radius", "cylinder": "diameter", "step": "height"}[self.kind]
         return f"{self.kind} {name} {self.nominal_mm:.4f} mm"
 
@@ -68,20 +76,31 @@ class ArtifactResult:
         return asdict(self)
 
 
-def parse_artifact(text: str) -> ArtifactSpec:
-    """Parse ``sphere:R``, ``cylinder:D`` or ``step:H`` with the size in metres (CLI units)."""
+def parse_artifact(text: str, plane_m=None) -> ArtifactSpec:
+    """Parse ``sphere:R``, ``cylinder:D``, ``step:H`` (sizes in metres, CLI units) or ``plane``
+    (``plane_m``: the true plane as 6 numbers, a point (m) and a normal, or None)."""
+    if text.strip().lower() in ("plane", "plate"):
+        if plane_m is None:
+            return ArtifactSpec("plane", 0.0)
+        v = np.asarray(plane_m, dtype=np.float64).reshape(-1)
+        if v.shape != (6,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) == 0:
+            raise VerificationError("the true plane is a point (x, y, z m) and a normal (nx, ny, nz)")
+        if np.max(np.abs(v[:3])) > 100.0:
+            raise VerificationError("the plane's point looks like millimetres; give metres")
+        return ArtifactSpec("plane", 0.0, tuple(v[:3] * 1000.0), tuple(v[3:] / np.linalg.norm(v[3:])))
     try:
         kind, value = text.split(":", 1)
         size_m = float(value)
     except ValueError:
         raise VerificationError(
-            f"bad artifact {text!r}: use sphere:R, cylinder:D or step:H with metres, e.g. sphere:0.0127075"
+            f"bad artifact {text!r}: use sphere:R, cylinder:D, step:H with metres (e.g. "
+            "sphere:0.0127075) or plane"
         ) from None
     kind = kind.strip().lower()
     if kind in ("pin", "pin_gauge", "cyl"):
         kind = "cylinder"
     if kind not in ("sphere", "cylinder", "step"):
-        raise VerificationError(f"unknown artifact kind {kind!r}: use sphere, cylinder or step")
+        raise VerificationError(f"unknown artifact kind {kind!r}: use sphere, cylinder, step or plane")
     if not np.isfinite(size_m) or size_m <= 0:
         raise VerificationError(f"artifact size must be a positive length in metres, got {value}")
     if size_m > 1.0:
@@ -316,6 +335,8 @@ def verify_points(points: np.ndarray, spec: ArtifactSpec, *, box_min=None, box_m
     n_all = int(keep0.sum())
     if n_all < 50:
         raise VerificationError(f"{spec.kind}: only {n_all} points after cropping; is this the right scan?")
+    if spec.kind == "plane":
+        return verify_plane(pts, spec.plane_point, spec.plane_normal, trim_sigma=trim_sigma)
     if spec.kind == "sphere":
         c, r, keep = fit_sphere_free(pts, trim_sigma)
         res = np.linalg.norm(pts[keep] - c, axis=1) - r
@@ -351,3 +372,68 @@ def verify_points(points: np.ndarray, spec: ArtifactSpec, *, box_min=None, box_m
         n_used=int(keep.sum()),
         details=details,
     )
+
+
+# ---------------------------------------------------------------- plane (free-form verification)
+class _PlaneFit:
+    """Orthogonal (total least squares) plane: params = (centroid (3), unit normal (3))."""
+
+    @staticmethod
+    def residuals(p, pts):
+        return (pts - p[:3]) @ p[3:6]
+
+    def __call__(self, pts, p0):
+        c = pts.mean(axis=0)
+        # smallest right singular vector of the centred points = the TLS normal
+        _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
+        n = vt[2]
+        if p0 is not None and n @ p0[3:6] < 0:
+            n = -n
+        elif p0 is None and n[2] < 0:
+            n = -n
+        return np.r_[c, n], None
+
+
+def fit_plane(points: np.ndarray, trim_sigma: float = 4.0):
+    """Orthogonal-distance plane fit with MAD trimming (spikes, edge points).
+
+    Returns (point on the plane = centroid of the kept points (3,), unit normal (3,), keep)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 3:
+        raise VerificationError(f"plane: only {len(pts)} points")
+    p, keep = _trimmed(_PlaneFit(), pts, trim_sigma)
+    return p[:3], p[3:6], keep
+
+
+def verify_plane(points: np.ndarray, true_point=None, true_normal=None, *,
+                 trim_sigma: float = 4.0) -> ArtifactResult:
+    """Fit a plane (orthogonal, trimmed) and compare it with a known plane.
+
+    Form: ``rmse_mm`` = RMS of the orthogonal residuals of the kept points to the fitted
+    plane; ``details['flatness_mm']`` = their peak-to-valley (max − min). Position (with a
+    true plane, point + normal): ``deviation_mm`` = ``size_mm`` = the offset of the fitted
+    plane along the true normal, measured at the kept points' centroid
+    (``n_true · (centroid − true_point)``; positive = towards the true normal's side) and
+    ``details['tilt_rad']`` = the angle between the fitted and the true normal. Without a
+    true plane both are NaN. ``nominal_mm`` is 0.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 50:
+        raise VerificationError(f"plane: only {len(pts)} points")
+    c, n, keep = fit_plane(pts, trim_sigma)
+    r = (pts[keep] - c) @ n
+    off = tilt = float("nan")
+    if true_point is not None and true_normal is not None:
+        nt = np.asarray(true_normal, dtype=np.float64).reshape(3)
+        nt = nt / np.linalg.norm(nt)
+        off = float(nt @ (c - np.asarray(true_point, dtype=np.float64).reshape(3)))
+        tilt = float(np.arccos(min(1.0, abs(float(n @ nt)))))
+        if n @ nt < 0:
+            n = -n
+    return ArtifactResult(kind="plane", nominal_mm=0.0, size_mm=off, deviation_mm=off,
+                          rmse_mm=float(np.sqrt(np.mean(r * r))), n_points=int(len(pts)),
+                          n_used=int(keep.sum()),
+                          details={"point_mm": c.tolist(), "normal": n.tolist(),
+                                   "flatness_mm": float(r.max() - r.min()), "tilt_rad": tilt,
+                                   "trimmed_fraction": float(1.0 - keep.sum() / len(pts))})

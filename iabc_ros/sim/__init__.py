@@ -8,12 +8,13 @@ from .scanner import SimConfig, incidence_features, pixel_directions, simulate_s
 from .scenarios import (Scenario, artifacts_from_truth, bundled_scenarios, calibration_scenario,
                         error_field_from_truth, hand_eye_from_truth, load_truth, simulate_plan,
                         verification_scenarios, write_simulation)
-from .scene import BIG_SPHERE_RADIUS, Box, Cylinder, Sphere, StepGauge
+from .scene import BIG_SPHERE_RADIUS, Box, Cylinder, Plate, Sphere, StepGauge
 
 __all__ = [
     "Sphere",
     "Cylinder",
     "Box",
+    "Plate",
     "StepGauge",
     "SimConfig",
     "simulate_scan",

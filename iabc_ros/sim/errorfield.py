@@ -48,6 +48,33 @@ LinearField — Δz_s = dz0 + dz_dx · x_s + dz_dd · (d_SZ - 80) (range error, 
 A Δz linear in x_s is almost indistinguishable from a rotation of the sensor about its Y
 axis, which makes it the example for the hand-eye / error-model trade-off.
 
+RealisticField — a second realistic field of the project's own design (issue "no harm"),
+deliberately *not* polynomial, so that a polynomial error model cannot represent it exactly
+and has to be judged on how it behaves off the sphere's part of the feature space. With
+u = x_s / 8 mm, w = (d_SZ - 80 mm) / 8 mm, g(t) = (sec t - 1) / (sec 1.35 - 1) (0 at
+normal incidence, 1 at 1.35 rad: the growth of the spot footprint with the angle) and
+coefficients in µm:
+
+    Δz_s = c0                                          offset
+         + c1 g(α) + c2 tanh(α / 0.3)                  U in α (dominant, c1 < 0), asymmetric
+         + c3 g(β) + c4 tanh(β / 0.4)                  weaker U / slope in β
+         + c5 exp(-(α² + β²) / (2 · 0.35²)) cos(1.3 π u)   bump at normal incidence, wavy in x_s
+         + c6 tanh(α / 0.2) u (1 + w / 2)              x_s × sign(α): strong at small angles
+         + c7 tanh(α / 0.25) tanh(β / 0.25)            α × β at small angles
+         + c8 cos(π u) (1 - 0.4 w)                     bow along the line, depth-scaled
+         + c9 tanh(1.5 w) + c10 (sqrt(w² + 0.04) - 0.2)    depth nonlinearity (kinked)
+         + c11 g(α) w                                  grazing × depth
+
+and an error *perpendicular to the ray* in the laser plane (which Algorithm 1 cannot see):
+
+    m = c12 u tanh(α / 0.5) + c13 sin(π u) + c14 u tanh(β / 0.5)
+
+Nominal c = (15, -165, 6, -45, 5, 16, 10, 6, 9, 7, 4, -20, 3, 1, 0.8) µm: std(Δz) ≈ 40 µm
+over the feature box, ≈ 15 µm for |α|, |β| < 0.7 rad; mean Δz ≈ +8 µm at α = 0 and
+-150 … -162 µm at |α| = 1.35 rad; RMS(Δx) ≈ 3 µm of which ≈ 1.5 µm off the ray. Designed
+from the verbal description of a real LJ-V7060's field (data/README.md), not fitted to
+any table. ``seed`` and ``scale`` as for DefaultField.
+
 NoError — Δ ≡ 0.
 
 Every field serialises to a plain dict (``to_dict``) and back (``field_from_dict``);
@@ -58,6 +85,7 @@ features, so its dict is unit-tagged ``mm`` regardless of the SI truth file arou
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -67,6 +95,8 @@ __all__ = [
     "NoError",
     "DefaultField",
     "LinearField",
+    "RealisticField",
+    "REALISTIC_COEFFICIENTS_UM",
     "field_from_dict",
     "make_field",
     "DEFAULT_COEFFICIENTS_UM",
@@ -76,6 +106,10 @@ __all__ = [
 #: Nominal DefaultField coefficients k0..k12 in µm (see the module docstring).
 DEFAULT_COEFFICIENTS_UM: tuple[float, ...] = (12.0, -160.0, 5.0, -40.0, 8.0, 14.0, 13.0, 14.0,
                                               12.0, 11.0, 7.0, 8.0, 7.0)
+
+#: Nominal RealisticField coefficients c0..c14 in µm (see the module docstring).
+REALISTIC_COEFFICIENTS_UM: tuple[float, ...] = (15.0, -165.0, 6.0, -45.0, 5.0, 16.0, 10.0, 6.0,
+                                                9.0, 7.0, 4.0, -20.0, 3.0, 1.0, 0.8)
 
 #: Feature box of a LJ-V7060-like sensor: (min, max) of x_s, dsz (mm), alpha, beta (rad).
 FEATURE_BOX: dict[str, tuple[float, float]] = {
@@ -229,6 +263,85 @@ class LinearField(ErrorField):
                 "units": "dz0 mm; dz_dx, dz_dd mm per mm"}
 
 
+class RealisticField(ErrorField):
+    """A non-polynomial realistic field (module docstring), off-ray x error included.
+
+    Args:
+        seed: 0 = the nominal coefficients; any other int multiplies each coefficient by a
+            factor drawn uniformly from [0.7, 1.3] (deterministic in the seed).
+        scale: overall multiplier of the field (0 disables it).
+        off_ray_scale: multiplier of the off-ray component (1 by default, 0 = range only).
+        coefficients_um: explicit c0..c14 in µm (overrides seed; used by ``from_dict``).
+    """
+
+    kind = "realistic"
+
+    def __init__(self, seed: int = 0, scale: float = 1.0, off_ray_scale: float = 1.0,
+                 coefficients_um: list[float] | None = None) -> None:
+        self.seed = int(seed)
+        self.scale = float(scale)
+        self.off_ray_scale = float(off_ray_scale)
+        if coefficients_um is not None:
+            k = np.asarray(coefficients_um, dtype=np.float64)
+            if k.shape != (len(REALISTIC_COEFFICIENTS_UM),):
+                raise ValueError(f"RealisticField: need {len(REALISTIC_COEFFICIENTS_UM)} coefficients")
+        else:
+            k = np.asarray(REALISTIC_COEFFICIENTS_UM, dtype=np.float64)
+            if self.seed != 0:
+                rng = np.random.default_rng(np.random.SeedSequence([0x2EA1, self.seed]))
+                k = k * rng.uniform(0.7, 1.3, size=k.shape)
+        self.coefficients_um = k
+
+    @staticmethod
+    def _g(t: np.ndarray) -> np.ndarray:
+        # (sec t - 1) / (sec 1.35 - 1), evaluated with |t| capped below pi/2
+        t = np.clip(t, -1.5, 1.5)
+        return (1.0 / np.cos(t) - 1.0) / (1.0 / math.cos(1.35) - 1.0)
+
+    def range_error(self, x_s, dsz, alpha, beta) -> np.ndarray:
+        """Δz_s (mm) of the range-error part."""
+        x_s, dsz, alpha, beta = self._broadcast(x_s, dsz, alpha, beta)
+        c = self.coefficients_um
+        u = x_s / 8.0
+        w = (dsz - 80.0) / 8.0
+        ga = self._g(alpha)
+        dz = (c[0]
+              + c[1] * ga + c[2] * np.tanh(alpha / 0.3)
+              + c[3] * self._g(beta) + c[4] * np.tanh(beta / 0.4)
+              + c[5] * np.exp(-(alpha * alpha + beta * beta) / (2.0 * 0.35 ** 2)) * np.cos(1.3 * np.pi * u)
+              + c[6] * np.tanh(alpha / 0.2) * u * (1.0 + 0.5 * w)
+              + c[7] * np.tanh(alpha / 0.25) * np.tanh(beta / 0.25)
+              + c[8] * np.cos(np.pi * u) * (1.0 - 0.4 * w)
+              + c[9] * np.tanh(1.5 * w) + c[10] * (np.sqrt(w * w + 0.04) - 0.2)
+              + c[11] * ga * w)
+        return dz * (_UM * self.scale)
+
+    def off_ray_error(self, x_s, dsz, alpha, beta) -> np.ndarray:
+        """Signed magnitude (mm) of the component perpendicular to the ray, in the laser plane."""
+        x_s, dsz, alpha, beta = self._broadcast(x_s, dsz, alpha, beta)
+        c = self.coefficients_um
+        u = x_s / 8.0
+        m = (c[12] * u * np.tanh(alpha / 0.5) + c[13] * np.sin(np.pi * u)
+             + c[14] * u * np.tanh(beta / 0.5))
+        return m * (_UM * self.scale * self.off_ray_scale)
+
+    def delta(self, x_s, dsz, alpha, beta):
+        x_s, dsz, alpha, beta = self._broadcast(x_s, dsz, alpha, beta)
+        dz = self.range_error(x_s, dsz, alpha, beta)
+        off = self.off_ray_error(x_s, dsz, alpha, beta) if self.off_ray_scale != 0.0 else None
+        return _range_to_xz(x_s, dsz, dz, off)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "seed": self.seed,
+            "scale": self.scale,
+            "off_ray_scale": self.off_ray_scale,
+            "coefficients_um": [float(v) for v in self.coefficients_um],
+            "units": "inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um",
+        }
+
+
 def field_from_dict(d: dict[str, Any]) -> ErrorField:
     """Inverse of ``ErrorField.to_dict``."""
     if not isinstance(d, dict) or "kind" not in d:
@@ -240,6 +353,10 @@ def field_from_dict(d: dict[str, Any]) -> ErrorField:
         return DefaultField(seed=int(d.get("seed", 0)), scale=float(d.get("scale", 1.0)),
                             off_ray_scale=float(d.get("off_ray_scale", 0.0)),
                             coefficients_um=d.get("coefficients_um"))
+    if kind == "realistic":
+        return RealisticField(seed=int(d.get("seed", 0)), scale=float(d.get("scale", 1.0)),
+                              off_ray_scale=float(d.get("off_ray_scale", 1.0)),
+                              coefficients_um=d.get("coefficients_um"))
     if kind == "linear":
         return LinearField(dz0=float(d.get("dz0_mm", 0.0)), dz_dx=float(d.get("dz_dx", 0.002)),
                            dz_dd=float(d.get("dz_dd", 0.0)))
@@ -247,11 +364,13 @@ def field_from_dict(d: dict[str, Any]) -> ErrorField:
 
 
 def make_field(name: str, seed: int = 0, scale: float = 1.0) -> ErrorField:
-    """Field by CLI name: ``default`` | ``none`` | ``linear``."""
+    """Field by CLI name: ``default`` | ``realistic`` | ``none`` | ``linear``."""
     if name == "none":
         return NoError()
     if name == "default":
         return DefaultField(seed=seed, scale=scale)
+    if name == "realistic":
+        return RealisticField(seed=seed, scale=scale)
     if name == "linear":
         return LinearField(dz_dx=0.002 * scale)
-    raise ValueError(f"unknown error field {name!r} (default|none|linear)")
+    raise ValueError(f"unknown error field {name!r} (default|realistic|none|linear)")

@@ -22,6 +22,7 @@ __all__ = [
     "Sphere",
     "Cylinder",
     "Box",
+    "Plate",
     "StepGauge",
     "Artifact",
     "BIG_SPHERE_RADIUS",
@@ -270,8 +271,60 @@ def _artifact_from_description(d: dict[str, Any]) -> Artifact:
                          d["step_height_m"] * 1e3, d["low_height_m"] * 1e3,
                          d["block_width_m"] * 1e3, d["block_length_m"] * 1e3,
                          tuple(v * 1e3 for v in d["base_size_m"]), d.get("name", "step_gauge"))
+    if k == "plate":
+        return Plate(np.asarray(d["center_m"]) * 1e3, np.asarray(d["rotation"]),
+                     tuple(v * 1e3 for v in d["half_size_m"]), d.get("name", "plate"))
     if k == "box":
         return Box(np.asarray(d["center_m"]) * 1e3, np.asarray(d["rotation"]),
                    np.asarray(d["half_size_m"]) * 1e3, d.get("name", "box"))
     raise SimulationError(f"unknown artifact kind {k!r}")
 
+
+@dataclass
+class Plate:
+    """A finite flat rectangle in W (mm): ``center + s e1 + t e2``, |s| <= a, |t| <= b.
+
+    ``rotation`` columns are (e1, e2, normal). Only the face matters (a ray hits it from
+    either side; the simulator orients normals towards the sensor).
+    """
+
+    center: np.ndarray
+    rotation: np.ndarray
+    half_size: tuple[float, float] = (15.0, 12.0)
+    name: str = "plate"
+    kind: str = field(default="plate", init=False)
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.center, dtype=np.float64).reshape(3)
+        R = np.asarray(self.rotation, dtype=np.float64).reshape(3, 3)
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-9):
+            raise SimulationError("Plate: rotation must be orthonormal")
+        self.rotation = R
+        self.half_size = (float(self.half_size[0]), float(self.half_size[1]))
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self.rotation[:, 2].copy()
+
+    def local(self, P: np.ndarray) -> np.ndarray:
+        """(N, 3) W points -> plate coordinates (s, t, height above the plane)."""
+        return (np.asarray(P, dtype=np.float64) - self.center) @ self.rotation
+
+    def intersect(self, O: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = self.rotation[:, 2]
+        dn = D @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((self.center - O) @ n) / dn
+        ok = np.isfinite(t) & (t > 1e-9)
+        P = O + np.where(ok, t, 0.0)[:, None] * D
+        q = (P - self.center) @ self.rotation
+        ok &= (np.abs(q[:, 0]) <= self.half_size[0]) & (np.abs(q[:, 1]) <= self.half_size[1])
+        t = np.where(ok, t, np.inf)
+        return t, np.broadcast_to(n, O.shape).copy()
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "plate", "name": self.name, "center_m": (self.center * 1e-3).tolist(),
+                "rotation": self.rotation.tolist(),
+                "half_size_m": [self.half_size[0] * 1e-3, self.half_size[1] * 1e-3],
+                "plane_normal": self.normal.tolist(),
+                "plane_offset_m": float(self.normal @ self.center) * 1e-3}

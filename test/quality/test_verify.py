@@ -80,3 +80,25 @@ def test_step_without_second_plane_is_refused():
 def test_too_few_points():
     with pytest.raises(VerificationError, match="only 3 points"):
         verify_points(np.zeros((3, 3)), parse_artifact("sphere:0.01"))
+
+
+def test_plane_form_offset_and_tilt_against_a_true_plane():
+    from iabc_ros.quality.verify import verify_plane
+
+    rng = np.random.default_rng(7)
+    n = np.array([0.3, -0.2, 1.0])
+    n /= np.linalg.norm(n)
+    u, v = _perp_basis(n)
+    p0 = np.array([10.0, -4.0, 2.0])
+    s, t = rng.uniform(-10, 10, (2, 20000))
+    P = p0 + np.outer(s, u) + np.outer(t, v) + np.outer(0.004 + 1e-4 * s + rng.normal(0, 0.002, 20000), n)
+    P[:30] += 0.3 * n                                 # spikes: trimmed
+    res = verify_plane(P, p0, n)
+    assert res.kind == "plane"
+    assert res.deviation_mm == pytest.approx(0.004, abs=2e-4)
+    assert res.details["tilt_rad"] == pytest.approx(1e-4, abs=2e-5)
+    assert res.rmse_mm == pytest.approx(0.002, rel=0.1)
+    assert res.n_used <= 20000 - 30
+    assert 0.008 < res.details["flatness_mm"] < 0.02
+    # the sign follows the given normal
+    assert verify_plane(P, p0, -n).deviation_mm == pytest.approx(-0.004, abs=2e-4)

@@ -142,3 +142,58 @@ def test_bad_dicts_and_names_are_refused():
     assert isinstance(make_field("none"), NoError)
     assert isinstance(make_field("linear"), LinearField)
     assert isinstance(make_field("default", seed=3), DefaultField)
+
+
+# ------------------------------------------------------------------ RealisticField
+from iabc_ros.sim.errorfield import REALISTIC_COEFFICIENTS_UM, RealisticField  # noqa: E402
+
+
+def test_realistic_field_statistics(box):
+    x, d, a, b = box
+    f = RealisticField()
+    dx, dz = f.delta(x, d, a, b)
+    assert 0.030 < dz.std() < 0.060
+    small = (np.abs(a) < 0.7) & (np.abs(b) < 0.7)
+    assert 0.010 < dz[small].std() < 0.022
+    z0 = f.delta(x, d, np.zeros_like(a), b)[1].mean()
+    assert 0.002 < z0 < 0.015
+    for edge in (-1.35, 1.35):
+        ze = f.delta(x, d, np.full_like(a, edge), b)[1].mean()
+        assert -0.18 < ze < -0.13
+    assert 0.001 < np.sqrt(np.mean(dx ** 2)) < 0.006
+
+
+def test_realistic_field_has_an_off_ray_x_error(box):
+    x, d, a, b = (v[:20000] for v in box)
+    f = RealisticField()
+    dx, dz = f.delta(x, d, a, b)
+    off = dx * d + x * dz                  # zero for a pure range error
+    assert np.sqrt(np.mean(off ** 2)) / 80.0 > 5e-4
+    g = RealisticField(off_ray_scale=0.0)
+    dxg, dzg = g.delta(x, d, a, b)
+    np.testing.assert_allclose(dxg * d + x * dzg, 0.0, atol=1e-14)
+
+
+def test_realistic_field_is_not_a_low_degree_polynomial(box):
+    # a degree-4 polynomial in the four features leaves several µm of the field
+    from sklearn.linear_model import LinearRegression
+    from sklearn.preprocessing import PolynomialFeatures, StandardScaler
+
+    x, d, a, b = (v[:40000] for v in box)
+    dz = RealisticField().delta(x, d, a, b)[1]
+    X = StandardScaler().fit_transform(np.column_stack([x, d, a, b]))
+    P = PolynomialFeatures(4).fit_transform(X)
+    r = dz - LinearRegression().fit(P, dz).predict(P)
+    assert r.std() > 0.002
+
+
+def test_realistic_field_round_trip_and_seed(box):
+    x, d, a, b = (v[:500] for v in box)
+    f = RealisticField(seed=3, scale=0.8)
+    ratio = f.coefficients_um / np.asarray(REALISTIC_COEFFICIENTS_UM)
+    assert np.all((ratio >= 0.7) & (ratio <= 1.3)) and not np.allclose(ratio, 1.0)
+    g = field_from_dict(yaml.safe_load(yaml.safe_dump(f.to_dict())))
+    assert isinstance(g, RealisticField)
+    for u, v in zip(f.delta(x, d, a, b), g.delta(x, d, a, b)):
+        np.testing.assert_allclose(u, v, rtol=0, atol=1e-15)
+    assert isinstance(make_field("realistic", seed=2), RealisticField)
