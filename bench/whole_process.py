@@ -89,14 +89,16 @@ def run_child(cmd: list[str], env: dict, sample_tree: bool = False, cwd: str | N
                threading.Thread(target=lambda: err.extend(p.stderr), daemon=True)]
     for r in readers:
         r.start()
+    done = threading.Event()
     if sample_tree:
-        def sample():
-            while p.poll() is None:
+        def sample():                      # never waits for the child: wait4 below reaps it
+            while not done.is_set():
                 r, s = _tree_mem(p.pid)
                 peak[0], peak[1] = max(peak[0], r), max(peak[1], s)
-                time.sleep(0.2)
+                done.wait(0.2)
         threading.Thread(target=sample, daemon=True).start()
     _, status, ru = os.wait4(p.pid, 0)
+    done.set()
     wall = time.perf_counter() - t
     p.returncode = os.waitstatus_to_exitcode(status)
     for r in readers:

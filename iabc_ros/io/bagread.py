@@ -152,18 +152,18 @@ class ProfileBatcher:
         a, n = p.data_off, h * rs
         buf = b"".join([r[a:a + n] for r in raws])
         shape, strides = (B, h, w), (n, rs, p.point_step)
-        x = np.ndarray(shape, "<f4", buf, p.xo, strides).astype(np.float64).reshape(B, h * w)
-        z = np.ndarray(shape, "<f4", buf, p.zo, strides).astype(np.float64).reshape(B, h * w)
-        valid = np.isfinite(x)
+        x = np.ndarray(shape, "<f4", buf, p.xo, strides)        # float32 views, no copy
+        z = np.ndarray(shape, "<f4", buf, p.zo, strides)
+        valid = np.isfinite(x)             # finite in float32 <=> finite in float64
         valid &= np.isfinite(z)
         if valid.all():
             counts = [h * w] * B
             pixel = np.tile(np.arange(h * w, dtype=np.int32), B)
-            xv, zv = x.reshape(-1), z.reshape(-1)
+            xv, zv = x.astype(np.float64).reshape(-1), z.astype(np.float64).reshape(-1)
         else:
-            counts = valid.sum(axis=1).tolist()
-            pixel = np.nonzero(valid)[1].astype(np.int32)
-            xv, zv = x[valid], z[valid]
+            counts = np.count_nonzero(valid.reshape(B, h * w), axis=1).tolist()
+            pixel = (np.flatnonzero(valid) % (h * w)).astype(np.int32)
+            xv, zv = x[valid].astype(np.float64), z[valid].astype(np.float64)
         self.n_fast += B
         self.sink.profiles(xv, zv, pixel, counts, _stamps(raws), [h] * B, [w] * B,
                            [p.frame_id] * B, B * h * w - int(xv.shape[0]))
@@ -176,7 +176,10 @@ class _JointPlan:
     prefix: bytes       # raw[12:start]: frame id, names, position count (+ padding)
     start: int          # the first position
     n: int              # positions
-    counts: tuple       # ((offset, 4 bytes), ...) of the velocity and effort counts
+    vo: int             # offset of the velocity count
+    vc: bytes           # its 4 bytes
+    eo: int             # offset of the effort count
+    ec: bytes
     idx: np.ndarray     # the X, Y, Z columns
 
 
@@ -203,7 +206,8 @@ class EncoderBatcher:
     def add(self, raw: Any) -> None:
         p = self.plan
         if (p is not None and len(raw) == p.total and raw[12:p.start] == p.prefix
-                and raw[0:4] == p.enc and all(raw[o:o + 4] == v for o, v in p.counts)):
+                and raw[0:4] == p.enc and raw[p.vo:p.vo + 4] == p.vc
+                and raw[p.eo:p.eo + 4] == p.ec):
             self._raws.append(raw)
             if len(self._raws) >= self.batch:
                 self.flush()
@@ -224,7 +228,7 @@ class EncoderBatcher:
                 pe = 4 + ((pe - 4 + 7) & ~7) + 8 * js.velocity.shape[0]
             pe = 4 + ((pe - 4 + 3) & ~3)
             self.plan = _JointPlan(len(raw), bytes(raw[0:4]), bytes(raw[12:start]), start, n,
-                                   ((pv, bytes(raw[pv:pv + 4])), (pe, bytes(raw[pe:pe + 4]))),
+                                   pv, bytes(raw[pv:pv + 4]), pe, bytes(raw[pe:pe + 4]),
                                    np.asarray(idx))
 
     def flush(self) -> None:

@@ -97,6 +97,15 @@ def test_verify_in_windows_prints_what_the_whole_scan_gives(sim_bags, cal_dirs, 
     assert docs[0] == docs[1] == docs[2]
 
 
+def test_the_progress_line_has_an_eta(sim_bags, cal_dirs, tmp_path):  # noqa: F811
+    p = _cli("compensate", sim_bags["sqlite3"], "--calibration", cal_dirs["table"], "--out",
+             tmp_path / "o", "--window-points", "3000")
+    assert p.returncode == 0, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if " compensate " in ln]
+    assert lines and all(" profiles, " in ln and " M points/s, ETA " in ln for ln in lines)
+    assert "100.0 %" in lines[-1]
+
+
 def test_window_points_help_names_the_default():
     ap = build_parser()
     sub = next(a for a in ap._actions if a.dest == "command")

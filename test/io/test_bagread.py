@@ -166,3 +166,33 @@ def test_profiles_of_another_frame_id_and_width_in_one_bag(tmp_path):
                                                        frame_id="lds" if i < 10 else "lds2")))
     bag = raw_bag(tmp_path / "b", msgs)
     assert_same_read(read_cell_bag(bag, fast=False), read_cell_bag(bag))
+
+
+def test_organised_clouds_with_padding_are_batched_exactly():
+    """2 x 5 clouds with an unused float between x and z, padding after every point and after
+    every row, NaN pixels: batched, the values of parse_profile."""
+    rng = np.random.default_rng(7)
+    fields = [T["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=7, count=1)
+              for n, o in (("x", 0), ("intensity", 4), ("z", 8))]
+    raws = []
+    for k in range(30):
+        data = rng.normal(scale=0.01, size=(2, 6 * 5 + 2)).astype("<f4")   # 16-B points + 8-B pad
+        pts = data[:, :30].reshape(2, 5, 6)
+        pts[rng.random((2, 5)) < 0.3, 0] = np.nan
+        pts[rng.random((2, 5)) < 0.1, 2] = np.inf
+        msg = T[PC2](header=header(EPOCH + k * MS), height=2, width=5, fields=fields,
+                     is_bigendian=False, point_step=24, row_step=128,
+                     data=np.frombuffer(data.tobytes(), np.uint8), is_dense=False)
+        raws.append(bytes(TS.serialize_cdr(msg, PC2)))
+    sink = CellAccumulator()
+    b = ProfileBatcher(sink, batch=7)
+    for r in raws:
+        b.add(r)
+    b.flush()
+    assert b.n_fast == 29
+    ref = [parse_profile(deserialize_cloud(r)) for r in raws]
+    assert sink.count == [p.n_points for p in ref]
+    for name, attr in (("x", "x_m"), ("z", "z_m"), ("pixel", "pixel")):
+        got = np.concatenate(getattr(sink, name))
+        want = np.concatenate([getattr(p, attr) for p in ref])
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
