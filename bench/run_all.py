@@ -29,6 +29,18 @@ Sections (each prints a header line "== <name> ==" and a few lines of figures):
                 and the pin gauge, ratios, and the table's error vs the model.
 4. memory       bytes per buffered point: the ``Scan`` (CSR) a capture turns into, the
                 synchronised ``CellPoints``, and the live capture ``ProfileStore``.
+5. process      ``iabc compensate`` as a user runs it, whole process (issue #18), with the
+                calibration of section 2 saved to disk: the start-up (import + calibration)
+                of ``iabc compensate``, ``iabc verify`` and both nodes in fresh processes;
+                on a 0.8 M-point bag (the 800-px simulated big sphere, repeated) the whole
+                process's wall and CPU time and peak RSS, its stages in process (read,
+                plan = checks + synchronisation + normal statistics, compensate + write,
+                write), and the paper's path in one process on the same bag (read +
+                synchronise + Open3D KD-tree normals + two HGBM predictions), with the
+                ratio; on the same scan repeated to 12.6 M and 50 M points
+                (``bench/make_big_bag.py``), the whole process at both lengths (peak RSS
+                must not grow) and with ``--workers 2`` (process-tree RSS / PSS).
+                CPU time (user + sys, children included) is given next to every wall time.
 
 Points for Kernel 1: the calibration scenario is simulated once (sensor model, real
 geometry, noise and error field) at ~250 k points; larger sizes replicate it with an
@@ -54,6 +66,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
+sys.path.insert(0, HERE)
 
 NOK_RMSE_MM = 0.05  # the paper: a calibration with RMSE > 0.05 mm is unsuccessful
 
@@ -388,14 +401,116 @@ def section_memory(a, results: dict) -> None:
                          "cellpoints_B_per_pt": b_cell / n, "store_B_per_pt": b_store / n}
 
 
+# ----------------------------------------------------------------------------- process
+def _proc_line(label: str, r: dict, n: int | None = None) -> str:
+    rate = f"  {n / r['wall_s'] / 1e6:5.2f} M pts/s wall, {n / r['cpu_s'] / 1e6:5.2f} M pts/CPU-s" \
+        if n else ""
+    tree = (f"  tree RSS {r['tree_rss_mb']:.0f} MB / PSS {r['tree_pss_mb']:.0f} MB"
+            if "tree_rss_mb" in r else "")
+    return (f"  {label:<44} wall {r['wall_s']:6.2f} s  CPU {r['cpu_s']:6.2f} s "
+            f"(user {r['user_s']:.2f} + sys {r['sys_s']:.2f})  peak RSS {r['maxrss_mb']:5.0f} MB"
+            f"{tree}{rate}  [load {r['load1']:.1f}]")
+
+
+def section_process(a, cal, tmp: str, results: dict) -> None:
+    import shutil
+    from pathlib import Path
+
+    import whole_process as wp
+    from make_big_bag import make_big_bag, simulated_source
+
+    from iabc_ros.calibration.calibfile import save_calibration
+
+    header("process")
+    root = Path(HERE).parent
+    env = wp.env_for(root)
+    work = Path(tmp) / "process"
+    work.mkdir()
+    cal_dir = save_calibration(work / "cal", cal)
+    src = simulated_source(work, n_pixels=128 if a.quick else 800)
+    small_n = 0.1e6 if a.quick else 0.8e6
+    big_ns = [0.3e6, 0.6e6] if a.quick else [12.6e6, 50e6]
+    small = work / "small"
+    info = make_big_bag(src, small, small_n, quiet=True)
+    out: dict = {"small": info}
+    print(f"  bags: {info['points']:,} points ({info['profiles']:,} profiles, {info['messages']:,} "
+          f"messages, sqlite3); calibration {cal_dir.name} with its table")
+    # start-up of every entry point
+    rows = []
+    for name, code in wp.IMPORT_SNIPPETS.items():
+        code_ = ("import time, sys; t = time.perf_counter(); " + code.replace("CAL", repr(str(cal_dir)))
+                 + "; print('sklearn' in sys.modules, 'skops.io' in sys.modules)")
+        r = wp.run_child([sys.executable, "-c", code_], env, cwd=tmp)
+        r["what"] = name
+        rows.append(r)
+        skl = r["stdout"].split()
+        print(f"  start-up {name:<42} wall {r['wall_s']:5.2f} s  CPU {r['cpu_s']:5.2f} s  "
+              f"scikit-learn imported: {skl[0] if skl else '?'}  [load {r['load1']:.1f}]")
+    out["imports"] = rows
+
+    def compensate(bag, extra=(), sample_tree=False):
+        o = work / "out"
+        shutil.rmtree(o, ignore_errors=True)
+        cmd = [sys.executable, "-m", "iabc_ros.cli", "-q", "compensate", str(bag), "--calibration",
+               str(cal_dir), "--out", str(o), "--storage", "sqlite3", *extra]
+        r = wp.run_child(cmd, env, sample_tree=sample_tree, cwd=tmp)
+        shutil.rmtree(o, ignore_errors=True)
+        if r["rc"]:
+            raise RuntimeError(f"iabc compensate failed: {r.get('stderr')}")
+        return r
+
+    runs = [compensate(small) for _ in range(2)]
+    for r in runs:
+        print(_proc_line(f"iabc compensate {info['points'] / 1e6:.2f} M points", r, info["points"]))
+    st = wp.run_child([sys.executable, os.path.join(HERE, "whole_process.py"), "stages", str(small),
+                       str(cal_dir), "--work", str(work)], env, cwd=tmp)
+    stages = json.loads(st["stdout"].strip().splitlines()[-1])
+    print(f"  in process: imports {stages['imports_cpu_s']:.2f} s CPU, read {stages['read_s']:.2f} s "
+          f"({stages['read_cpu_s']:.2f} CPU), plan {stages['plan_s']:.2f} s ({stages['plan_cpu_s']:.2f}), "
+          f"compensate + write {stages['compensate_write_s']:.2f} s ({stages['compensate_write_cpu_s']:.2f}; "
+          f"write {stages['write_s']:.2f} s), {stages['windows']} windows  [load {stages['load1']:.1f}]")
+    pp = wp.run_child([sys.executable, os.path.join(HERE, "whole_process.py"), "paper", str(small),
+                       str(cal_dir), "--repeat", "1"], env, cwd=tmp)
+    paper = json.loads(pp["stdout"].strip().splitlines()[-1])
+    best = min(runs, key=lambda r: r["wall_s"])
+    print(f"  paper's path in one process (rosbags read + sync + Open3D normals + 2 HGBM): "
+          f"{paper['paper_s']:.2f} s wall, {paper['paper_cpu_s']:.2f} s CPU; this package in "
+          f"process: {paper['ours_s']:.2f} s ({paper['ours_cpu_s']:.2f} CPU)  [load {paper['load1']:.1f}]")
+    print(f"  paper's path / whole-process iabc compensate: {paper['paper_s'] / best['wall_s']:.2f}x wall, "
+          f"{paper['paper_cpu_s'] / best['cpu_s']:.2f}x CPU (target >= 3x)")
+    out.update(whole=runs, stages=stages, paper=paper)
+    # long bags: peak RSS at two lengths, throughput, two workers
+    big = []
+    for n in big_ns:
+        bag = work / f"big{n:g}"
+        bi = make_big_bag(small, bag, n, quiet=True)
+        r = compensate(bag)
+        r.update(points=bi["points"], bag=bi)
+        big.append(r)
+        print(_proc_line(f"iabc compensate {bi['points'] / 1e6:.1f} M points", r, bi["points"]))
+        if n == big_ns[-1]:
+            r2 = compensate(bag, ["--workers", "2"], sample_tree=True)
+            r2.update(points=bi["points"], workers=2)
+            big.append(r2)
+            print(_proc_line(f"iabc compensate {bi['points'] / 1e6:.1f} M points, --workers 2", r2,
+                             bi["points"]))
+        shutil.rmtree(bag, ignore_errors=True)
+    out["big"] = big
+    print(f"  {machine_lines()[0]}")
+    print("  targets: 0.8 M points >= 3x faster than the paper's path; >= 50 M points at >= 1 M "
+          "points/s whole process on 2 cores, peak RSS <= 1.5 GB, not growing with the length")
+    results["process"] = out
+
+
 # ----------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     ap.add_argument("--full", action="store_true", help="+ 25 M points Kernel 1, IABC 'paper' preset")
     ap.add_argument("--paper-seeds", type=int, default=5, help="random starts of the paper's Kernel 1")
-    ap.add_argument("--sections", nargs="+", default=["kernel1", "iabc", "compensate", "memory"],
-                    choices=["kernel1", "iabc", "compensate", "memory"])
+    ap.add_argument("--sections", nargs="+",
+                    default=["kernel1", "iabc", "compensate", "memory", "process"],
+                    choices=["kernel1", "iabc", "compensate", "memory", "process"])
     ap.add_argument("--json", help="also write every figure to this JSON file")
     ap.add_argument("--_child", nargs=4, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -412,12 +527,14 @@ def main(argv=None) -> int:
         if "kernel1" in a.sections:
             section_kernel1(a, tmp, results)
         cal = None
-        if "iabc" in a.sections or "compensate" in a.sections:
+        if {"iabc", "compensate", "process"} & set(a.sections):
             cal = section_iabc(a, results)
         if "compensate" in a.sections:
             section_compensate(a, cal, results)
         if "memory" in a.sections:
             section_memory(a, results)
+        if "process" in a.sections:
+            section_process(a, cal, tmp, results)
     print(f"\ndone in {time.perf_counter() - t_start:.0f} s  [{load_str()}]")
     if a.json:
         with open(a.json, "w") as f:

@@ -6,7 +6,8 @@ Dask cluster — the results always come back in task order, with a bounded numb
 
 * ``workers <= 1`` and no scheduler: a plain loop in this process;
 * ``workers > 1``: a ``multiprocessing`` pool of forked processes; ``job`` is inherited by
-  the fork (not pickled), only the tasks and the results travel. SIGINT / SIGTERM are
+  the fork (not pickled), only the tasks and the results travel, at most ``ahead`` (2 per
+  worker) submitted ahead of the one being taken. SIGINT / SIGTERM are
   blocked while the pool forks (a KeyboardInterrupt inside ``Pool.__init__`` would leave
   workers behind); the workers take SIGTERM's default action (``Pool.terminate`` sends it: a
   handler inherited from the parent that raises KeyboardInterrupt would leave the worker
@@ -28,6 +29,7 @@ __all__ = ["ordered_map", "resolve_workers", "DaskError"]
 
 _JOB: Any = None
 _FUNC: Callable | None = None
+_END = object()
 
 
 class DaskError(IabcError):
@@ -50,20 +52,35 @@ def _pool_task(task: Any) -> Any:
     return _FUNC(_JOB, task)
 
 
-def _pool_map(func: Callable, job: Any, tasks: list, workers: int) -> Iterator[Any]:
+def _pool_map(func: Callable, job: Any, tasks: list, workers: int,
+              ahead: int | None) -> Iterator[Any]:
     global _JOB, _FUNC
     import multiprocessing as mp
 
     _JOB, _FUNC = job, func
+    workers = min(workers, max(len(tasks), 1))
     sigs = {signal.SIGINT, signal.SIGTERM}
     old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
     try:
-        pool = mp.get_context("fork").Pool(min(workers, max(len(tasks), 1)),
-                                           initializer=_pool_init)
+        pool = mp.get_context("fork").Pool(workers, initializer=_pool_init)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
     try:
-        yield from pool.imap(_pool_task, tasks)
+        # at most `ahead` tasks submitted and not yet taken: results do not pile up in this
+        # process when it writes more slowly than the workers compute (Pool.imap has no bound)
+        limit = max(int(ahead or 2 * workers), 1)
+        pending: deque = deque()
+        it = iter(tasks)
+        for t in it:
+            pending.append(pool.apply_async(_pool_task, (t,)))
+            if len(pending) >= limit:
+                break
+        while pending:
+            res = pending.popleft().get()
+            t = next(it, _END)
+            if t is not _END:
+                pending.append(pool.apply_async(_pool_task, (t,)))
+            yield res
         pool.close()
     finally:
         pool.terminate()
@@ -97,8 +114,8 @@ def _dask_map(func: Callable, job: Any, tasks: list, address: str,
                 break
         while pending:
             res = pending.popleft().result()
-            t = next(it, None)
-            if t is not None:
+            t = next(it, _END)
+            if t is not _END:
                 pending.append(client.submit(func, job_f, t, pure=False))
             yield res
     finally:
@@ -115,5 +132,5 @@ def ordered_map(func: Callable[[Any, Any], Any], job: Any, tasks: Iterable, *,
         return _dask_map(func, job, tasks, dask_scheduler, ahead)
     workers = resolve_workers(workers)
     if workers > 1 and len(tasks) > 1:
-        return _pool_map(func, job, tasks, workers)
+        return _pool_map(func, job, tasks, workers, ahead)
     return (func(job, t) for t in tasks)
