@@ -129,6 +129,17 @@ def bag_digest(bag: Path) -> tuple[int, str]:
     return n, h.hexdigest()
 
 
+def _file_sha(path: Path) -> str:
+    """sha256 of a file, read in 1 MB blocks: this process stays small, because a child it
+    starts inherits its peak RSS into the child's ``ru_maxrss`` (Linux counts the memory of
+    the forked copy before ``exec``)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
 def parse_trees(items: list[str] | None) -> dict[str, Path]:
     trees = {"new": ROOT}
     for it in items or []:
@@ -223,9 +234,7 @@ def cmd_whole(a) -> None:
                 res["messages"] = n
                 res["same_as"] = ref[0]
                 res["same"] = dig == ref[1]
-                files = sorted(p.name for p in out.iterdir())
-                res["files"] = {f: hashlib.sha256((out / f).read_bytes()).hexdigest()[:16]
-                                for f in files}
+                res["files"] = {f.name: _file_sha(f) for f in sorted(out.iterdir())}
             if not a.keep:
                 shutil.rmtree(d, ignore_errors=True)
             _emit(res, a.json)
