@@ -48,7 +48,7 @@ from iabc_ros.quality.verify import ArtifactSpec, verify_points  # noqa: E402
 from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS as R  # noqa: E402
 from iabc_ros.sim import calibration_scenario, default_hand_eye  # noqa: E402
 from iabc_ros.sim.errorfield import DefaultField  # noqa: E402
-from iabc_ros.sim.turntable import rotary_session, write_rotary_bag  # noqa: E402
+from iabc_ros.sim.turntable import rotary_scenario, write_rotary_bag  # noqa: E402
 
 BARS = {"centre_um": 10.0, "spread_um": 12.0, "radius_um": 5.0, "turn_rmse_ratio": 1.5}
 INPUT = dict(profile_topic="/lds/profile", encoder_topic="/axes/joint_states",
@@ -63,24 +63,24 @@ def hand_eye_for(seed: int) -> HandEye:
     return he
 
 
-def measure(session, truth, pts, th, cal, axis, traditional: bool) -> list[dict]:
+def measure(scenario, truth, pts, th, cal, axis, traditional: bool) -> list[dict]:
     """Each station and the turning scan compensated into W and fitted."""
     t_rel = (pts.scan.stamp_ns - truth["start_ns"]) * 1e-9
     spec = ArtifactSpec("sphere", R)
     parts = [(f"station {np.rad2deg(a):6.1f} deg", [f"station_{k}"])
-             for k, a in enumerate(session.station_angles)]
-    parts.append(("turning scan", [n for n in session.windows if n.startswith("turn_")]))
+             for k, a in enumerate(scenario.station_angles)]
+    parts.append(("turning scan", [n for n in scenario.windows if n.startswith("turn_")]))
     rows = []
     for label, names in parts:
         m = np.zeros(pts.scan.n_profiles, dtype=bool)
         for n in names:
-            a, b = session.windows[n]
+            a, b = scenario.windows[n]
             m |= (t_rel >= a) & (t_rel <= b)
         sub = select_profiles(pts, m)
         P = compensate_cell_points_turning(sub, th[m], cal, axis, traditional=traditional)
         res = verify_points(P[np.all(np.isfinite(P), axis=1)], spec)
         c = np.array(res.details["center_mm"])
-        rows.append({"part": label, "centre_err_um": float(np.linalg.norm(c - session.sphere_center_w) * 1e3),
+        rows.append({"part": label, "centre_err_um": float(np.linalg.norm(c - scenario.sphere_center_w) * 1e3),
                      "centre_mm": c.tolist(), "radius_dev_um": res.deviation_mm * 1e3,
                      "form_rmse_um": res.rmse_mm * 1e3, "n_points": res.n_used,
                      "turning": label == "turning scan"})
@@ -112,25 +112,25 @@ def run_seed(seed: int, stations, preset: str, workdir: Path) -> dict:
                               CalibrationSettings(sphere_radius_mm=R, preset=preset, seed=seed))
     cal = outcome.calibration
     t_cal = time.perf_counter() - t0
-    session = rotary_session(seed=seed, hand_eye=he, error_field=field, station_angles=stations)
-    rscan, renc, theta, truth = session.run()
+    scenario = rotary_scenario(seed=seed, hand_eye=he, error_field=field, station_angles=stations)
+    rscan, renc, theta, truth = scenario.run()
     bag = write_rotary_bag(workdir / f"rotary_{seed}", rscan, renc, theta, joint="c")
     track = read_rotary_track(bag, "c")
     pts, th, _ = rotary_for_points(synchronise(rscan, renc), track)
     out = {"seed": seed, "hand_eye_c": float(he.angles[2]), "calibration_s": t_cal,
            "sphere_rmse_trad_um": cal.rmse_traditional * 1e3,
            "sphere_rmse_iabc_um": cal.rmse_final * 1e3, "model": outcome.summary["best_model"],
-           "axis_true": {"direction": session.table.direction.tolist(),
-                         "origin_mm": session.table.origin.tolist()}, "methods": {}}
+           "axis_true": {"direction": scenario.table.direction.tolist(),
+                         "origin_mm": scenario.table.origin.tolist()}, "methods": {}}
     for name, trad in (("traditional", True), ("iabc", False)):
         t1 = time.perf_counter()
         ax = calibrate_axis_bags([bag], cal, "c", R, input_kwargs=INPUT, traditional=trad)
         t_axis = time.perf_counter() - t1
         f = ax.fit
-        rows = measure(session, truth, pts, th, cal, ax.axis, trad)
+        rows = measure(scenario, truth, pts, th, cal, ax.axis, trad)
         out["methods"][name] = {
-            "u_err_urad": float(np.linalg.norm(f.direction - session.table.direction) * 1e6),
-            "a_err_um": float(np.linalg.norm(f.origin - session.table.origin) * 1e3),
+            "u_err_urad": float(np.linalg.norm(f.direction - scenario.table.direction) * 1e6),
+            "a_err_um": float(np.linalg.norm(f.origin - scenario.table.origin) * 1e3),
             "std_tilt_urad": f.std_tilt * 1e6, "std_origin_um": (f.std_origin * 1e3).tolist(),
             "fit_rms_um": f.rms * 1e3, "axis_s": t_axis, "rows": rows, **judge(rows)}
     return out

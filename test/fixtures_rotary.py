@@ -1,6 +1,6 @@
 """Calibrations for the rotary-axis tests: a hand-eye from Kernel 1 on a clean sphere scan,
 and a quick IABC (Kernel 1, one fast-preset error model, Kernel 1 again) on a small
-calibration scan with the default error field. Built once per session (lru_cache)."""
+calibration scan with the default error field. Built once per test run (lru_cache)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The documentation: every link resolves inside the repository (files and #anchors), the
 README starts with the two commands (.ci/run runs the second), shows the frames figure and
-puts the ROS usage before the offline command line; the word "session" (measurement history
-by session number) appears in no document a user reads."""
+puts the ROS usage before the offline command line; no file of the project numbers its
+measurement history by work period instead of by date and commit."""
 
 from __future__ import annotations
 
@@ -95,12 +95,26 @@ def test_readme_first_screen_frames_and_order():
         assert heading in lines, heading
 
 
-def test_no_measurement_history_by_session():
-    """Figures are dated by date and commit, never by "session"."""
-    texts = DOCS + [ROOT / "package.xml", ROOT / "setup.py", ROOT / "setup.cfg"] \
-        + _files("*.launch.py") + sorted((ROOT / "config").glob("*.yaml")) \
-        + sorted((ROOT / "rosdep").glob("*.yaml"))
-    hits = [f"{p.relative_to(ROOT)}:{i}" for p in texts
-            for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
-            if "session" in line.lower()]
+#: the word the project never uses for its own history (built, so this file does not hold it)
+_PERIOD = "ses" + "sion"
+
+
+def test_no_measurement_history_by_work_period():
+    """Figures are dated by date and commit; no file of the repository (code, tests, docs,
+    packaging) speaks of work periods."""
+    import subprocess
+
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                           check=True).stdout.split()
+    hits = []
+    for name in files:
+        p = ROOT / name
+        if p.suffix in (".db3", ".mcap", ".npz", ".png", ".svg") or not p.is_file():
+            continue
+        try:
+            text = p.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            continue
+        hits += [f"{name}:{i}" for i, line in enumerate(text.splitlines(), 1)
+                 if _PERIOD in line.lower()]
     assert not hits, hits

@@ -8,7 +8,7 @@ calibration sphere's centre (so the sphere's centre in W is ⟂ u).
 
 Motion: :class:`TableMotion` is θ(t) built from holds, rest-to-rest moves and constant-speed
 turns with smooth (half-cosine velocity) ramps, so θ is C¹ and the encoders' linear
-interpolation stays exact to nanoradians. :func:`rotary_session` builds one recording in
+interpolation stays exact to nanoradians. :func:`rotary_scenario` builds one recording in
 which the table stands still at each station while the tool sweeps over the sphere (the
 sweeps planned, as an operator would, from a rough guess of the axis), turns between
 stations while the tool waits, and finally turns at constant speed under a resting tool, so
@@ -52,7 +52,7 @@ from .errorfield import DefaultField, ErrorField
 from .scanner import SimConfig, cast_rays, incidence_features, pixel_directions
 from .scene import Artifact, Sphere
 
-__all__ = ["TableMotion", "RotarySession", "rotary_session", "simulate_turntable",
+__all__ = ["TableMotion", "RotaryScenario", "rotary_scenario", "simulate_turntable",
            "write_rotary_bag", "DEFAULT_AXIS_DIRECTION", "DEFAULT_AXIS_POINT"]
 
 #: the simulated table's axis: 2.5 mrad off vertical, through a point away from B's origin
@@ -306,9 +306,9 @@ def simulate_turntable(scene: Sequence[Artifact], path: Trajectory, motion: Tabl
     return scan, encoders, enc_theta, truth
 
 
-# =========================================================================== the session
+# ============ the scenario
 @dataclass
-class RotarySession:
+class RotaryScenario:
     """One recording on the turning table: scene (W), tool path, table motion, the true axis,
     the sensor; ``windows`` names the time spans (s) of each part: ``station_<k>`` (table
     still at ``station_angles[k]``) and ``turn_<j>`` (the constant-speed turns recorded)."""
@@ -344,7 +344,7 @@ class RotarySession:
         return m
 
 
-def rotary_session(seed: int = 0, *, station_angles: Sequence[float] = (0.0, 2.0944, 4.1888),
+def rotary_scenario(seed: int = 0, *, station_angles: Sequence[float] = (0.0, 2.0944, 4.1888),
                    turn: bool = True, axis_direction: ArrayLike = DEFAULT_AXIS_DIRECTION,
                    axis_point: ArrayLike = DEFAULT_AXIS_POINT, circle_radius: float = 40.0,
                    sphere_azimuth: float = 0.3, sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
@@ -353,7 +353,7 @@ def rotary_session(seed: int = 0, *, station_angles: Sequence[float] = (0.0, 2.0
                    sphere_plan_error: ArrayLike = (1.5, -1.0, 0.0), line_offset: float = 4.5,
                    n_pixels: int = 128, profile_rate_hz: float = 200.0,
                    encoder_rate_hz: float = 500.0, speed: float = 20.0, table_speed: float = 1.0,
-                   ramp_s: float = 0.3, **config_overrides: Any) -> RotarySession:
+                   ramp_s: float = 0.3, **config_overrides: Any) -> RotaryScenario:
     """The calibration sphere fixed on the table, scanned at each station and while turning.
 
     Args:
@@ -461,11 +461,11 @@ def rotary_session(seed: int = 0, *, station_angles: Sequence[float] = (0.0, 2.0
             motion.ramp(0.0, ramp_s)
             b.dwell(ramp_s)
     if b is None:
-        raise SimulationError("a rotary session needs stations or a turn")
+        raise SimulationError("a rotary scenario needs stations or a turn")
     b.dwell(0.1)
     motion.hold(max(b.t - motion.t, 0.0))
     path = b.build("rotary", {"kind": "rotary", "n_stations": len(station_angles), "turn": bool(turn)})
-    return RotarySession([sphere], path, motion, table, cfg, [float(t) for t in station_angles],
+    return RotaryScenario([sphere], path, motion, table, cfg, [float(t) for t in station_angles],
                          windows, c_w, float(sphere_radius),
                          meta={"plan_error_mm": list(map(float, plan_error)),
                                "sphere_plan_error_mm": list(map(float, sphere_plan_error))})

@@ -28,14 +28,14 @@ from iabc_ros.core.errors import CalibrationFileError
 from iabc_ros.core.sync import synchronise
 from iabc_ros.io.rotary import RotaryJointError, RotaryTrack
 from iabc_ros.sim.errorfield import DefaultField, NoError
-from iabc_ros.sim.turntable import rotary_session, write_rotary_bag
+from iabc_ros.sim.turntable import rotary_scenario, write_rotary_bag
 
 INPUT = dict(profile_topic="/lds/profile", encoder_topic="/axes/joint_states",
              axis_names=("x", "y", "z"), time_offset_s=0.0, max_encoder_gap_s=0.02)
 
 
-def _run(session):
-    scan, enc, theta, truth = session.run()
+def _run(scenario):
+    scan, enc, theta, truth = scenario.run()
     pts = synchronise(scan, enc)
     track = RotaryTrack(enc.stamp_ns, theta, "c", "/axes/joint_states")
     pts, th, _ = rotary_for_points(pts, track)
@@ -44,7 +44,7 @@ def _run(session):
 
 def test_axis_from_a_cold_start_without_error_field(tmp_path):
     """Through the bag: u within 20 µrad, a within 5 µm, the sphere's centre in W."""
-    s = rotary_session(seed=7, error_field=NoError(), turn=False,
+    s = rotary_scenario(seed=7, error_field=NoError(), turn=False,
                        station_angles=(0.4, 1.9, 3.5, 5.0))
     scan, enc, theta, truth = s.run()
     bag = write_rotary_bag(tmp_path / "bag", scan, enc, theta)
@@ -61,8 +61,8 @@ def test_axis_from_a_cold_start_without_error_field(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def field_session():
-    s = rotary_session(seed=1, error_field=DefaultField())
+def field_scenario():
+    s = rotary_scenario(seed=1, error_field=DefaultField())
     return (s, *_run(s))
 
 
@@ -89,12 +89,12 @@ def _centres_in_w(s, truth, pts, th, cal, out, traditional):
     return np.array(centres), np.array(radii), np.array(rmse), np.array(turn_rmse)
 
 
-def test_one_centre_in_w_with_iabc_and_the_traditional_radius(field_session):
+def test_one_centre_in_w_with_iabc_and_the_traditional_radius(field_scenario):
     """IABC: the sphere's centre in W at every station and during both turns lies within
     10 µm of the truth and within 12 µm of each other, its radius within 8 µm, the turning
     scans' form no worse than 1.5 x the stations'. The traditional hand-eye with the same
     axis fit leaves the radius tens of µm off everywhere."""
-    s, pts, th, track, truth = field_session
+    s, pts, th, track, truth = field_scenario
     cal = quick_iabc_calibration()
     res = {}
     for trad in (False, True):
@@ -114,8 +114,8 @@ def test_one_centre_in_w_with_iabc_and_the_traditional_radius(field_session):
     assert rmse_t.mean() > 2.5 * rmse.mean()
 
 
-def test_the_calibration_directory(field_session, tmp_path):
-    s, pts, th, track, truth = field_session
+def test_the_calibration_directory(field_scenario, tmp_path):
+    s, pts, th, track, truth = field_scenario
     cal = kernel1_calibration()
     src = calibfile.save_calibration(tmp_path / "cal", cal)
     (src / "notes.txt").write_text("kept as it is")
@@ -154,11 +154,11 @@ def test_refusals():
     cal = kernel1_calibration()
     quiet = dict(error_field=NoError(), noise_mm=0.0015, n_pixels=64)
     # two stations only
-    pts, th, track, _ = _run(rotary_session(seed=3, station_angles=(0.0, 2.5), turn=False, **quiet))
+    pts, th, track, _ = _run(rotary_scenario(seed=3, station_angles=(0.0, 2.5), turn=False, **quiet))
     with pytest.raises(RotaryAxisError, match="2 usable station"):
         calibrate_axis(pts, th, track, cal, R)
     # stations that barely turn
-    pts, th, track, _ = _run(rotary_session(seed=3, station_angles=(0.0, 0.4, 0.8), turn=False,
+    pts, th, track, _ = _run(rotary_scenario(seed=3, station_angles=(0.0, 0.4, 0.8), turn=False,
                                             **quiet))
     with pytest.raises(RotaryAxisError, match="barely turn"):
         calibrate_axis(pts, th, track, cal, R)
@@ -166,6 +166,6 @@ def test_refusals():
     with pytest.raises(RotaryAxisError, match="not the given 0.0127"):
         calibrate_axis(pts, th, track, cal, 12.7)
     # the table never turned
-    pts, th, track, _ = _run(rotary_session(seed=3, station_angles=(1.0,), turn=False, **quiet))
+    pts, th, track, _ = _run(rotary_scenario(seed=3, station_angles=(1.0,), turn=False, **quiet))
     with pytest.raises(RotaryJointError, match="constant"):
         calibrate_axis(pts, th, track, cal, R)

@@ -15,13 +15,13 @@ from iabc_ros.app import settings as S
 from iabc_ros.calibration.calibfile import load_calibration, save_calibration
 from iabc_ros.cli.parser import build_parser, main
 from iabc_ros.sim.errorfield import NoError
-from iabc_ros.sim.turntable import rotary_session, write_rotary_bag
+from iabc_ros.sim.turntable import rotary_scenario, write_rotary_bag
 
 
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
     d = tmp_path_factory.mktemp("rotary")
-    s = rotary_session(seed=11, error_field=NoError(), turn=False, n_pixels=64)
+    s = rotary_scenario(seed=11, error_field=NoError(), turn=False, n_pixels=64)
     scan, enc, theta, truth = s.run()
     write_rotary_bag(d / "bag", scan, enc, theta, joint="c")
     write_rotary_bag(d / "still", scan, enc, np.full(len(enc), 0.7), joint="c")

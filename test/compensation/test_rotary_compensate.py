@@ -14,7 +14,7 @@ from iabc_ros.compensation.compensate import compensate_points
 from iabc_ros.compensation.rotary import compensate_points_turning, turn_blocks
 from iabc_ros.core.rotary import RotaryAxis
 from iabc_ros.core.sync import synchronise
-from iabc_ros.sim.turntable import rotary_session
+from iabc_ros.sim.turntable import rotary_scenario
 
 FR = np.array([[-8, 8], [60, 100], [-1.4, 1.4], [-1.5, 1.5]], float)
 
@@ -55,7 +55,7 @@ def test_turn_blocks():
 
 @pytest.fixture(scope="module")
 def turning():
-    s = rotary_session(seed=2)
+    s = rotary_scenario(seed=2)
     scan, enc, theta, truth = s.run()
     pts = synchronise(scan, enc)
     stamps = truth["per_profile"]["exposure_ns"]

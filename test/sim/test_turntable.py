@@ -16,15 +16,15 @@ from iabc_ros.sim.errorfield import NoError
 from iabc_ros.sim.scanner import simulate_scan
 from iabc_ros.sim.turntable import (
     TableMotion,
-    rotary_session,
+    rotary_scenario,
     simulate_turntable,
     write_rotary_bag,
 )
 
 
 @pytest.fixture(scope="module")
-def session():
-    s = rotary_session(seed=4, error_field=NoError())
+def scenario():
+    s = rotary_scenario(seed=4, error_field=NoError())
     return s, s.run()
 
 
@@ -43,8 +43,8 @@ def test_still_table_at_origin_is_simulate_scan():
     assert np.array_equal(truth_a["per_point"]["p_w_true"], truth_b["per_point"]["p_w_true"])
 
 
-def test_true_points_lie_on_the_sphere_fixed_in_w(session):
-    s, (scan, enc, theta, truth) = session
+def test_true_points_lie_on_the_sphere_fixed_in_w(scenario):
+    s, (scan, enc, theta, truth) = scenario
     assert s.table.origin.tolist() != [0, 0, 0] and abs(s.table.direction[2]) < 1.0 - 1e-6
     pw = truth["per_point"]["p_workpiece_true"]
     d = np.linalg.norm(pw - s.sphere_center_w, axis=1) - s.sphere_radius
@@ -65,8 +65,8 @@ def test_true_points_lie_on_the_sphere_fixed_in_w(session):
     assert np.median(err) < 0.005
 
 
-def test_stations_hold_and_the_turn_cruises(session):
-    s, (scan, enc, theta, truth) = session
+def test_stations_hold_and_the_turn_cruises(scenario):
+    s, (scan, enc, theta, truth) = scenario
     th = truth["per_profile"]["theta"]
     for k, ang in enumerate(s.station_angles):
         m = s.window_mask(truth, f"station_{k}")
@@ -87,8 +87,8 @@ def test_stations_hold_and_the_turn_cruises(session):
     assert np.abs(np.diff(v)).max() < 1e-3
 
 
-def test_the_bag_carries_the_rotary_joint(session, tmp_path):
-    s, (scan, enc, theta, truth) = session
+def test_the_bag_carries_the_rotary_joint(scenario, tmp_path):
+    s, (scan, enc, theta, truth) = scenario
     bag = write_rotary_bag(tmp_path / "rot", scan, enc, theta, joint="c", storage="mcap")
     scan2, enc2, report = read_cell_bag(bag)
     assert np.array_equal(scan2.stamp_ns, scan.stamp_ns)
