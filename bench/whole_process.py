@@ -76,12 +76,33 @@ def _tree_mem(root: int) -> tuple[int, int]:
     return rss, pss
 
 
+#: runs ``argv[2:]`` as its child and writes the child's wait4 figures to ``argv[1]``. A child
+#: started directly by a large process reports that process's peak RSS as its own
+#: ``ru_maxrss`` (Linux keeps the larger of the old and new memory at ``exec``; subprocess
+#: forks or vforks this process first), so the command is started from this small one.
+_LAUNCHER = """
+import json, os, sys, time
+t = time.perf_counter()
+pid = os.fork()
+if pid == 0:
+    os.execvp(sys.argv[2], sys.argv[2:])
+_, status, ru = os.wait4(pid, 0)
+with open(sys.argv[1], "w") as f:
+    json.dump({"wall_s": time.perf_counter() - t, "user_s": ru.ru_utime, "sys_s": ru.ru_stime,
+               "maxrss_kb": ru.ru_maxrss, "rc": os.waitstatus_to_exitcode(status)}, f)
+"""
+
+
 def run_child(cmd: list[str], env: dict, sample_tree: bool = False, cwd: str | None = None) -> dict:
-    """Wall, CPU (user + sys, children included), peak RSS (largest process) of ``cmd``."""
+    """Wall, CPU (user + sys, children included), peak RSS (largest process) of ``cmd``,
+    started by a small launcher process (see ``_LAUNCHER``)."""
+    import tempfile
+
     load = load1()
-    t = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+    fd, rpath = tempfile.mkstemp(prefix="iabc_rusage_", suffix=".json")
+    os.close(fd)
+    p = subprocess.Popen([PY, "-c", _LAUNCHER, rpath, *cmd], env=env, cwd=cwd,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     peak = [0, 0]
     out: list[str] = []
     err: list[str] = []
@@ -97,16 +118,20 @@ def run_child(cmd: list[str], env: dict, sample_tree: bool = False, cwd: str | N
                 peak[0], peak[1] = max(peak[0], r), max(peak[1], s)
                 done.wait(0.2)
         threading.Thread(target=sample, daemon=True).start()
-    _, status, ru = os.wait4(p.pid, 0)
+    p.wait()
     done.set()
-    wall = time.perf_counter() - t
-    p.returncode = os.waitstatus_to_exitcode(status)
     for r in readers:
         r.join(5)
-    res = {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "user_s": ru.ru_utime,
-           "sys_s": ru.ru_stime, "maxrss_mb": ru.ru_maxrss / 1024, "load1": load,
+    try:
+        with open(rpath) as f:
+            ru = json.load(f)
+    finally:
+        os.unlink(rpath)
+    p.returncode = ru["rc"]
+    res = {"wall_s": ru["wall_s"], "cpu_s": ru["user_s"] + ru["sys_s"], "user_s": ru["user_s"],
+           "sys_s": ru["sys_s"], "maxrss_mb": ru["maxrss_kb"] / 1024, "load1": load,
            "rc": p.returncode, "stdout": "".join(out)[-2000:]}
-    if sample_tree:
+    if sample_tree:   # the launcher (~10 MB) is part of the sampled tree
         res["tree_rss_mb"], res["tree_pss_mb"] = peak[0] / 1024, peak[1] / 1024
     if p.returncode:
         res["stderr"] = "".join(err)[-1500:]
