@@ -429,7 +429,7 @@ def section_process(a, cal, tmp: str, results: dict) -> None:
     cal_dir = save_calibration(work / "cal", cal)
     src = simulated_source(work, n_pixels=128 if a.quick else 800)
     small_n = 0.1e6 if a.quick else 0.8e6
-    big_ns = [0.3e6, 0.6e6] if a.quick else [12.6e6, 50e6]
+    big_ns = [0.3e6] if a.quick else [12.6e6, 50e6]
     small = work / "small"
     info = make_big_bag(src, small, small_n, quiet=True)
     out: dict = {"small": info}
@@ -437,7 +437,7 @@ def section_process(a, cal, tmp: str, results: dict) -> None:
           f"messages, sqlite3); calibration {cal_dir.name} with its table")
     # start-up of every entry point
     rows = []
-    for name, code in wp.IMPORT_SNIPPETS.items():
+    for name, code in list(wp.IMPORT_SNIPPETS.items())[:1 if a.quick else None]:
         code_ = ("import time, sys; t = time.perf_counter(); " + code.replace("CAL", repr(str(cal_dir)))
                  + "; print('sklearn' in sys.modules, 'skops.io' in sys.modules)")
         r = wp.run_child([sys.executable, "-c", code_], env, cwd=tmp)
@@ -459,7 +459,7 @@ def section_process(a, cal, tmp: str, results: dict) -> None:
             raise RuntimeError(f"iabc compensate failed: {r.get('stderr')}")
         return r
 
-    runs = [compensate(small) for _ in range(2)]
+    runs = [compensate(small) for _ in range(1 if a.quick else 2)]
     for r in runs:
         print(_proc_line(f"iabc compensate {info['points'] / 1e6:.2f} M points", r, info["points"]))
     st = wp.run_child([sys.executable, os.path.join(HERE, "whole_process.py"), "stages", str(small),
@@ -470,7 +470,8 @@ def section_process(a, cal, tmp: str, results: dict) -> None:
           f"compensate + write {stages['compensate_write_s']:.2f} s ({stages['compensate_write_cpu_s']:.2f}; "
           f"write {stages['write_s']:.2f} s), {stages['windows']} windows  [load {stages['load1']:.1f}]")
     pp = wp.run_child([sys.executable, os.path.join(HERE, "whole_process.py"), "paper", str(small),
-                       str(cal_dir), "--repeat", "1"], env, cwd=tmp)
+                       str(cal_dir), "--repeat", "1", "--max-iter", "20" if a.quick else "300"],
+                      env, cwd=tmp)
     paper = json.loads(pp["stdout"].strip().splitlines()[-1])
     best = min(runs, key=lambda r: r["wall_s"])
     print(f"  paper's path in one process (rosbags read + sync + Open3D normals + 2 HGBM): "
@@ -488,7 +489,7 @@ def section_process(a, cal, tmp: str, results: dict) -> None:
         r.update(points=bi["points"], bag=bi)
         big.append(r)
         print(_proc_line(f"iabc compensate {bi['points'] / 1e6:.1f} M points", r, bi["points"]))
-        if n == big_ns[-1]:
+        if n == big_ns[-1] and not a.quick:
             r2 = compensate(bag, ["--workers", "2"], sample_tree=True)
             r2.update(points=bi["points"], workers=2)
             big.append(r2)

@@ -336,7 +336,7 @@ def cmd_paper(a) -> None:
     idx = np.random.default_rng(0).choice(np.flatnonzero(ok), size=min(50_000, int(ok.sum())),
                                           replace=False)
     Y = cal.model_table.predict(X[idx])
-    models = [HistGradientBoostingRegressor(max_iter=300, max_leaf_nodes=31,
+    models = [HistGradientBoostingRegressor(max_iter=a.max_iter, max_leaf_nodes=31,
                                             random_state=0).fit(X[idx], Y[:, j]) for j in range(2)]
     compensate_cell_points(pts, cal, threads=a.threads)           # kernels loaded, not timed
     for r in range(a.repeat):
@@ -375,6 +375,8 @@ def main(argv=None) -> int:
         q.add_argument("--repeat", type=int, default=2)
     for q in (p, sub.choices["whole"]):
         q.add_argument("--trees", nargs="+", default=None, metavar="NAME=DIR")
+    sub.choices["paper"].add_argument("--max-iter", type=int, default=300,
+                                      help="HGBM iterations of the paper's models (300)")
     w = sub.choices["whole"]
     w.add_argument("--modes", nargs="+", default=["old", "new"])
     w.add_argument("--check", action="store_true", help="compare every output with the first mode's")
