@@ -104,8 +104,13 @@ def test_no_measurement_history_by_work_period():
     packaging) speaks of work periods."""
     import subprocess
 
-    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
-                           check=True).stdout.split()
+    listed = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode == 0:
+        files = listed.stdout.split()
+    else:  # not a git checkout (colcon's build copy): every file under the source tree
+        skip = {".git", ".venv", "build", "install", "log", "__pycache__", ".pytest_cache"}
+        files = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*")
+                 if p.is_file() and not skip & set(p.relative_to(ROOT).parts)]
     hits = []
     for name in files:
         p = ROOT / name
