@@ -86,7 +86,7 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     parser.add_argument("--seed", type=int, default=0, help="noise / dropout / clock seed (default 0)")
     parser.add_argument("--storage", choices=("sqlite3", "mcap"), default=None,
                         help="storage of every bag (default: sqlite3 calibration, mcap verification)")
-    parser.add_argument("--error-field", choices=("default", "none", "linear"), default="default",
+    parser.add_argument("--error-field", choices=("default", "realistic", "none", "linear"), default="default",
                         help="systematic sensor error field (default: the realistic default)")
     parser.add_argument("--field-seed", type=int, default=0,
                         help="DefaultField coefficient seed (0 = nominal)")
@@ -366,7 +366,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "hand-eye, fit the artifact geometrically, and print both.")
     p.add_argument("bag", type=Path)
     p.add_argument("--artifact", required=True, metavar="KIND:SIZE",
-                   help="sphere:R (radius), cylinder:D (diameter) or step:H (height), metres")
+                   help="sphere:R (radius), cylinder:D (diameter), step:H (height), metres; or plane "
+                        "(a flat plate: form RMSE / flatness, and with --plane its offset)")
+    p.add_argument("--plane", type=float, nargs=6, default=None,
+                   metavar=("X", "Y", "Z", "NX", "NY", "NZ"),
+                   help="the true plane of --artifact plane: a point (m) and its normal in the "
+                        "workpiece frame; the offset is measured along the normal")
     p.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="crop to this workpiece-frame box first, metres")
     p.add_argument("--json", type=Path, help="also write the results as JSON here")

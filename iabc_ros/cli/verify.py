@@ -53,7 +53,7 @@ def _ratio(a: float, b: float) -> float | None:
     return None if b == 0 else abs(a) / abs(b)
 
 def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
-    spec = parse_artifact(args.artifact)
+    spec = parse_artifact(args.artifact, getattr(args, "plane", None))
     comp = CompensationSettings.from_values(values_from_args(args, "verify"))
     cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
     methods = ("traditional",) if comp.traditional else ("traditional", "iabc")
@@ -62,8 +62,12 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
         res = verify_bag(args.bag, cal, spec, input_kwargs=input_kwargs(args, cal),
                          methods=methods, box_mm=box, progress=progress,
                          options=_verify_options(args))
-    size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height"}[spec.kind]
-    print(f"{args.bag}: {spec.kind}, nominal {size_name} {spec.nominal_mm:.4f} mm")
+    size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height",
+                 "plane": "offset"}[spec.kind]
+    print(f"{args.bag}: {spec.kind}, " + (f"nominal {size_name} {spec.nominal_mm:.4f} mm"
+                                          if spec.kind != "plane" else
+                                          "offset along the true plane's normal" if spec.plane_point
+                                          else "form only (no true plane given: --plane)"))
     print(f"  {'method':<12} {size_name + ' mm':>12} {'deviation um':>13} {'form RMSE um':>13} {'points':>8}")
     for m, r in res.items():
         print(f"  {m:<12} {r.size_mm:12.5f} {r.deviation_mm * 1000:+13.2f} {r.rmse_mm * 1000:13.2f} {r.n_used:8d}")
@@ -81,4 +85,5 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
 def _result_si(r) -> dict:
     return {"size_m": r.size_mm / M, "deviation_m": r.deviation_mm / M, "rmse_m": r.rmse_mm / M,
             "n_points": r.n_points, "n_used": r.n_used,
-            "trimmed_fraction": r.details.get("trimmed_fraction")}
+            "trimmed_fraction": r.details.get("trimmed_fraction"),
+            **({"flatness_m": r.details["flatness_mm"] / M} if "flatness_mm" in r.details else {})}

@@ -24,6 +24,15 @@ Checks and thresholds (:class:`CoverageConfig`, all adjustable)
       ``min_span_fraction`` (80 %) of the field of view / measuring range; α and β must
       reach ±``angle_extent`` (0.7 rad, the range the paper trusts the model in). Short
       spans → *warn*.
+    * **joint pairs** (``joint_pairs``: x_s × α, d_SZ × α, x_s × β): the same occupancy,
+      10 × 10 bins, with the angles over ±``angle_extent``. A sphere ties the features
+      together — the ends of the laser line see it only at grazing angles unless the path
+      puts the sphere's crown under every part of the line — so every feature can span its
+      whole range while whole combinations are never seen: a plate seen head-on at the line's
+      ends (|α| < 0.1 rad at |x_s| ≈ 7 mm) falls into such a hole, and a model can only
+      extrapolate there. Fewer than ``min_occupied`` occupied bins of a pair → *warn*, with
+      the empty region named. (The error model applies its stated out-of-support policy to
+      points in those holes; this check tells before calibrating that there will be some.)
     * points outside the binned ranges are counted (x_s outside the FOV is normal at the
       far end of the range, where the fan is wider) but do not fail anything.
 
@@ -42,12 +51,14 @@ from typing import Sequence
 
 import numpy as np
 
-from ..calibration.features import FEATURE_NAMES, sphere_features_targets
+from ..calibration.features import (FEATURE_LABELS, FEATURE_NAMES, FEATURE_UNITS,
+                                    sphere_features_targets)
 from ..calibration.kernel1 import solve_hand_eye
 from ..core.errors import CalibrationError
 from ..core.types import HandEye
 
 __all__ = [
+    "PairOccupancy",
     "CoverageConfig",
     "CoverageReport",
     "coverage_report",
@@ -72,10 +83,30 @@ class CoverageConfig:
     angle_extent: float = 0.7
     min_points: int = 1000
     quantile: float = 0.005
+    #: pairs of features whose joint occupancy is checked (angles over ±angle_extent)
+    joint_pairs: tuple = (("x_s", "alpha"), ("d_sz", "alpha"), ("x_s", "beta"))
+    bins_pairs: int = 10
 
     def to_dict(self) -> dict:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+        return {f.name: ([list(x) if isinstance(x, tuple) else x for x in v]
+                         if isinstance(v := getattr(self, f.name), tuple) else v)
                 for f in fields(self)}
+
+
+@dataclass
+class PairOccupancy:
+    """Joint occupancy of two features: counts over ``edges_i`` × ``edges_j`` bins and the
+    fraction of bins with ≥ ``min_count`` points."""
+
+    names: tuple
+    counts: np.ndarray
+    edges_i: np.ndarray
+    edges_j: np.ndarray
+    occupied: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.names[0]}×{self.names[1]}"
 
 
 @dataclass
@@ -116,6 +147,8 @@ class CoverageReport:
     hand_eye: HandEye | None = None
     hand_eye_rmse: float = float("nan")
     config: CoverageConfig = field(default_factory=CoverageConfig)
+    #: joint occupancy of ``config.joint_pairs`` ({"x_s×alpha": PairOccupancy, ...})
+    pairs: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -143,7 +176,8 @@ class CoverageReport:
             "n_valid": int(self.n_valid),
             "spans": span_si(self.spans),
             "robust_spans": span_si(self.robust_spans),
-            "occupied_fraction": {"x_s_d_sz": float(self.occupied_xd), "alpha_beta": float(self.occupied_ab)},
+            "occupied_fraction": {"x_s_d_sz": float(self.occupied_xd), "alpha_beta": float(self.occupied_ab),
+                                  **{k.replace("×", "_"): float(v.occupied) for k, v in self.pairs.items()}},
             "outside": {"x_s_d_sz": int(self.outside_xd), "alpha_beta": int(self.outside_ab)},
             "counts_x_s_d_sz": None if self.counts_xd is None else self.counts_xd.astype(int).tolist(),
             "counts_alpha_beta": None if self.counts_ab is None else self.counts_ab.astype(int).tolist(),
@@ -178,6 +212,10 @@ class CoverageReport:
                        f"{100 * self.occupied_xd:.0f} % of {cfg.bins_xd[0]}×{cfg.bins_xd[1]}, α × β "
                        f"{100 * self.occupied_ab:.0f} % of {cfg.bins_ab[0]}×{cfg.bins_ab[1]} "
                        f"(need {100 * cfg.min_occupied:.0f} %)")
+            if self.pairs:
+                out.append(f"{indent}joint (angles within ±{cfg.angle_extent:g} rad): " + ", ".join(
+                    f"{_LABEL[v.names[0]]} × {_LABEL[v.names[1]]} {100 * v.occupied:.0f} %"
+                    for v in self.pairs.values()))
         for r in self.reasons:
             out.append(f"{indent}- {r}")
         return "\n".join(out)
@@ -292,10 +330,52 @@ def coverage_report(X: np.ndarray, config: CoverageConfig | None = None, *, n_po
                     f"(need {100 * cfg.min_occupied:.0f} %)"
                     + (f"; thin at {'; '.join(where)}" if where else "")
                     + ": add offsets along the line (α) and longer sweeps across it (β)")
+    warn.extend(_joint_pairs(rep, Xv, cfg))
     rep.reasons.extend(warn)
     if rep.verdict != "fail" and warn:
         rep.verdict = "warn"
     return rep
+
+
+_LABEL = dict(zip(FEATURE_NAMES, FEATURE_LABELS))
+_UNIT = dict(zip(FEATURE_NAMES, FEATURE_UNITS))
+_REMEDY = {
+    "x_s": "put the sphere's crown under every part of the laser line: more offsets along the "
+           "line (iabc plan-path --layers NX NZ with a larger NX)",
+    "d_sz": "add depth layers, so that every incidence angle is seen at every depth",
+}
+
+
+def _edges(cfg: CoverageConfig, name: str) -> np.ndarray:
+    n = cfg.bins_pairs + 1
+    if name == "x_s":
+        return np.linspace(-cfg.fov_half_width, cfg.fov_half_width, n)
+    if name == "d_sz":
+        return np.linspace(*cfg.d_sz_range, n)
+    return np.linspace(-cfg.angle_extent, cfg.angle_extent, n)
+
+
+def _joint_pairs(rep: CoverageReport, Xv: np.ndarray, cfg: CoverageConfig) -> list[str]:
+    """Fill ``rep.pairs``; the warnings of the sparse ones (the emptiest region named)."""
+    col = {n: i for i, n in enumerate(FEATURE_NAMES)}
+    warn = []
+    for a, b in cfg.joint_pairs:
+        ea, eb = _edges(cfg, a), _edges(cfg, b)
+        H = np.histogram2d(Xv[:, col[a]], Xv[:, col[b]], bins=(ea, eb))[0]
+        occ = H >= cfg.min_count
+        po = PairOccupancy((a, b), H, ea, eb, float(occ.mean()))
+        rep.pairs[po.key] = po
+        if po.occupied >= cfg.min_occupied:
+            continue
+        # the rows of the first feature with the fewest occupied bins of the second
+        per_row = occ.mean(axis=1)
+        thin = per_row < min(0.5, float(np.quantile(per_row, 0.34)) + 1e-9)
+        where = _fmt_runs(_empty_runs(thin, ea), _UNIT[a], 1 if _UNIT[a] == "mm" else 2)
+        warn.append(f"{_LABEL[a]} × {_LABEL[b]}: only {occ.sum()} of {occ.size} bins hold ≥ "
+                    f"{cfg.min_count} points (need {100 * cfg.min_occupied:.0f} %; {_LABEL[b]} "
+                    f"within ±{cfg.angle_extent:g} rad)" + (f", thinnest at {_LABEL[a]} {where}" if where else "")
+                    + f": a surface seen there is outside the model's data — {_REMEDY.get(a, _REMEDY['x_s'])}")
+    return warn
 
 
 def check_coverage(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, *,
