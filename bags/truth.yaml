@@ -22,10 +22,10 @@ profile_topic: /lds/profile
 encoder_topic: /axes/joint_states
 axis_names: [x, y, z]
 bags: [calibration, big_sphere_pos1, pin_gauge_pos1, step_gauge_pos1, big_sphere_pos2, pin_gauge_pos2,
-  step_gauge_pos2]
+  step_gauge_pos2, plate_flat, plate_tilt_y, plate_tilt_x]
 scenarios:
 - scenario: calibration
-  description: calibration sphere r=9.9969 mm at the workpiece origin, 5x5 arc sweeps
+  description: calibration sphere r=9.9969 mm at the workpiece origin, 7x5 arc sweeps
   seed: 20230
   hand_eye:
     frame: tool_T_lds (P_tool = t + Rx(a) Ry(b) Rz(c) P_lds)
@@ -73,11 +73,11 @@ scenarios:
     nominal: {radius_m: 0.0099969}
   path:
     name: calibration
-    duration_s: 16.4764877812752
-    n_sweeps: 25
-    n_segments: 101
+    duration_s: 22.2720828937853
+    n_sweeps: 35
+    n_segments: 141
     kind: calibration
-    n_x: 5
+    n_x: 7
     n_z: 5
     x_span_m: 0.026
     y_span_m: 0.02
@@ -88,17 +88,17 @@ scenarios:
     unidirectional: false
     sweep_direction: [0.0, 1.0, 0.0]
     laser_line_direction: [1.0, 0.0, 0.0]
-  counts: {profiles: 2336, rays: 299008, hits: 157227, in_range: 140755, dropped_incidence: 17090, spikes: 7,
-    spikes_out_of_range: 0, points: 123599}
+  counts: {profiles: 3272, rays: 418816, hits: 231334, in_range: 208597, dropped_incidence: 24377, spikes: 14,
+    spikes_out_of_range: 1, points: 184122}
   start_ns: 1700000000199640125
   feature_ranges:
-    x_s_m: [-0.00824747048591969, 0.00824764418284127]
-    dsz_m: [0.0727897633711163, 0.0879995537376571]
-    alpha_rad: [-1.28936379744861, 1.28267386305909]
-    beta_rad: [-1.31007273906445, 1.28377868037368]
+    x_s_m: [-0.00824784875387599, 0.00824929553170118]
+    dsz_m: [0.0728511155335739, 0.0879990037736366]
+    alpha_rad: [-1.29674127363641, 1.29632033623101]
+    beta_rad: [-1.30384595274478, 1.2979522253131]
   bag: calibration
   storage: sqlite3
-  bag_bytes: 5272660
+  bag_bytes: 7316565
 - scenario: big_sphere_pos1
   description: big sphere r=12.7075 mm, turntable position 1
   seed: 2023001
@@ -531,3 +531,219 @@ scenarios:
   bag: step_gauge_pos2
   storage: mcap
   bag_bytes: 624337
+- scenario: plate_flat
+  description: flat plate 30 x 24 mm tilted 0.0 rad about sensor X, 0.0 rad about sensor Y
+  seed: 2023007
+  hand_eye:
+    frame: tool_T_lds (P_tool = t + Rx(a) Ry(b) Rz(c) P_lds)
+    translation_m: [0.002345, -0.001234, -0.13]
+    euler_xyz_rad: [0.012, -0.021, 0.035]
+    quaternion_xyzw: [0.00581498064692987, -0.0106029985776163, 0.0174348383715027, 0.999774869074132]
+    matrix_m:
+    - [0.999167205664245, -0.034985138963452, -0.0209984565340338, 0.002345]
+    - [0.0347385140373389, 0.999324424822071, -0.0119970661628139, -0.001234]
+    - [0.0214039895248844, 0.0112576198969978, 0.999707524842478, -0.13]
+    - [0.0, 0.0, 0.0, 1.0]
+  error_field:
+    kind: default
+    seed: 0
+    scale: 1.0
+    off_ray_scale: 0.0
+    coefficients_um: [12.0, -160.0, 5.0, -40.0, 8.0, 14.0, 13.0, 14.0, 12.0, 11.0, 7.0, 8.0, 7.0]
+    units: inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um
+  sensor:
+    emitter_z_m: 0.08
+    n_pixels: 128
+    half_width_ref_m: 0.0075
+    z_range_m: [-0.008, 0.008]
+    noise_z_m: 1.5e-06
+    noise_x_m: 5.0e-07
+    dropout_base: 0.0005
+    dropout_start_rad: 0.785398163397448
+    dropout_full_rad: 1.30899693899575
+    spike_fraction: 0.0001
+    spike_range_m: [5.0e-05, 0.0005]
+    profile_rate_hz: 200.0
+    encoder_rate_hz: 500.0
+    encoder_jitter_s: 0.0
+    encoder_noise_m: 0.0
+    stamp_latency_s: 0.0
+    record_transitions: false
+    epoch_ns: 1700000000000000000
+    frame_id: lds
+    seed: 2023007
+  artifacts:
+  - kind: plate
+    name: plate_flat
+    center_m: [0.1, 0.0, 0.0]
+    rotation:
+    - [0.999167205664245, -0.034985138963452, -0.0209984565340338]
+    - [0.0347385140373389, 0.999324424822071, -0.0119970661628139]
+    - [0.0214039895248844, 0.0112576198969978, 0.999707524842478]
+    half_size_m: [0.015, 0.012]
+    plane_normal: [-0.0209984565340338, -0.0119970661628139, 0.999707524842478]
+    plane_offset_m: -0.00209984565340338
+  path:
+    name: plate_flat
+    duration_s: 1.2
+    n_sweeps: 1
+    n_segments: 3
+    kind: verification
+    sweep_length_m: 0.02
+    sweep_direction: [-0.034985138963452, 0.999324424822071, 0.0112576198969978]
+    speed_m_s: 0.02
+  counts: {profiles: 200, rays: 25600, hits: 25600, in_range: 25600, dropped_incidence: 13, spikes: 1,
+    spikes_out_of_range: 0, points: 25587}
+  start_ns: 1700000000202930653
+  feature_ranges:
+    x_s_m: [-0.00749958401681043, 0.00749958401681043]
+    dsz_m: [0.0799955628459778, 0.0799955628459779]
+    alpha_rad: [-0.0934767811585895, 0.0934767811585895]
+    beta_rad: [-8.28933776810225e-19, -8.28933776810225e-19]
+  bag: plate_flat
+  storage: mcap
+  bag_bytes: 422363
+- scenario: plate_tilt_y
+  description: flat plate 30 x 24 mm tilted 0.0 rad about sensor X, 0.6 rad about sensor Y
+  seed: 2023008
+  hand_eye:
+    frame: tool_T_lds (P_tool = t + Rx(a) Ry(b) Rz(c) P_lds)
+    translation_m: [0.002345, -0.001234, -0.13]
+    euler_xyz_rad: [0.012, -0.021, 0.035]
+    quaternion_xyzw: [0.00581498064692987, -0.0106029985776163, 0.0174348383715027, 0.999774869074132]
+    matrix_m:
+    - [0.999167205664245, -0.034985138963452, -0.0209984565340338, 0.002345]
+    - [0.0347385140373389, 0.999324424822071, -0.0119970661628139, -0.001234]
+    - [0.0214039895248844, 0.0112576198969978, 0.999707524842478, -0.13]
+    - [0.0, 0.0, 0.0, 1.0]
+  error_field:
+    kind: default
+    seed: 0
+    scale: 1.0
+    off_ray_scale: 0.0
+    coefficients_um: [12.0, -160.0, 5.0, -40.0, 8.0, 14.0, 13.0, 14.0, 12.0, 11.0, 7.0, 8.0, 7.0]
+    units: inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um
+  sensor:
+    emitter_z_m: 0.08
+    n_pixels: 128
+    half_width_ref_m: 0.0075
+    z_range_m: [-0.008, 0.008]
+    noise_z_m: 1.5e-06
+    noise_x_m: 5.0e-07
+    dropout_base: 0.0005
+    dropout_start_rad: 0.785398163397448
+    dropout_full_rad: 1.30899693899575
+    spike_fraction: 0.0001
+    spike_range_m: [5.0e-05, 0.0005]
+    profile_rate_hz: 200.0
+    encoder_rate_hz: 500.0
+    encoder_jitter_s: 0.0
+    encoder_noise_m: 0.0
+    stamp_latency_s: 0.0
+    record_transitions: false
+    epoch_ns: 1700000000000000000
+    frame_id: lds
+    seed: 2023008
+  artifacts:
+  - kind: plate
+    name: plate_tilt_y
+    center_m: [0.1, 0.0, 0.0]
+    rotation:
+    - [0.83650490051934, -0.034985138963452, 0.546841468305794]
+    - [0.0354449859557107, 0.999324424822071, 0.00971323450951313]
+    - [-0.546811854642645, 0.0112576198969978, 0.837179826331551]
+    half_size_m: [0.015, 0.012]
+    plane_normal: [0.546841468305794, 0.00971323450951313, 0.837179826331551]
+    plane_offset_m: 0.0546841468305794
+  path:
+    name: plate_tilt_y
+    duration_s: 1.2
+    n_sweeps: 1
+    n_segments: 3
+    kind: verification
+    sweep_length_m: 0.02
+    sweep_direction: [-0.034985138963452, 0.999324424822071, 0.0112576198969978]
+    speed_m_s: 0.02
+  counts: {profiles: 200, rays: 25600, hits: 25600, in_range: 25600, dropped_incidence: 16, spikes: 4,
+    spikes_out_of_range: 0, points: 25584}
+  start_ns: 1700000000608205187
+  feature_ranges:
+    x_s_m: [-0.00706785492671833, 0.00803662332110579]
+    dsz_m: [0.0753904525516621, 0.0857239820917951]
+    alpha_rad: [0.506523218841411, 0.69347678115859]
+    beta_rad: [8.57357983446949e-18, 8.57357983446949e-18]
+  bag: plate_tilt_y
+  storage: mcap
+  bag_bytes: 422371
+- scenario: plate_tilt_x
+  description: flat plate 30 x 24 mm tilted 0.6 rad about sensor X, 0.0 rad about sensor Y
+  seed: 2023009
+  hand_eye:
+    frame: tool_T_lds (P_tool = t + Rx(a) Ry(b) Rz(c) P_lds)
+    translation_m: [0.002345, -0.001234, -0.13]
+    euler_xyz_rad: [0.012, -0.021, 0.035]
+    quaternion_xyzw: [0.00581498064692987, -0.0106029985776163, 0.0174348383715027, 0.999774869074132]
+    matrix_m:
+    - [0.999167205664245, -0.034985138963452, -0.0209984565340338, 0.002345]
+    - [0.0347385140373389, 0.999324424822071, -0.0119970661628139, -0.001234]
+    - [0.0214039895248844, 0.0112576198969978, 0.999707524842478, -0.13]
+    - [0.0, 0.0, 0.0, 1.0]
+  error_field:
+    kind: default
+    seed: 0
+    scale: 1.0
+    off_ray_scale: 0.0
+    coefficients_um: [12.0, -160.0, 5.0, -40.0, 8.0, 14.0, 13.0, 14.0, 12.0, 11.0, 7.0, 8.0, 7.0]
+    units: inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um
+  sensor:
+    emitter_z_m: 0.08
+    n_pixels: 128
+    half_width_ref_m: 0.0075
+    z_range_m: [-0.008, 0.008]
+    noise_z_m: 1.5e-06
+    noise_x_m: 5.0e-07
+    dropout_base: 0.0005
+    dropout_start_rad: 0.785398163397448
+    dropout_full_rad: 1.30899693899575
+    spike_fraction: 0.0001
+    spike_range_m: [5.0e-05, 0.0005]
+    profile_rate_hz: 200.0
+    encoder_rate_hz: 500.0
+    encoder_jitter_s: 0.0
+    encoder_noise_m: 0.0
+    stamp_latency_s: 0.0
+    record_transitions: false
+    epoch_ns: 1700000000000000000
+    frame_id: lds
+    seed: 2023009
+  artifacts:
+  - kind: plate
+    name: plate_tilt_x
+    center_m: [0.1, 0.0, 0.0]
+    rotation:
+    - [0.999167205664245, -0.0407311016139562, 0.00242332136072161]
+    - [0.0347385140373389, 0.818003985543129, -0.574162620934203]
+    - [0.0214039895248844, 0.573768644138793, 0.818737694402517]
+    half_size_m: [0.015, 0.012]
+    plane_normal: [0.00242332136072161, -0.574162620934203, 0.818737694402517]
+    plane_offset_m: 0.000242332136072161
+  path:
+    name: plate_tilt_x
+    duration_s: 1.2
+    n_sweeps: 1
+    n_segments: 3
+    kind: verification
+    sweep_length_m: 0.02
+    sweep_direction: [-0.0407311016139562, 0.818003985543129, 0.573768644138794]
+    speed_m_s: 0.02
+  counts: {profiles: 200, rays: 25600, hits: 25600, in_range: 25600, dropped_incidence: 7, spikes: 2,
+    spikes_out_of_range: 0, points: 25593}
+  start_ns: 1700000000163861850
+  feature_ranges:
+    x_s_m: [-0.00751535626424942, 0.00751535626424942]
+    dsz_m: [0.0801638001519937, 0.0801638001519938]
+    alpha_rad: [-0.0934767811585895, 0.0934767811585895]
+    beta_rad: [0.6, 0.6]
+  bag: plate_tilt_x
+  storage: mcap
+  bag_bytes: 422371

@@ -1,5 +1,11 @@
 """``iabc demo``: the whole chain on the bundled bags (``bags/``, manifest ``bags/demo.yaml``):
-calibrate, compensate every verification scan both ways, verify, print one table."""
+calibrate, compensate every verification scan both ways, verify, print one table.
+
+Verification entries name a bag and an artifact (``sphere:R``, ``cylinder:D``, ``step:H``,
+sizes in metres, or ``plane`` with ``plane_m``: the plate's true plane as a point (m) and a
+normal, workpiece frame). Sized artifacts print their size deviation and form RMSE; plates
+their offset along the true plane's normal and their form RMSE (``iabc verify --artifact
+plane --plane X Y Z NX NY NZ``)."""
 
 from __future__ import annotations
 
@@ -64,10 +70,14 @@ def run_demo(bags_dir: Path, out: Path, *, preset: str = "fast", seed: int = 0, 
     cal = load_calibration(cal_path)
     rows = []
     for v in man["verification"]:
-        spec = parse_artifact(v["artifact"])
+        spec = parse_artifact(v["artifact"], v.get("plane_m"))
         res = verify_bag(Path(bags_dir) / v["bag"], cal, spec, input_kwargs=input_kwargs, progress=progress)
-        rows.append({"name": v["name"], "kind": spec.kind, "nominal_mm": spec.nominal_mm,
-                     "traditional": res["traditional"].to_dict(), "iabc": res["iabc"].to_dict()})
+        row = {"name": v["name"], "kind": spec.kind, "nominal_mm": spec.nominal_mm,
+               "traditional": res["traditional"].to_dict(), "iabc": res["iabc"].to_dict()}
+        if spec.kind == "plane":
+            row["plane_point_mm"] = None if spec.plane_point is None else list(spec.plane_point)
+            row["plane_normal"] = None if spec.plane_normal is None else list(spec.plane_normal)
+        rows.append(row)
     s = outcome.summary
     return {"calibration_dir": str(cal_path),
             "calibration": {"rmse_traditional_mm": s["rmse_traditional_m"] * M, "rmse_iabc_mm": s["rmse_final_m"] * M,
@@ -84,7 +94,9 @@ def format_demo_table(table: dict) -> str:
     lines.append("-" * len(hdr))
     lines.append(f"{'calibration sphere RMSE':<28} {c['rmse_traditional_mm'] * 1000:12.2f} "
                  f"{c['rmse_iabc_mm'] * 1000:12.2f} {c['rmse_iabc_mm'] / c['rmse_traditional_mm']:10.3f}")
-    size_name = {"sphere": "radius dev", "cylinder": "diameter dev", "step": "height dev"}
+    # a plate's "size" is the offset of its fitted plane along the true plane's normal
+    size_name = {"sphere": "radius dev", "cylinder": "diameter dev", "step": "height dev",
+                 "plane": "normal offset"}
     for r in table["verification"]:
         t, i = r["traditional"], r["iabc"]
         rd = abs(i["deviation_mm"]) / abs(t["deviation_mm"]) if t["deviation_mm"] else float("nan")

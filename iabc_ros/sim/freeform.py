@@ -24,6 +24,11 @@ that says how to evaluate it:
 * ``cylinder_r40_y{θ}``: a cylinder of radius 40 mm, its axis along the laser line and
   tilted θ (0.35 rad) about the sensor's Y axis, swept across the axis (β to ±0.34 rad).
 
+The bundled bags (``scripts/make_bags.py``) hold three plates, :data:`BUNDLED_PLATES`
+(:func:`bundled_plate_scenarios`): untilted, 0.6 rad about the sensor's Y axis, 0.6 rad
+about its X axis; ``iabc demo`` verifies them as ``plane`` artifacts against their true
+planes (bags/demo.yaml).
+
 Evaluation (:func:`evaluate_freeform`): plates and the step gauge's faces are fitted as
 planes (:func:`iabc_ros.quality.verify.verify_plane`, orthogonal, MAD-trimmed) on the points whose
 TRUE position lies on the face at least ``edge_margin`` (1 mm) from its edges (the truth
@@ -64,6 +69,8 @@ __all__ = [
     "evaluate_freeform",
     "plane_residuals_by_pixel",
     "PLATE_ANGLES",
+    "BUNDLED_PLATES",
+    "bundled_plate_scenarios",
 ]
 
 #: default tilts (rad) of the plate scenes, about each sensor axis
@@ -242,6 +249,32 @@ def freeform_scenarios(seed: int = 0, *, hand_eye: HandEye | None = None,
         k += 1
         out.append(large_cylinder_scenario(0.35, seed=seed * 1000 + k, hand_eye=hand_eye,
                                            error_field=error_field, name="cylinder_r40_y+0.35", **kw))
+    return out
+
+
+#: the bundled free-form plates: (bag name, tilt about the sensor's X axis, tilt about its
+#: Y axis) in rad (:func:`plate_scenario`: 30 × 24 mm at W (100, 0, 0) mm)
+BUNDLED_PLATES: tuple[tuple[str, float, float], ...] = (
+    ("plate_flat", 0.0, 0.0),
+    ("plate_tilt_y", 0.0, 0.6),
+    ("plate_tilt_x", 0.6, 0.0),
+)
+
+
+def bundled_plate_scenarios(seed: int = 0, **kw) -> list[tuple[Scenario, FreeformTruth]]:
+    """The bundled plates (:data:`BUNDLED_PLATES`) as (scenario, truth) pairs, mcap, each
+    with its own seed (seed*100 + 7, 8, 9: after the six verification scans of
+    :func:`iabc_ros.sim.scenarios.verification_scenarios`).
+
+    ``kw``: what :func:`plate_scenario` takes; ``storage`` sets the bags' storage."""
+    storage = kw.pop("storage", "mcap")
+    out = []
+    for k, (name, tx, ty) in enumerate(BUNDLED_PLATES):
+        scen, truth = plate_scenario(tx, ty, seed=seed * 100 + 7 + k, name=name, **kw)
+        scen.storage = storage
+        scen.description = (f"flat plate 30 x 24 mm tilted {tx:.1f} rad about sensor X, "
+                            f"{ty:.1f} rad about sensor Y")
+        out.append((scen, truth))
     return out
 
 

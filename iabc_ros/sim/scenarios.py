@@ -11,16 +11,21 @@ Calibration (:func:`calibration_scenario`): the sphere scan of paper Fig. 7 on
 hand-eye. The defaults: 5 × 5 arcs over 26 mm, recording only while the laser plane is
 within 8.5 mm of the sphere centre, with 128 pixels, 200 Hz profiles, 500 Hz encoders,
 20 mm/s (≈ 247 k valid points, ≈ 10.5 MB of sqlite3). The bundled bag
-(:func:`bundled_scenarios`) drives the same 25 arcs at ``BUNDLED_CALIBRATION_SPEED`` =
-40 mm/s, a profile every 0.2 mm (≈ 124 k valid points, ≈ 5.3 MB, under the repository's
-8 MiB per-file limit). The paper's path is ``n_x=10, n_z=10, x_span=30,
-record_half_width=None``.
+(:func:`bundled_scenarios`) drives ``BUNDLED_CALIBRATION_LAYERS`` = 7 × 5 arcs at
+``BUNDLED_CALIBRATION_SPEED`` = 40 mm/s, a profile every 0.2 mm (≈ 184 k valid points,
+≈ 7.3 MB, under the repository's 8 MiB per-file limit): seven offsets along the laser
+line put the sphere's crown under every part of it, which the joint coverage check
+(x_s × α) asks for (5 offsets leave 40 % of its bins empty). The paper's path is
+``n_x=10, n_z=10, x_span=30, record_half_width=None``.
 
 Verification (:func:`verification_scenarios`): an "integrated artifact" plate on a
 turntable at W (60, 40, -30) mm carrying a big sphere (r 12.7075 mm), a 50 mm pin gauge
 (d 9 mm) and a step gauge (two 9 × 35 mm gauge blocks, 10 and 20 mm high, on a base
 plate: h = 10 mm); position 1 upright, position 2 = Rz(35°) · Rx(15°). Each scan holds
-one artifact, scanned by straight serpentine sweeps.
+one artifact, scanned by straight serpentine sweeps. The bundled bags add free-form
+flat plates (:func:`iabc_ros.sim.freeform.bundled_plate_scenarios`): untilted, tilted
+0.6 rad about the sensor's Y axis (α shifted along the whole line) and 0.6 rad about its
+X axis (β set for the whole profile).
 
 A planned calibration path (:class:`~iabc_ros.plan.planning.CalibrationPlan`) is driven
 through the cell by :func:`simulate_plan` (``iabc plan-path --check``).
@@ -73,6 +78,7 @@ __all__ = [
     "error_field_from_truth",
     "artifacts_from_truth",
     "BUNDLED_CALIBRATION_SPEED",
+    "BUNDLED_CALIBRATION_LAYERS",
 ]
 
 
@@ -240,21 +246,27 @@ def verification_scenarios(seed: int = 0, *, hand_eye: HandEye | None = None,
     return out
 
 
-#: sweep speed (mm/s) of the bundled calibration scan: the default 5 × 5 arcs at twice the
-#: default speed, a profile every 0.2 mm at 200 Hz (every offset and depth layer kept, the
-#: feature coverage unchanged, half the profiles: bags/calibration ≈ 5.3 MB of sqlite3)
+#: sweep speed (mm/s) of the bundled calibration scan: twice the default speed, a profile
+#: every 0.2 mm at 200 Hz (every offset and depth layer kept, the feature coverage
+#: unchanged, half the profiles of 20 mm/s)
 BUNDLED_CALIBRATION_SPEED = 40.0
+
+#: (offsets along the laser line, depth layers) of the bundled calibration scan: 7 × 5
+#: (bags/calibration ≈ 7.3 MB of sqlite3, x_s × α 95 % occupied; 5 × 5 gave 60 %)
+BUNDLED_CALIBRATION_LAYERS: tuple[int, int] = (7, 5)
 
 
 def bundled_scenarios(seed: int = 0, **kw: Any) -> list[Scenario]:
-    """What ``scripts/make_bags.py`` writes into bags/: calibration + six verification scans.
+    """The calibration scan and the six verification scans of bags/ (``scripts/make_bags.py``
+    adds the free-form plates, :func:`iabc_ros.sim.freeform.bundled_plate_scenarios`).
 
-    The calibration scan is :func:`calibration_scenario` at ``BUNDLED_CALIBRATION_SPEED``
-    (unless ``kw`` sets ``speed``, which then applies to every scan); the verification
-    scans sweep at the default 20 mm/s.
+    The calibration scan is :func:`calibration_scenario` with ``BUNDLED_CALIBRATION_LAYERS``
+    at ``BUNDLED_CALIBRATION_SPEED`` (unless ``kw`` sets ``speed``, which then applies to
+    every scan); the verification scans sweep at the default 20 mm/s.
     """
-    return ([calibration_scenario(seed, **{"speed": BUNDLED_CALIBRATION_SPEED, **kw})]
-            + verification_scenarios(seed, **kw))
+    cal = calibration_scenario(seed, **{"n_layers": BUNDLED_CALIBRATION_LAYERS,
+                                        "speed": BUNDLED_CALIBRATION_SPEED, **kw})
+    return [cal] + verification_scenarios(seed, **kw)
 
 
 # =========================================================================== planned paths

@@ -3,12 +3,15 @@ planned path driven through the synthetic cell: coverage passes, Kernel 1 recove
 
 from __future__ import annotations
 
+import argparse
 import math
 import re
 
 import numpy as np
 import pytest
 
+from iabc_ros.cli.parser import add_plan_arguments
+from iabc_ros.cli.plan import cmd_plan_path
 from iabc_ros.plan import planning
 from iabc_ros.quality.coverage import check_coverage
 from iabc_ros.sim.errorfield import NoError
@@ -27,7 +30,8 @@ GUESS = nominal_hand_eye(TRUTH)  # translation to whole mm, angles to k·90°
 
 @pytest.fixture(scope="module")
 def plan():
-    return plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, SensorRange(), n_x=5, n_z=5)
+    # the bundled calibration bag's layering: 7 offsets along the line x 5 depth layers
+    return plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, SensorRange(), n_x=7, n_z=5)
 
 
 # ---------------------------------------------------------------------------------------
@@ -52,7 +56,7 @@ def test_waypoints_sample_the_arcs_within_the_chord_tolerance(plan):
     for s in traj.segments:
         if s.kind == "arc" and s.sweep >= 0:
             arcs[s.sweep].append(s)
-    assert len(arcs) == 25
+    assert len(arcs) == 35
     for k, segs in arcs.items():
         s = segs[0]
         idx = np.nonzero(wp.sweep == k)[0]
@@ -82,10 +86,42 @@ def test_planned_path_through_the_simulator_passes_coverage_and_kernel1(plan):
     assert pts.n_points > 100_000
     rep = check_coverage(pts.x_s, pts.z_s, pts.tool_position, sphere_radius=R)
     assert rep.verdict == "ok", rep.format()
+    assert rep.pairs["x_s×alpha"].occupied >= 0.8, rep.format()
     k1 = solve_hand_eye(pts.x_s, pts.z_s, pts.tool_position, radius=R)
     assert np.max(np.abs(k1.hand_eye.translation - TRUTH.translation)) < 0.002  # 2 µm
     assert np.max(np.abs(k1.hand_eye.angles - TRUTH.angles)) < 20e-6  # 20 µrad
     assert not k1.ill_conditioned
+
+
+def test_default_path_puts_the_crown_under_the_whole_line(tmp_path, capsys):
+    """``iabc plan-path`` with its defaults (10 x 10, the paper's): the crown passes under every
+    part of the laser line at every depth — the simulated scan's joint coverage x_s × α is
+    (nearly) full, not only its spans — and the command says how long the path takes."""
+    ap = argparse.ArgumentParser()
+    add_plan_arguments(ap)
+    args = ap.parse_args(["--sphere-radius", "0.0099969", "--translation", "0.002", "-0.001",
+                          "-0.130", "--out", str(tmp_path / "plan"), "--check"])
+    assert cmd_plan_path(args) == 0
+    text = capsys.readouterr().out
+    assert "verdict: OK" in text, text
+    m = re.search(r"calibration path: (\d+) x (\d+) arcs, .*, ([\d.]+) s at the programmed feeds", text)
+    assert m, text
+    nx, nz, duration = int(m.group(1)), int(m.group(2)), float(m.group(3))
+    assert nx >= 7 and nz >= 5
+    wp = load_waypoints(tmp_path / "plan" / "calibration_path.csv")
+    assert duration == pytest.approx(wp.duration, abs=0.05) and duration > 60.0
+    occ = {k: int(v) for k, v in re.findall(r"(x_s × α|d_SZ × α|x_s × β) (\d+) %", text)}
+    assert occ["x_s × α"] >= 95 and min(occ.values()) >= 90, text
+    # geometry: the offsets put the crown under the line at most 1/3 of the line apart (7 x 5:
+    # 4.6 mm of 15; 5 x 5: 7.0 mm, x_s × α 60 %),
+    # and the depth layers step through the range at most 1/4 of it apart
+    p = plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS).parameters
+    fov = p["sensor"]["fov_width"]
+    xo = np.linspace(-0.5 * p["x_span"], 0.5 * p["x_span"], p["n_x"])
+    under = np.sort(np.concatenate([[-0.5 * fov], xo[np.abs(xo) <= 0.5 * fov], [0.5 * fov]]))
+    assert np.diff(under).max() <= fov / 3
+    z, d = p["crown_depths"], p["sensor"]["d_sz_range"]
+    assert abs(z[1] - z[0]) / (p["n_z"] - 1) <= 0.25 * (d[1] - d[0])
 
 
 # ---------------------------------------------------------------------------------------
@@ -180,7 +216,7 @@ def test_csv_and_yaml_round_trip(plan, tmp_path):
     doc = yaml.safe_load(files[1].read_text())
     assert doc["schema"] == planning.PATH_SCHEMA
     assert doc["parameters"]["sphere_radius_m"] == pytest.approx(R * 1e-3)
-    assert doc["summary"]["n_sweeps"] == 25
+    assert doc["summary"]["n_sweeps"] == 35
     assert files[0].read_text().splitlines()[0] == "x_m,y_m,z_m,feed_m_s,record,sweep"
     with pytest.raises(PlanningError, match="exists"):
         plan.write(tmp_path / "out")

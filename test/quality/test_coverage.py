@@ -38,6 +38,9 @@ def test_bundled_calibration_bag_passes(bundled):
     assert rep.verdict == "ok", rep.format()
     assert rep.reasons == [] and rep.ok
     assert rep.occupied_xd == 1.0 and rep.occupied_ab == 1.0
+    # the 7 × 5 path puts the sphere's crown under every part of the line (5 × 5: x_s × α 60 %)
+    assert set(rep.pairs) == {"x_s×alpha", "d_sz×alpha", "x_s×beta"}
+    assert all(pair.occupied >= 0.9 for pair in rep.pairs.values()), rep.format()
     assert rep.n_valid == bundled.n_points
     # the cold-start hand-eye is close to the truth (the default error field biases it by µm)
     assert np.max(np.abs(rep.hand_eye.translation - default_hand_eye().translation)) < 0.05

@@ -286,6 +286,33 @@ def test_verification_scenarios_are_named_and_see_their_artifact(verif_clean):
         verification_scenarios(names=["pin_gauge_pos9"])
 
 
+def test_bundled_scenarios_layering_and_plates():
+    """What scripts/make_bags.py writes: the calibration scan on 7 × 5 arcs (the crown under
+    every part of the line), six verification scans, three flat plates (untilted, 0.6 rad
+    about the sensor's Y and X axes), all with distinct seeds."""
+    from iabc_ros.sim.freeform import BUNDLED_PLATES, bundled_plate_scenarios
+    from iabc_ros.sim.scenarios import bundled_scenarios
+
+    plates = bundled_plate_scenarios(20230)
+    scen = bundled_scenarios(20230) + [s for s, _ in plates]
+    names = [s.name for s in scen]
+    assert names[0] == "calibration" and len(set(names)) == len(names) == 10
+    cal = scen[0]
+    assert (cal.path.meta["n_x"], cal.path.meta["n_z"]) == (7, 5) and cal.path.n_sweeps == 35
+    assert cal.storage == "sqlite3"
+    assert {s.storage for s in scen[1:]} == {"mcap"}
+    assert len({s.config.seed for s in scen}) == len(scen)
+    assert [s.name for s, _ in plates] == [n for n, _, _ in BUNDLED_PLATES] == names[7:]
+    R = cal.config.hand_eye.rotation
+    for (s, truth), (_, tx, ty) in zip(plates, BUNDLED_PLATES):
+        (plate,) = s.scene
+        n_s = R.T @ plate.normal  # the plate's normal in the true sensor frame
+        assert math.atan2(n_s[0], n_s[2]) == pytest.approx(ty, abs=1e-12)
+        assert math.atan2(-n_s[1], math.hypot(n_s[0], n_s[2])) == pytest.approx(tx, abs=1e-12)
+        np.testing.assert_allclose(truth.faces["plate"][1], plate.normal)
+    assert sorted((tx, ty) for _, tx, ty in BUNDLED_PLATES) == [(0.0, 0.0), (0.0, 0.6), (0.6, 0.0)]
+
+
 # ----------------------------------------------------------------------------- files
 
 
