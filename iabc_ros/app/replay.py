@@ -22,8 +22,9 @@ a time: only the compensated points a selection keeps (the artifact's: finite, i
 
 Windows run in this process, in ``workers`` forked processes or as tasks of a Dask cluster
 (:func:`iabc_ros.app.distribute.ordered_map`; the spool must then be on a filesystem the
-workers share); :func:`compensate_bags` sends a fleet of bags to a Dask cluster as one task
-per bag.
+workers share; ``dask_scheduler`` wins over ``workers``, the command line refuses both);
+:func:`compensate_bags` sends a fleet of bags to a Dask cluster as one task per bag, staged
+beside the outputs and renamed into place in order.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ class ReplayOptions:
     threads: int = 2
     window_points: int = DEFAULT_WINDOW_POINTS    # 0 = the whole scan in one window
     workers: int = 1
-    dask_scheduler: str | None = None
+    dask_scheduler: str | None = None             # set: the windows / bags go there, not to workers
     spool_dir: str | Path | None = None           # None: beside the output
 
     def compensate_kwargs(self, traditional: bool | None = None) -> dict:
@@ -122,19 +123,27 @@ def _window(job: _Job, span: tuple[int, int]):
     return pts, P, a - lo
 
 
-def _compensate_window(job: _Job, span: tuple[int, int]) -> tuple[list, list, int]:
-    """(stamps, serialised output clouds, points) of the kept profiles [a, b)."""
+def _window_clouds(job: _Job, span: tuple[int, int]) -> tuple:
+    """The output clouds of the kept profiles [a, b) as arrays: (stamps, heights, widths,
+    xyz float32, cloud starts, dense, points) — what ``encode_block`` takes, and what a Dask
+    task sends back (a few buffers; a list of thousands of messages costs Dask ~0.25 s of
+    serialisation per 250 k-point window, one frame per message)."""
     pts, P, first = _window(job, span)
     a, b = span
     sizes = job.plan.height[a:b].astype(np.int64) * job.plan.width[a:b]
     xyz, starts, n_valid = scatter_clouds(P, pts.scan.pixel, pts.scan.offsets,
                                           np.arange(first, first + b - a), sizes)
-    del P, pts
-    stamps = job.plan.stamp[a:b]
-    blobs = XyzCloudEncoder(job.frame_id).encode_block(stamps, job.plan.height[a:b],
-                                                       job.plan.width[a:b], xyz, starts,
-                                                       n_valid == sizes)
-    return stamps.tolist(), blobs, int(job.plan.offsets[b] - job.plan.offsets[a])
+    return (job.plan.stamp[a:b], job.plan.height[a:b], job.plan.width[a:b], xyz, starts,
+            n_valid == sizes, int(job.plan.offsets[b] - job.plan.offsets[a]))
+
+
+def _compensate_window(job: _Job, span: tuple[int, int]) -> tuple[list, list, int]:
+    """(stamps, serialised output clouds, points) of the kept profiles [a, b) (what a forked
+    worker sends back: the parent only writes)."""
+    stamps, heights, widths, xyz, starts, dense, npts = _window_clouds(job, span)
+    blobs = XyzCloudEncoder(job.frame_id).encode_block(stamps, heights, widths, xyz, starts,
+                                                       dense)
+    return stamps.tolist(), blobs, npts
 
 
 def _points_window(job: _Job, span: tuple[int, int]) -> np.ndarray:
@@ -251,13 +260,20 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
         t_write = 0.0
         with PointsBagWriter(out, topic=topic, frame_id=frame_id, storage=storage,
                              overwrite=overwrite) as writer:
-            results = ordered_map(_compensate_window, job, spans, workers=opts.workers,
+            on_dask = bool(opts.dask_scheduler)
+            results = ordered_map(_window_clouds if on_dask else _compensate_window, job,
+                                  spans, workers=opts.workers,
                                   dask_scheduler=opts.dask_scheduler)
-            for stamps, blobs, npts in results:
+            for r in results:
                 tw = time.perf_counter()
-                writer.write(stamps, blobs)
+                if on_dask:        # the clouds' arrays: encoded here
+                    writer.write_block(*r[:6])
+                    n, npts = len(r[0]), r[6]
+                else:
+                    writer.write(r[0], r[1])
+                    n, npts = len(r[1]), r[2]
                 t_write += time.perf_counter() - tw
-                n_out += len(blobs)
+                n_out += n
                 n_pts += npts
                 _progress(progress, "compensate", n_out, plan, n_pts, t2)
         times["compensate_write_s"] = time.perf_counter() - t2
@@ -336,13 +352,112 @@ class _FleetJob:
     out_kwargs: dict
 
 
+#: in a fleet's staging directory while the run goes on (its tasks stop when it is gone)
+_RUNNING = ".running"
+
+
+class _FleetStopped(IabcError):
+    """The fleet's staging directory is gone: the calling process stopped the run."""
+
+
+class _StopWhenGone:
+    """A fleet task's progress: raises :class:`_FleetStopped` at the next window (or bag
+    read step) once the staging directory's mark is gone (looked at every 0.5 s)."""
+
+    def __init__(self, mark: Path) -> None:
+        self.mark, self._next = mark, 0.0
+
+    def __call__(self, *_: Any) -> None:
+        now = time.monotonic()
+        if now >= self._next:
+            self._next = now + 0.5
+            if not self.mark.exists():
+                raise _FleetStopped(f"stopped: {self.mark.parent} is gone")
+
+    bag = __call__
+
+
 def _compensate_one(job: _FleetJob, task: tuple[str, str]) -> tuple[str, int, str]:
-    """A whole bag on a Dask worker (the worker writes the output bag itself)."""
-    bag, out = task
+    """A whole bag on a Dask worker: written into the fleet's staging directory (the caller
+    renames it into place); nothing is left there if the run was stopped meanwhile."""
+    bag, staged = task
+    mark = Path(staged).parent / _RUNNING
+    stop = _StopWhenGone(mark)
+    stop()
     opts = ReplayOptions(**{**job.options.__dict__, "workers": 1, "dask_scheduler": None})
-    r = compensate_bag(bag, job.calibration, out, options=opts, input_kwargs=job.input_kwargs,
-                       **job.out_kwargs)
-    return out, r.n_clouds, r.summary
+    try:
+        r = compensate_bag(bag, job.calibration, staged, options=opts,
+                           input_kwargs=job.input_kwargs, progress=stop,
+                           **{**job.out_kwargs, "overwrite": False})
+        if not mark.exists():
+            raise _FleetStopped(f"stopped: {mark.parent} is gone")
+    except BaseException:
+        if not mark.exists():  # the caller removed the staging directory while this ran
+            shutil.rmtree(staged, ignore_errors=True)
+            try:               # the last task of the directory removes it (the writer or a
+                Path(staged).parent.rmdir()    # spool may have made it again)
+            except OSError:
+                pass
+        raise
+    return staged, r.n_clouds, r.summary
+
+
+def _commit(staged: Path, out: Path, overwrite: bool) -> None:
+    """Rename a fleet task's output bag into place (beside it: same filesystem)."""
+    if out.exists():
+        if not overwrite:
+            raise IabcError(f"{out} exists; choose another --out or pass --overwrite")
+        old = staged.parent / f".{out.name}.old"
+        out.replace(old)
+        staged.replace(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        staged.replace(out)
+
+
+def _fleet_on_dask(pairs: Sequence[tuple[Any, Any]], calibration: Any, opts: ReplayOptions,
+                   input_kwargs: dict | None, progress: Callable | None,
+                   out_kwargs: dict) -> list[tuple]:
+    """One Dask task per bag (``compensate_bags``). The tasks write into a hidden staging
+    directory beside their outputs, ``.iabc-fleet.*``; each output is renamed into place
+    when its result is taken, in the pairs' order. An exception or KeyboardInterrupt here
+    removes the staging directories: the tasks still running stop at their next window, a
+    task that ends anyway leaves nothing, and only the bags taken before stay."""
+    outs = [Path(o).resolve() for _, o in pairs]
+    if len(set(outs)) != len(outs):
+        raise IabcError("two bags have the same output bag")
+    job = _FleetJob(calibration, opts, dict(input_kwargs or {}), dict(out_kwargs))
+    stages: dict[Path, Path] = {}
+    made: list[Path] = []          # output directories made here: removed again if empty
+    results = None
+    try:
+        for o in outs:
+            if o.parent not in stages:
+                made += reversed([d for d in (o.parent, *o.parent.parents) if not d.exists()])
+                o.parent.mkdir(parents=True, exist_ok=True)
+                stages[o.parent] = Path(tempfile.mkdtemp(prefix=".iabc-fleet.", dir=o.parent))
+                (stages[o.parent] / _RUNNING).touch()
+        tasks = [(str(Path(b).resolve()), str(stages[o.parent] / o.name))
+                 for (b, _), o in zip(pairs, outs)]
+        results = ordered_map(_compensate_one, job, tasks, dask_scheduler=opts.dask_scheduler)
+        res = []
+        for k, (o, (staged, n, summary)) in enumerate(zip(outs, results), start=1):
+            _commit(Path(staged), o, bool(out_kwargs.get("overwrite")))
+            res.append((str(o), n, summary))
+            if progress is not None:
+                progress("compensate", k / len(tasks), f"{k}/{len(tasks)} bags: {o}")
+        return res
+    finally:
+        if results is not None and hasattr(results, "close"):
+            results.close()        # the client goes: the tasks not started are forgotten
+        for s in stages.values():
+            (s / _RUNNING).unlink(missing_ok=True)
+            shutil.rmtree(s, ignore_errors=True)
+        for d in reversed(made):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
 
 
 def compensate_bags(pairs: Sequence[tuple[Any, Any]], calibration: Any, *,
@@ -351,23 +466,17 @@ def compensate_bags(pairs: Sequence[tuple[Any, Any]], calibration: Any, *,
     """Every (bag, out) pair compensated; [(out, clouds, summary)] in the pairs' order.
 
     On a Dask cluster (``options.dask_scheduler``) each bag is one task, run by a worker
-    that reads the bag and writes its output itself (paths on a shared filesystem); else
-    the bags one after the other, each bag's windows over ``options.workers`` processes.
+    that reads the bag and writes its output itself (paths on a shared filesystem), at most
+    two per worker thread submitted ahead; else the bags one after the other, each bag's
+    windows over ``options.workers`` processes. Either way an exception or
+    KeyboardInterrupt leaves the output bags finished before it and no other.
     """
     opts = options or ReplayOptions()
     for _, out in pairs:
         if Path(out).exists() and not out_kwargs.get("overwrite"):
             raise IabcError(f"{out} exists; choose another --out or pass --overwrite")
     if opts.dask_scheduler and len(pairs) > 1:
-        job = _FleetJob(calibration, opts, dict(input_kwargs or {}), dict(out_kwargs))
-        tasks = [(str(Path(b).resolve()), str(Path(o).resolve())) for b, o in pairs]
-        res = []
-        for k, r in enumerate(ordered_map(_compensate_one, job, tasks,
-                                          dask_scheduler=opts.dask_scheduler), start=1):
-            res.append(r)
-            if progress is not None:
-                progress("compensate", k / len(tasks), f"{k}/{len(tasks)} bags: {r[0]}")
-        return res
+        return _fleet_on_dask(pairs, calibration, opts, input_kwargs, progress, out_kwargs)
     res = []
     for bag, out in pairs:
         r = compensate_bag(bag, calibration, out, options=opts, input_kwargs=input_kwargs,

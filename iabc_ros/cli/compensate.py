@@ -46,6 +46,9 @@ def replay_options(args: argparse.Namespace, command: str) -> ReplayOptions:
     wp = getattr(args, "window_points", None)
     if wp is not None and wp < 0:
         raise IabcError(f"--window-points must be >= 0, got {wp}")
+    if values["dask_scheduler"] and int(values["workers"]) != 1:
+        raise IabcError("--workers and --dask-scheduler exclude each other: on a Dask cluster "
+                        "the cluster's workers compute (dask worker --nworkers / --nthreads)")
     return ReplayOptions(traditional=comp.traditional, use_error_model=comp.use_error_model,
                          exact_model=comp.exact_model, normals=comp.normals, threads=comp.threads,
                          window_points=DEFAULT_WINDOW_POINTS if wp is None else int(wp),

@@ -349,7 +349,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Apply a calibration to the profiles of a bag and write the "
                                    "compensated clouds, exactly as the compensation node publishes them. "
                                    "Any length in bounded memory: the scan is compensated in windows "
-                                   "of profiles (the same output as the whole scan at once).")
+                                   "of profiles (the same output as the whole scan at once). "
+                                   "The windows run in worker processes (--workers) or on a Dask "
+                                   "cluster (--dask-scheduler, several bags there as one task "
+                                   "each; not both): the same output bags. Ctrl-C leaves no "
+                                   "output bag but those of bags finished before.")
     p.add_argument("bag", type=Path, nargs="+",
                    help="input bag; several: each compensated on its own into OUT/<its name>")
     p.add_argument("--out", type=Path, required=True,
