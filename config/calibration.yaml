@@ -80,6 +80,18 @@ iabc_calibration:
     # what the error model does with features outside its trained range: clip to the range,
     # zero = no correction there, nan = drop the point [clip | zero | nan]
     policy: "clip"
+    # Kernel 2's cross-validation folds: blocks (whole blocks of 50 profiles per fold: a
+    # model is scored on profiles it has not seen, so it cannot win by memorising
+    # neighbours) or random (points, the paper's KFold) [blocks | random]
+    cv_groups: "blocks"
+    # drop Kernel-2 training targets more than this many robust sigmas off a quick model
+    # (spikes, multiple reflections, dust); 0 = keep all [>= 0]
+    trim_sigma: 6.0
+    # points whose features the calibration has not seen (outside the model's support):
+    # profile = a profile mostly outside is not corrected, point = each such point is not
+    # corrected, none = the model everywhere; empty = the calibration's (profile) ['' |
+    # profile | point | none]
+    support_policy: ""
     # |alpha|, |beta| beyond this (rad) get the policy too (the paper trusts the model up to
     # 0.7); 0 = no limit [0 <= a <= pi]
     max_angle: 0.0

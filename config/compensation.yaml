@@ -29,6 +29,11 @@ iabc_compensation:
     # the axis direction); empty = none: a 3-axis cell, or the joint a rotary calibration
     # names
     rotary_axis: ""
+    # points whose features the calibration has not seen (outside the model's support):
+    # profile = a profile mostly outside is not corrected, point = each such point is not
+    # corrected, none = the model everywhere; empty = the calibration's (profile) ['' |
+    # profile | point | none]
+    support_policy: ""
     # calibration directory (written by iabc calibrate / the calibration node); empty = none
     # yet
     calibration: ""

@@ -78,6 +78,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         estimate_time_offset=bool(settings.estimate_time_offset), time_offset_s=float(settings.time_offset_s),
         later_candidates=settings.later_candidates,
         max_carried=None if settings.max_carried is None else int(settings.max_carried),
+        cv_groups=settings.cv_groups, trim_sigma=settings.trim_sigma,
     )
     automl = None
     if settings.dask_scheduler:
@@ -88,7 +89,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             raise CalibrationError("estimate_time_offset needs the encoder track (use synchronise())")
         motion = PointMotion.from_scan(points.scan, points.encoders)
     res = run_iabc(points.x_s, points.z_s, points.tool_position, cfg, progress=progress, cancel=cancel,
-                   automl=automl, positions_at=motion)
+                   automl=automl, positions_at=motion, profile_index=points.scan.profile_index())
 
     def std_he(std):
         std = np.asarray(std, dtype=float)
@@ -103,7 +104,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                                         "kernel1_rmse_m": float(r.kernel1_rmse) * 1e-3,
                                         "time_offset_s": float(r.time_offset_s),
                                         "time_offset_std_s": r.time_offset_std_s,
-                                        "kernel2": r.kernel2},
+                                        "kernel2": r.kernel2, "n_trimmed": int(r.n_trimmed)},
         )
         for r in res.iterations
     ]
@@ -118,6 +119,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
             kind=family or "unknown", name=res.best_model_name or "",
             trained_ranges={n: (float(fr[i, 0]), float(fr[i, 1])) for i, n in enumerate(FEATURE_NAMES)},
             policy=settings.policy, max_angle=settings.max_angle, params=params,
+            support_policy=settings.support_policy,
         )
     src = source or {}
     best = res.iterations[res.best_iteration]
@@ -142,7 +144,8 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                    "preset": settings.preset, "search": settings.search,
                    "later_candidates": settings.later_candidates, "max_carried": settings.max_carried,
                    "seed": settings.seed, "max_points": settings.max_points,
-                   "cv_folds": settings.cv_folds, "stop_reason": res.stop_reason,
+                   "cv_folds": settings.cv_folds, "cv_groups": settings.cv_groups,
+                   "trim_sigma": settings.trim_sigma, "stop_reason": res.stop_reason,
                    "time_offset": {"estimated": bool(res.time_offset_estimated),
                                    "requested": bool(settings.estimate_time_offset),
                                    "initial_s": float(settings.time_offset_s),
@@ -151,7 +154,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                                    "warning": res.time_offset_warning}},
         ),
         error_model=model_info, model=res.error_model, model_table=table,
-        frames=dict(settings.frames),
+        frames=dict(settings.frames), support=res.support if res.error_model is not None else None,
     )
     summary = {
         "final": _he_summary(res.hand_eye, best.std_errors),
@@ -170,6 +173,9 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "time_offset_std_s": res.time_offset_std_s,
         "time_offset_estimated": bool(res.time_offset_estimated),
         "time_offset_warning": res.time_offset_warning,
+        "n_trimmed": int(best.n_trimmed),
+        "support": (None if cal.support is None else
+                    {**cal.support.describe(), "policy": settings.support_policy}),
     }
     return CalibrationOutcome(cal, res, summary)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..calibration.features import FEATURE_NAMES
+from ..calibration.support import DEFAULT_SUPPORT_POLICY, SupportStats, support_stats
 from ..compensation.compensate import compensate_points
 from ..core.types import CellPoints
 
@@ -20,7 +21,9 @@ __all__ = ["compensate_cell_points"]
 def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
                            normals: str | None = None, use_error_model: bool = True,
                            exact_model: bool = False, threads: int = 1,
-                           normal_options: dict | None = None) -> np.ndarray:
+                           normal_options: dict | None = None, support_policy: str | None = None,
+                           stats: SupportStats | None = None,
+                           count_profiles: tuple[int, int] | None = None) -> np.ndarray:
     """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
 
     ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
@@ -31,6 +34,11 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     directory written without a table always uses the model itself).
     ``normal_options``: passed to the normal estimator (the streaming replay gives each window
     the whole scan's statistics this way, :mod:`iabc_ros.app.scanplan`).
+    ``support_policy``: what points outside the model's feature support get (None = the
+    calibration's, :mod:`iabc_ros.calibration.support`); ``stats``: a
+    :class:`~iabc_ros.calibration.support.SupportStats` the counts of this call are added to
+    (only of the profiles ``count_profiles`` [a, b) of ``points`` when given: a window's own
+    profiles, not its context).
     """
     he = calibration.hand_eye_for(traditional)
     table = getattr(calibration, "model_table", None)
@@ -52,6 +60,11 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
         policy = info.policy or "clip"
         max_angle = info.max_angle
     kw = {}
+    support = getattr(calibration, "support", None)
+    if model is not None and support is not None:
+        kw["support"] = support
+        kw["support_policy"] = support_policy or (info.support_policy if info is not None
+                                                  else DEFAULT_SUPPORT_POLICY)
     if normals:
         kw["normals"] = normals
     if normal_options is not None:
@@ -60,4 +73,12 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
                             points.scan.pixel, he, model, z_l=calibration.emitter_z,
                             feature_ranges=ranges, policy=policy, max_angle=max_angle,
                             threads=threads, **kw)
+    if stats is not None and res.support is not None:
+        st = res.support
+        if count_profiles is not None:
+            pi = points.scan.profile_index()
+            sel = (pi >= count_profiles[0]) & (pi < count_profiles[1])
+            st = support_stats(res.support_keep, res.support_inside, ~res.no_normal, pi,
+                               st.policy, sel)
+        stats.add(st)
     return res.P_W

@@ -312,6 +312,22 @@ OPTIONS: tuple[Option, ...] = (
            "what the error model does with features outside its trained range: clip to the "
            "range, zero = no correction there, nan = drop the point", "--policy",
            ("calibrate",), (CAL,), choices=POLICIES, constraints="clip | zero | nan"),
+    Option("cv_groups", "blocks",
+           "Kernel 2's cross-validation folds: blocks (whole blocks of 50 profiles per fold: "
+           "a model is scored on profiles it has not seen, so it cannot win by memorising "
+           "neighbours) or random (points, the paper's KFold)", "--cv-groups", ("calibrate",),
+           (CAL,), choices=("blocks", "random"), constraints="blocks | random"),
+    Option("trim_sigma", 6.0,
+           "drop Kernel-2 training targets more than this many robust sigmas off a quick "
+           "model (spikes, multiple reflections, dust); 0 = keep all", "--trim-sigma",
+           ("calibrate",), (CAL,), check=_non_negative(" (0 = off)"), constraints=">= 0",
+           metavar="K"),
+    Option("support_policy", "",
+           "points whose features the calibration has not seen (outside the model's support): "
+           "profile = a profile mostly outside is not corrected, point = each such point is not "
+           "corrected, none = the model everywhere; empty = the calibration's (profile)",
+           "--support-policy", ("calibrate", *_COMP_CMDS), BOTH,
+           choices=("", "profile", "point", "none"), constraints="'' | profile | point | none"),
     Option("max_angle", 0.0,
            "|alpha|, |beta| beyond this (rad) get the policy too (the paper trusts the model "
            "up to 0.7); 0 = no limit", "--max-angle", ("calibrate",), (CAL,), check=_angle,
@@ -619,6 +635,12 @@ class CalibrationSettings:
     estimate_time_offset: bool = _d("estimate_time_offset")
     policy: str = _d("policy")
     max_angle: float | None = None
+    #: Kernel 2's CV folds ('blocks' of profiles, or 'random' points)
+    cv_groups: str = _d("cv_groups")
+    #: robust trimming of the training targets (robust sigmas; None = off)
+    trim_sigma: float | None = _d("trim_sigma")
+    #: the support policy recorded for compensation ('profile', 'point', 'none')
+    support_policy: str = "profile"
     #: an iteration must lower the sphere RMSE by this fraction for IABC to go on (the
     #: paper stops when the RMSE rises; gains after the first iteration are < 1 % here)
     min_improvement: float = _d("min_improvement")
@@ -650,6 +672,8 @@ class CalibrationSettings:
             time_offset_s=0.0 if math.isnan(off) else off,
             estimate_time_offset=bool(v["estimate_time_offset"]), policy=str(v["policy"]),
             max_angle=float(v["max_angle"]) or None,
+            cv_groups=str(v["cv_groups"]), trim_sigma=float(v["trim_sigma"]) or None,
+            support_policy=str(v["support_policy"]) or "profile",
             min_improvement=float(v["min_improvement"]), tabulate=bool(v["tabulate"]),
             frames={k: str(v[n]) for k, n in _FRAMES})
 
@@ -695,6 +719,8 @@ class CompensationSettings:
     exact_model: bool = option("exact_model").default
     #: None = the library default (organised)
     normals: str | None = None
+    #: None = the calibration's (``iabc_ros.calibration.support``)
+    support_policy: str | None = None
 
     @classmethod
     def from_values(cls, values: Mapping[str, Any]) -> "CompensationSettings":
@@ -702,11 +728,12 @@ class CompensationSettings:
         v = _values(values, names)
         return cls(str(v["calibration"]), str(v["output_topic"]), str(v["workpiece_frame"]),
                    bool(v["use_error_model"]), bool(v["traditional"]),
-                   max(int(v["threads"]), 1), bool(v["exact_model"]), str(v["normals"]) or None)
+                   max(int(v["threads"]), 1), bool(v["exact_model"]), str(v["normals"]) or None,
+                   str(v["support_policy"]) or None)
 
     def compensate_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :func:`iabc_ros.app.compensate.compensate_cell_points`."""
         return dict(traditional=self.traditional, normals=self.normals,
                     use_error_model=self.use_error_model, exact_model=self.exact_model,
-                    threads=self.threads)
+                    threads=self.threads, support_policy=self.support_policy)
 

@@ -65,6 +65,8 @@ __all__ = [
     "AutoMLResult",
     "run_automl",
     "make_folds",
+    "region_groups",
+    "REGION_MAX_POINTS",
     "halving_schedule",
     "SEARCH_MODES",
     "finalists",
@@ -114,6 +116,64 @@ def make_folds(n: int, cv_folds: int = 3, seed: int = 0,
     return [(np.sort(tr).astype(np.int64), np.sort(va).astype(np.int64)) for tr, va in it]
 
 
+#: points of the region holdout's subsample
+REGION_MAX_POINTS = 15_000
+
+
+def region_groups(X: np.ndarray, n_regions: int = 3) -> np.ndarray:
+    """(N,) region label by quantiles of x_s: with ``n_regions`` = 3 the two outer labels
+    are the laser line's ends, the middle one its centre. Each region is one validation fold
+    of :func:`_region_choice`, so a candidate is scored where it has seen no data."""
+    v = np.asarray(X, dtype=np.float64)[:, 0]
+    q = np.quantile(v, np.linspace(0.0, 1.0, n_regions + 1)[1:-1])
+    return np.searchsorted(q, v).astype(np.int64)
+
+
+def _region_choice(leaderboard: list[dict], cands, X, Y, scorer, cv_folds: int, seed: int,
+                   top: int, tolerance: float, threads, check_cancel) -> None:
+    """Score the best ``top`` rows on the region holdout (``region_rmse``, mm) and move the
+    winner under :func:`run_automl`'s rule to the front (in place)."""
+    rows = [r for r in leaderboard if math.isfinite(r["mean_rmse"])][:max(top, 0)]
+    if len(rows) < 2:
+        return
+    n = X.shape[0]
+    sub = np.arange(n)
+    if n > REGION_MAX_POINTS:
+        sub = np.sort(np.random.default_rng(seed + 7).choice(n, REGION_MAX_POINTS, replace=False))
+    lab = region_groups(X[sub])
+    by_name = {c.name: c for c in cands}
+    for row in rows:
+        scores = []
+        for g in np.unique(lab):
+            check_cancel()
+            tr, va = sub[lab != g], sub[lab == g]
+            est = by_name[row["name"]].make()
+            e, _ = _fit_counting_warnings(est, X[tr], Y[tr], threads)
+            if e is not None:
+                scores.append(math.inf)
+                continue
+            try:
+                scores.append(float(scorer(va, np.asarray(est.predict(X[va]), dtype=np.float64))))
+            except Exception:  # noqa: BLE001 - a failed fold scores inf, as in the CV
+                scores.append(math.inf)
+        row["region_rmse"] = float(np.mean(scores)) if all(map(math.isfinite, scores)) else math.inf
+        row["region_fold_rmse"] = scores
+    best_cv = rows[0]["mean_rmse"]
+    ok = [r for r in rows if r["mean_rmse"] <= (1.0 + tolerance) * best_cv
+          and math.isfinite(r["region_rmse"])]
+    if not ok:
+        return
+    win = min(ok, key=lambda r: r["region_rmse"])
+    if win is not leaderboard[0]:
+        win["note"] = ((win["note"] + "; ") if win.get("note") else "") + (
+            f"chosen by the region holdout ({win['region_rmse'] * 1e3:.2f} um against "
+            f"{leaderboard[0]['region_rmse'] * 1e3:.2f} um for the CV's best)")
+        leaderboard.remove(win)
+        leaderboard.insert(0, win)
+        for j, r in enumerate(leaderboard):
+            r["rank"] = j + 1
+
+
 # --------------------------------------------------------------------------------------
 # The competition
 # --------------------------------------------------------------------------------------
@@ -151,6 +211,8 @@ class AutoMLResult:
     search: str = "exhaustive"
     rounds: list = field(default_factory=list)
     finalists: list = field(default_factory=list)
+    #: seconds of the region holdout (0 when off)
+    region_time_s: float = 0.0
 
     @property
     def best(self) -> dict:
@@ -264,7 +326,8 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                min_points: int = 30, search: str = "auto", halving_factor: "int | None" = None,
                halving_min_points: "int | None" = None,
                halving_final: "int | None" = None,
-               halving_final_cv: "bool | None" = None) -> AutoMLResult:
+               halving_final_cv: "bool | None" = None, region_top: int = 0,
+               region_tolerance: float = 0.35) -> AutoMLResult:
     """Run the Kernel-2 competition and refit the winner on all data.
 
     Args:
@@ -314,6 +377,15 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             (True) or refit it at once (False: its leaderboard scores stay those of its last
             subsampled round, noted in the row; the choice is the same either way). None =
             the preset's default (True for 'paper' and lists, False for 'fast').
+        region_top, region_tolerance: the region holdout (:func:`region_groups`): the best
+            ``region_top`` candidates of the CV are also scored on regions of feature space
+            they were not trained on (the thirds of x_s: the line's ends are extrapolated
+            from its middle and the other end), on a seeded subsample of at most
+            :data:`REGION_MAX_POINTS`; among those whose CV score is within
+            ``region_tolerance`` (35 %) of the best, the lowest region score wins. A model
+            that only looks good on the sphere because it uses one feature as a stand-in
+            for another fails there. 0 (the default of this function) = off, the CV alone
+            decides; IABC turns it on (``iabc.IabcConfig.region_top``, 3).
     Returns:
         AutoMLResult (``search``, ``rounds``: per round points, candidates, seconds).
         With halving the leaderboard holds every candidate: the finalists first (scored on
@@ -512,6 +584,15 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         row["rank"] = i + 1
     all_warn: Counter = Counter(warn_total)
 
+    if region_top:
+        check_cancel()
+        t_reg = time.perf_counter()
+        _region_choice(leaderboard, cands, X, Y, scorer, cv_folds, seed, int(region_top),
+                       float(region_tolerance), threads, check_cancel)
+        region_s = time.perf_counter() - t_reg
+    else:
+        region_s = 0.0
+
     # refit the winner on all data (next best if the refit itself fails)
     t_refit = time.perf_counter()
     best_est, best_name = None, None
@@ -544,7 +625,7 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
     return AutoMLResult(best_estimator=best_est, best_name=best_name, leaderboard=leaderboard,
                         total_time_s=time.perf_counter() - t_start, n_points=n,
                         cv_folds=cv_folds, seed=seed, warnings=dict(all_warn), search=search,
-                        rounds=rounds, finalists=finalist_names)
+                        rounds=rounds, finalists=finalist_names, region_time_s=region_s)
 
 
 def _fit_counting_warnings(est, X, Y, threads) -> tuple[Exception | None, Counter]:

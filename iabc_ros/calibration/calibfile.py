@@ -46,7 +46,7 @@ import numpy as np
 import yaml
 
 from .. import __version__
-from ..core.errors import CalibrationFileError
+from ..core.errors import CalibrationError, CalibrationFileError
 from ..core.fsutil import fsync_dir, sha256_file
 from ..core.geometry import (
     euler_xyz_to_matrix,
@@ -59,12 +59,14 @@ from .leaderboard import write_leaderboard_csv
 from .modelfile import load_model as load_model_file
 from .modelfile import save_model
 from .modeltable import ModelTable, TableError
+from .support import FeatureSupport
 
 __all__ = [
     "SCHEMA_VERSION",
     "CALIBRATION_YAML",
     "MODEL_FILE",
     "TABLE_FILE",
+    "SUPPORT_FILE",
     "LEADERBOARD_FILE",
     "IterationRecord",
     "SourceInfo",
@@ -85,6 +87,7 @@ SCHEMA_VERSION = 1
 CALIBRATION_YAML = "calibration.yaml"
 MODEL_FILE = "error_model.skops"
 TABLE_FILE = "error_table.npz"
+SUPPORT_FILE = "feature_support.npz"
 #: TF frames recorded in calibration.yaml (the nodes' base_frame, tool_frame, sensor_frame,
 #: workpiece_frame parameters); files without a ``frames`` section get these.
 #: ``tf_hand_eye``: the hand-eye published under the TF names tool -> sensor — the
@@ -154,6 +157,8 @@ class ErrorModelInfo:
             (None = only the trained ranges apply).
         file, sha256, format: the model file (set by :func:`save_calibration`).
         params: the candidate's JSON-able parameters.
+        support_policy: what compensation does outside the model's feature support
+            (:mod:`iabc_ros.calibration.support`; 'profile' by default).
     """
 
     kind: str
@@ -165,6 +170,7 @@ class ErrorModelInfo:
     sha256: str = ""
     format: str = "skops"
     params: dict = field(default_factory=dict)
+    support_policy: str = "profile"
 
 
 @dataclass
@@ -199,6 +205,9 @@ class Calibration:
     path: "str | None" = None
     #: TF frame names of the cell (``base``, ``tool``, ``sensor``, ``workpiece``)
     frames: dict = field(default_factory=lambda: dict(DEFAULT_FRAMES))
+    #: where the model has data (:class:`iabc_ros.calibration.support.FeatureSupport`), or
+    #: None (a calibration written before the support existed: no check)
+    support: Any = None
     #: loads ``model`` on first use (``load_calibration(load_model="lazy")``), else None
     model_loader: Any = field(default=None, repr=False, compare=False)
 
@@ -357,6 +366,7 @@ def _model_yaml(info: ErrorModelInfo, sha: str) -> dict:
         "trained_ranges": ranges,
         "policy": info.policy,
         "max_angle_rad": None if info.max_angle is None else float(info.max_angle),
+        "support_policy": info.support_policy,
     }
 
 
@@ -423,6 +433,12 @@ def save_calibration(out_dir: "str | os.PathLike", calib: Calibration, model: An
                 tpath = tmp / TABLE_FILE
                 table.save(tpath)
                 model_info["table"] = _table_yaml(table, sha256_file(tpath))
+            if calib.support is not None:
+                spath = tmp / SUPPORT_FILE
+                calib.support.save(spath)
+                model_info["support"] = {"file": SUPPORT_FILE, "sha256": sha256_file(spath),
+                                         "format": "npz (library units: mm, rad)",
+                                         **calib.support.describe()}
         lb_name = None
         if rows is not None:
             write_leaderboard_csv(rows, tmp / LEADERBOARD_FILE, units="m")
@@ -655,6 +671,14 @@ def load_calibration(cal_dir: "str | os.PathLike", load_model: "bool | str" = Tr
                 raise CalibrationFileError(f"model table {d / TABLE_FILE}: its grid does not span "
                                            "the trained ranges of calibration.yaml")
             calib.model_table = table
+    if info is not None and isinstance(em, dict) and isinstance(em.get("support"), dict):
+        sinfo = em["support"]
+        spath = _bound_file(d, str(sinfo.get("file") or ""), str(sinfo.get("sha256") or ""),
+                            "error_model.support.file", "feature support")
+        try:
+            calib.support = FeatureSupport.load(spath)
+        except CalibrationError as e:
+            raise CalibrationFileError(str(e)) from None
     return calib
 
 
@@ -686,6 +710,7 @@ def _parse_model_info(em: Any) -> ErrorModelInfo:
     return ErrorModelInfo(
         kind=em["kind"], name=str(em.get("name") or ""), trained_ranges=ranges,
         policy=str(em.get("policy", "clip")),
+        support_policy=str(em.get("support_policy") or "profile"),
         max_angle=_num(em, "max_angle_rad", optional=True),
         file=em["file"], sha256=em["sha256"].lower(), format="skops",
         params=dict(em.get("params") or {}))

@@ -210,10 +210,31 @@ def fast_candidates() -> list[Candidate]:
     the trend for extrapolation. The higher-capacity residual trees win the sphere CV and
     lose on other surfaces, so they are not offered. The degree-2 candidate with small
     trees is the fallback for small or noisy scans.
+
+    Off the sphere (issue "no harm"; docs/NO_HARM.md): the degree-4 trend uses x_s as a
+    stand-in for α, because on a sphere the two are tied, and on a plate seen head-on it
+    extrapolates a grazing-angle correction (plates 2-4x worse than the hand-eye alone after
+    a short path). It wins random CV folds and loses grouped ones. Measured on the
+    project's realistic field and on a real LJ-V7060 table (sphere-fit RMSE of the
+    validation folds, µm, 100 k points of a 5 × 5 path; 2026-12-19, 2 cores):
+
+    ==========================  ==============  ==============  ==============  ==============
+    candidate                   random (real)   blocks (real)   random (sim.)   blocks (sim.)
+    ==========================  ==============  ==============  ==============  ==============
+    trend4 + trees 300/31       2.74            3.58            2.63            3.04
+    trend2 + trees 300/31       2.74            3.51            2.65            2.97
+    trend2 + trees 100/15       3.57            4.33            2.91            3.37
+    ==========================  ==============  ==============  ==============  ==============
+
+    and on a short 3 × 2 path (blocks): trend4 191.8 µm against trend2 5.6 µm. So the
+    degree-2 trend with the full trees comes first (ties go to the first candidate), the
+    degree-4 one stays in the competition under the grouped folds, and the small one is
+    the fallback for small or noisy scans.
     """
     grid = [
         # (trend degree, max_iter, max_leaf_nodes, learning_rate, l2)
-        (4, 300, 31, 0.1, 0.1),   # the default winner on a full scan
+        (2, 300, 31, 0.1, 0.1),   # the default winner under grouped folds
+        (4, 300, 31, 0.1, 0.1),   # the winner of random folds on a full scan (extrapolates)
         (2, 100, 15, 0.1, 1.0),   # small and smooth: the fallback for small or noisy data
     ]
     out = []

@@ -46,6 +46,7 @@ does not reverse, or δ correlates with the hand-eye) the run proceeds with δ f
 
 from __future__ import annotations
 
+import inspect
 import threading
 import time
 from dataclasses import dataclass, field
@@ -59,6 +60,8 @@ from ..core.types import HandEye
 from .features import feature_ranges, sphere_features_targets
 from .fitting import fit_sphere
 from .kernel1 import Kernel1Result, solve_hand_eye
+from .robust import trim_targets
+from .support import FeatureSupport
 
 __all__ = ["IabcConfig", "IterationRecord", "IabcResult", "run_iabc", "make_sphere_scorer"]
 
@@ -102,6 +105,22 @@ class IabcConfig:
             finalists; the leaderboard of the best iteration keeps every candidate (the
             carried rows first, then the others with their earlier scores and a note).
         max_carried: at most this many finalists are carried (None = all of them).
+        cv_groups: Kernel 2's CV folds: 'blocks' (default: whole blocks of
+            ``cv_block_profiles`` profiles land in one fold, from :func:`run_iabc`'s
+            ``profile_index``; without it, blocks of consecutive points of the same mean
+            size) or 'random' (points; the paper's KFold). Random folds reward a model for
+            memorising what neighbouring points share (a profile's pose jitter, the sphere's
+            x_s-α coupling along a sweep); grouped folds score it on profiles it has not seen.
+        cv_block_profiles: profiles per block.
+        trim_sigma: before Kernel 2, drop training targets more than this many robust
+            sigmas off a quick model (:func:`iabc_ros.calibration.robust.trim_targets`:
+            spikes, multiple reflections, dust); None = keep all. Counted per iteration.
+        region_top: Kernel 2's region holdout (``automl.run_automl``): the best this many
+            candidates of the CV are also scored on thirds of x_s they were not trained on,
+            and among those within 35 % of the best CV score the lowest region score wins;
+            0 = the CV alone.
+        support_bins, support_min_count, support_dilate: the feature support recorded with
+            the model (:class:`iabc_ros.calibration.support.FeatureSupport`).
     """
 
     radius: float
@@ -125,6 +144,13 @@ class IabcConfig:
     velocity_half_window_s: float = 0.002
     later_candidates: str = "auto"
     max_carried: int | None = None
+    cv_groups: str = "blocks"
+    cv_block_profiles: int = 50
+    trim_sigma: float | None = 6.0
+    region_top: int = 3
+    support_bins: int = 12
+    support_min_count: int = 10
+    support_dilate: int = 1
 
 
 @dataclass
@@ -145,6 +171,7 @@ class IterationRecord:
     time_offset_s: float = 0.0          # δ used by this iteration's Kernel 1, s
     time_offset_std_s: float | None = None  # its std error (None = not estimated)
     kernel2: str = ""                   # what Kernel 2 ran ('' for iteration 0)
+    n_trimmed: int = 0                  # training targets dropped by the robust trimming
 
     def as_dict(self) -> dict:
         return {
@@ -163,6 +190,7 @@ class IterationRecord:
             "time_offset_s": float(self.time_offset_s),
             "time_offset_std_s": None if self.time_offset_std_s is None else float(self.time_offset_std_s),
             "kernel2": self.kernel2,
+            "n_trimmed": int(self.n_trimmed),
         }
 
 
@@ -189,6 +217,7 @@ class IabcResult:
         time_offset_std_s: its standard error, s (None when not estimated).
         time_offset_estimated: δ was solved (requested and observable).
         time_offset_warning: why δ was requested but not estimated ('' otherwise).
+        support: the best model's feature support (None without model).
     """
 
     hand_eye: HandEye
@@ -211,6 +240,7 @@ class IabcResult:
     time_offset_std_s: float | None = None
     time_offset_estimated: bool = False
     time_offset_warning: str = ""
+    support: Any = None
 
     @property
     def traditional_hand_eye(self) -> HandEye:
@@ -264,7 +294,8 @@ def _valid_model(result) -> bool:
 def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config: IabcConfig, *,
              progress: ProgressFn | None = None, cancel: threading.Event | None = None,
              automl: Callable | None = None, tool_velocity: np.ndarray | None = None,
-             positions_at: Callable[[float], np.ndarray] | None = None) -> IabcResult:
+             positions_at: Callable[[float], np.ndarray] | None = None,
+             profile_index: np.ndarray | None = None) -> IabcResult:
     """Run IABC on sphere-scan points.
 
     Args:
@@ -283,6 +314,8 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
             profile stamp + δ, mm (``timeoffset.PointMotion``; its ``velocity_at`` method, if
             any, gives the velocities); ``positions_at(config.time_offset_s)`` must equal
             ``tool_position``. Only with ``estimate_time_offset``.
+        profile_index: (N,) profile of each point (``Scan.profile_index()``), for the
+            'blocks' CV folds (``config.cv_groups``).
     Returns:
         :class:`IabcResult`.
     Raises:
@@ -315,11 +348,15 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         raise CalibrationError("IABC: x_s, z_s and tool_position (N, 3) disagree in shape")
     _check_cancel(cancel)
     report("subsample", 0.0, f"{n_in} points")
+    groups = _cv_groups(cfg, n_in, profile_index)
     idx = None
     if n_in > cfg.max_points:
         idx = np.sort(np.random.default_rng(cfg.seed).choice(n_in, size=int(cfg.max_points), replace=False))
         x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
+        groups = None if groups is None else groups[idx]
     n = x_s.shape[0]
+    takes_groups = _accepts(automl, "groups")
+    region_kw = {"region_top": int(cfg.region_top)} if cfg.region_top and _accepts(automl, "region_top") else {}
     k1_opts = dict(radius=cfg.radius, center=cfg.center, residual=cfg.residual, loss=cfg.loss,
                    method=cfg.method, seed=cfg.seed)
 
@@ -383,8 +420,14 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         if valid.size < cfg.min_valid_points:
             raise CalibrationError(
                 f"IABC: only {valid.size} points meet the ideal sphere (need {cfg.min_valid_points})")
+        n_trimmed = 0
+        if cfg.trim_sigma:
+            tr = trim_targets(fs.X[valid], fs.Y[valid], float(cfg.trim_sigma), seed=cfg.seed)
+            valid, n_trimmed = valid[tr.keep], tr.n_trimmed
+            times["trim_s"] = time.perf_counter() - t0 - times["features_s"]
         Xv, Yv = fs.X[valid], fs.Y[valid]
         scorer = make_sphere_scorer(x_s[valid], z_s[valid], p[valid], he_prev, cfg.radius)
+        group_kw = {"groups": groups[valid]} if groups is not None and takes_groups else {}
 
         # 2. Kernel 2
         _check_cancel(cancel)
@@ -398,7 +441,8 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
             # 'auto' is not passed on, so any Kernel-2 callable of the contract above works
             search_kw = {} if cfg.search == "auto" else {"search": cfg.search}
             res = automl(Xv, Yv, scorer, preset=cfg.preset, cv_folds=cfg.cv_folds, seed=cfg.seed,
-                         n_jobs=cfg.workers, progress=automl_progress, cancel=cancel, **search_kw)
+                         n_jobs=cfg.workers, progress=automl_progress, cancel=cancel, **search_kw,
+                         **group_kw, **region_kw)
             kernel2 = f"whole preset ({_n_candidates(cfg.preset, res)} candidates)"
         elif len(carried) == 1:
             from .automl import refit_carried
@@ -412,7 +456,8 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
             # a list of candidates: run_automl cross-validates all of them on all points
             # with the exhaustive folds (= the final round of a halving search)
             res = automl(Xv, Yv, scorer, preset=list(carried), cv_folds=cfg.cv_folds, seed=cfg.seed,
-                         n_jobs=cfg.workers, progress=automl_progress, cancel=cancel)
+                         n_jobs=cfg.workers, progress=automl_progress, cancel=cancel, **group_kw,
+                         **region_kw)
             kernel2 = f"{len(carried)} carried finalists of iteration {k - 1}"
         times["automl_s"] = time.perf_counter() - t0
         if not _valid_model(res):
@@ -455,12 +500,14 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
                                        cv_rmse=cv_rmse, n_train=int(valid.size), times=times,
                                        ill_conditioned=k1.ill_conditioned, reason=k1.reason,
                                        time_offset_s=dt_k, time_offset_std_s=_dt_std(k1),
-                                       kernel2=kernel2))
+                                       kernel2=kernel2, n_trimmed=n_trimmed))
         dt_msg = (f", time offset {dt_k * 1e3:+.4f} ms" if dt_solver is not None else "")
         report("kernel1", it_frac(k, 1.0), f"iteration {k}: RMSE {rmse * 1e3:.2f} um ({name}){dt_msg}")
         if rmse < best["rmse"] * (1.0 - cfg.min_improvement):
             best.update(k=k, rmse=rmse, he=k1.hand_eye, k1=k1, model=model,
-                        ranges=feature_ranges(Xv), leaderboard=lb, name=name, dt=dt_k)
+                        ranges=feature_ranges(Xv), leaderboard=lb, name=name, dt=dt_k,
+                        support=FeatureSupport.from_features(
+                            Xv, cfg.support_bins, cfg.support_min_count, cfg.support_dilate))
             he_prev = k1.hand_eye
             dt_prev, p = dt_k, p_k
         else:
@@ -476,7 +523,8 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         n_points_in=n_in, n_points_used=n, stop_reason=stop_reason,
         time_s=time.perf_counter() - t_start, automl_results=automl_results,
         time_offset_s=float(best["dt"]), time_offset_std_s=_dt_std(best["k1"]),
-        time_offset_estimated=dt_solver is not None, time_offset_warning=dt_warning)
+        time_offset_estimated=dt_solver is not None, time_offset_warning=dt_warning,
+        support=best.get("support"))
 
 
 def _later_candidates_mode(cfg: IabcConfig) -> str:
@@ -602,3 +650,30 @@ def _time_offset_solver(cfg: IabcConfig, n_in: int, idx, p: np.ndarray, tool_vel
                                           rounds=cfg.time_offset_rounds, **extra, **opts)
 
     return solver, ""
+
+
+def _cv_groups(cfg: IabcConfig, n: int, profile_index: np.ndarray | None) -> np.ndarray | None:
+    """(n,) CV group label of every input point for ``cfg.cv_groups`` (None = random folds)."""
+    if cfg.cv_groups == "random":
+        return None
+    if cfg.cv_groups != "blocks":
+        raise CalibrationError(f"IABC: cv_groups must be 'blocks' or 'random', got {cfg.cv_groups!r}")
+    block = max(int(cfg.cv_block_profiles), 1)
+    if profile_index is not None:
+        pi = np.asarray(profile_index, dtype=np.int64).ravel()
+        if pi.shape[0] != n:
+            raise CalibrationError("IABC: profile_index must have one entry per point")
+        return (pi - pi.min()) // block if n else pi
+    # no profiles given: blocks of consecutive points (the points come in profile order) of
+    # ~``block`` profiles of 800 points, and at least 6 blocks per fold
+    per_block = min(block * 800, max(n // (6 * max(int(cfg.cv_folds), 1)), 1))
+    return np.arange(n, dtype=np.int64) // per_block
+
+
+def _accepts(fn: Callable, name: str) -> bool:
+    """``fn`` takes the keyword ``name`` (or ``**kwargs``)."""
+    try:
+        ps = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(q.name == name or q.kind is inspect.Parameter.VAR_KEYWORD for q in ps)

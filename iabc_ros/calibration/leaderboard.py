@@ -18,10 +18,11 @@ if TYPE_CHECKING:  # candidates import scikit-learn; the leaderboard file needs 
 from ..core.fsutil import atomic_write_text
 
 _CSV_COLUMNS = ("rank", "name", "family", "mean_rmse", "std_rmse", "fold_rmse",
-                "mean_regression_rmse", "fit_time_s", "score_time_s", "n_warnings", "note",
+                "region_rmse", "mean_regression_rmse", "fit_time_s", "score_time_s", "n_warnings", "note",
                 "params", "search_round", "n_points_scored")
 
-_LENGTH_COLUMNS = {"mean_rmse", "std_rmse", "fold_rmse", "mean_regression_rmse"}
+#: region_rmse: the region holdout (``automl.region_groups``), empty where not scored
+_LENGTH_COLUMNS = {"mean_rmse", "std_rmse", "fold_rmse", "region_rmse", "mean_regression_rmse"}
 
 
 def write_leaderboard_csv(rows: Iterable[dict], path: "str | os.PathLike", units: str = "m") -> None:
@@ -117,7 +118,7 @@ def read_leaderboard(path: "str | os.PathLike") -> list[dict]:
         d: dict[str, Any] = {"rank": int(_float(r.get("rank")) or 0) if r.get("rank") else 0,
                              "name": r.get("name", ""), "family": r.get("family", "") or "?",
                              "note": r.get("note", ""), "params": r.get("params", "")}
-        for base in ("mean_rmse", "std_rmse", "mean_regression_rmse"):
+        for base in ("mean_rmse", "std_rmse", "region_rmse", "mean_regression_rmse"):
             if f"{base}_m" in r:
                 d[base] = _float(r[f"{base}_m"]) * 1e3
             elif f"{base}_mm" in r:

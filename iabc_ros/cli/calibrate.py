@@ -78,6 +78,11 @@ def _print_calibration_summary(outcome, path: Path) -> None:
     if "std_translation_m" in f:
         print("  std errors (IABC): t = [" + ", ".join(f"{v * 1e6:.3f}" for v in f["std_translation_m"])
               + "] um, angles = [" + ", ".join(f"{v * 1e6:.2f}" for v in f["std_euler_xyz_rad"]) + "] urad")
+    if s.get("support"):
+        sp = s["support"]
+        print(f"  model support: {100 * sp['occupied_fraction']:.0f} % of the {'x'.join(map(str, sp['bins']))} "
+              f"feature cells (x_s, d_SZ, alpha, beta) hold its data; outside it: policy "
+              f"'{sp['policy']}'; {s.get('n_trimmed', 0)} training targets trimmed as outliers")
     if s.get("time_offset_estimated"):
         print(f"  time offset: {s['time_offset_s'] * 1e3:+.4f} ms +- {s['time_offset_std_s'] * 1e6:.2f} us "
               "(estimated; tool position at profile stamp + offset, stored in calibration.yaml)")

@@ -30,6 +30,14 @@ with the model, ``feature_ranges`` (4, 2)) or whose normal could not be estimate
 ``max_angle`` (rad; the paper suggests 0.7) additionally treats |α| or |β| beyond it the same
 way (``clip`` clips the angle to ±max_angle). Counts are returned.
 
+Support policy (no harm off the sphere)
+---------------------------------------
+With ``support`` (:class:`~iabc_ros.calibration.support.FeatureSupport`, recorded at
+calibration) the points whose features the calibration has not seen get ``support_policy``
+(:mod:`iabc_ros.calibration.support`; default ``'profile'``: a profile mostly outside the
+support is not corrected at all). Applied after the prediction, so both the compiled and
+the NumPy path give the same result; counted in ``CompensationResult.support``.
+
 ``error_model=None`` gives the hand-eye-only result (the ``--traditional`` path, used with
 the iteration-0 hand-eye): no normals are estimated.
 """
@@ -46,6 +54,8 @@ from ..core.errors import IabcError
 from ..calibration.features import features_from_normals
 from ..core.geometry import lds_to_workpiece
 from ..calibration.modeltable import ModelTable
+from ..calibration.support import (DEFAULT_SUPPORT_POLICY, FeatureSupport, SupportStats,
+                                   support_keep, support_stats)
 from .normals import laser_emitter_positions, normals_open3d, normals_organised
 from .normals import warm_up_kernels as _warm_normals
 from ..core.parallel import chunk_spans, run_spans
@@ -125,6 +135,7 @@ def warm_up_kernels() -> float:
                    HandEye(), 80.0, table, np.zeros((4, 2)), "clip", 0.7)
     _cjit.forward(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros(3), np.eye(3), np.empty((n, 3)))
     laser_emitter_positions(np.zeros((n, 3)), HandEye())
+    FeatureSupport.from_features(np.zeros((1, 4)), bins=2).contains(np.zeros((n, 4)))
     return time.perf_counter() - t0
 
 
@@ -143,6 +154,9 @@ class CompensationResult:
         normals_W: (N, 3) normals used, or None.
         P_W_ideal: (N, 3) points from the ideal model (before compensation).
         timings: seconds per stage.
+        support: counts under the support policy (None without a support).
+        support_keep, support_inside: (N,) masks of :func:`~iabc_ros.calibration.support.support_keep`
+            (None without a support); no_normal: (N,) points without a normal.
     """
 
     P_W: np.ndarray
@@ -155,6 +169,10 @@ class CompensationResult:
     normals_W: np.ndarray | None = None
     P_W_ideal: np.ndarray | None = None
     timings: dict = field(default_factory=dict)
+    support: SupportStats | None = None
+    support_keep: np.ndarray | None = None
+    support_inside: np.ndarray | None = None
+    no_normal: np.ndarray | None = None
 
 
 def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray,
@@ -163,7 +181,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
                       normals: str = "organised", feature_ranges: np.ndarray | None = None,
                       policy: str = "clip", max_angle: float | None = None,
                       normal_options: dict | None = None, passes: int = 1,
-                      threads: int = 1) -> CompensationResult:
+                      threads: int = 1, support=None,
+                      support_policy: str = DEFAULT_SUPPORT_POLICY) -> CompensationResult:
     """Compensate measured points of any surface (Algorithm 2).
 
     Args:
@@ -187,6 +206,9 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         threads: the organised normals' row spans and, with a tabulated model, the fused
             prediction run in this many threads (the compiled kernels and NumPy release the
             GIL; the result does not depend on it).
+        support: the model's :class:`~iabc_ros.calibration.support.FeatureSupport`, or None
+            (no support check).
+        support_policy: what points outside it get (module docstring).
     Returns:
         :class:`CompensationResult`.
     """
@@ -260,7 +282,21 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
             P[oor] = np.nan
         Xc[no_normal] = np.nan
     n_dropped = int(oor.sum()) if policy == "nan" else 0
+    stats = keep = inside = None
+    if support is not None:
+        t0 = time.perf_counter()
+        # the features as predicted (clipped to the trained ranges and max_angle)
+        keep, inside = support_keep(support, Xc, profile_index, ~no_normal, support_policy)
+        stats = support_stats(keep, inside, ~no_normal, profile_index, support_policy)
+        revert = ~keep
+        if policy == "nan":
+            revert &= ~oor
+        if revert.any():
+            P[revert] = P_ideal[revert]
+            delta[revert] = 0.0
+        timings["support_s"] = time.perf_counter() - t0
     return CompensationResult(P_W=P, features=Xc, delta=delta, n_out_of_range=int(oor.sum()),
                               n_no_normal=int(no_normal.sum()), n_dropped=n_dropped,
                               out_of_range=oor, normals_W=n_W, P_W_ideal=P_ideal,
-                              timings=timings)
+                              timings=timings, support=stats, support_keep=keep,
+                              support_inside=inside, no_normal=no_normal)

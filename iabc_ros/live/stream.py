@@ -500,6 +500,9 @@ class StreamCompensator:
         xyz = starts = n_valid = None
         if self.compensate is not None:
             cp, offsets = self._cell_points(profs)
+            #: the block's own profiles [a, b) among its points' profiles (the rest is
+            #: context): what a compensate callable counts
+            self.own_profiles = (a - lo, b - lo)
             try:
                 pts_mm = np.asarray(self.compensate(cp), dtype=np.float64)
                 xyz, starts, n_valid = scatter_clouds(

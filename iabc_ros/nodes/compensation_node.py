@@ -58,6 +58,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from ..app.compensate import compensate_cell_points
+from ..calibration.support import SupportStats
 from ..app.settings import check_value, node_options
 from ..calibration.calibfile import load_calibration
 from ..compensation.compensate import warm_up_kernels
@@ -128,6 +129,7 @@ class CompensationNode(Node):
         self._lock = threading.RLock()
         self._active: _Active | None = None
         self._load_error: str | None = None
+        self._support = SupportStats()  # since the calibration was loaded
         self.mapper = AxisMapper(self.p["axis_names"])
         ctx = self.p["context_profiles"]
         self.comp = StreamCompensator(
@@ -217,6 +219,8 @@ class CompensationNode(Node):
         """Load a calibration completely (model verified) into a new _Active."""
         p = self.p if params is None else params
         calib = load_calibration(Path(path).expanduser(), load_model="lazy")
+        self._support = SupportStats(policy=str(p.get("support_policy") or "")
+                                     or getattr(calib.error_model, "support_policy", "profile"))
         return _Active(calib, bool(p["use_error_model"]), p["normals"] or None, str(path),
                        bool(p["traditional"]))
 
@@ -271,7 +275,10 @@ class CompensationNode(Node):
         return compensate_cell_points(points, act.calibration, traditional=act.traditional,
                                       normals=act.normals, use_error_model=act.use_model,
                                       exact_model=bool(self.p.get("exact_model", False)),
-                                      threads=max(int(self.p.get("threads", 1) or 1), 1))
+                                      threads=max(int(self.p.get("threads", 1) or 1), 1),
+                                      support_policy=str(self.p.get("support_policy") or "") or None,
+                                      stats=self._support,
+                                      count_profiles=getattr(self.comp, "own_profiles", None))
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         new, reason = changed_parameters(params, self.p, validate_parameter)
@@ -510,6 +517,9 @@ class CompensationNode(Node):
             "last_error": self.comp.last_error or self._last_reject,
             "qos": [s.describe() for s in self._subs],
             "tf": dict(self._tf_state),
+            # points whose features the calibration has not seen, and what the policy did
+            "support": (self._support.as_dict() if act is not None
+                        and getattr(act.calibration, "support", None) is not None else None),
         }
         return st
 

@@ -206,7 +206,9 @@ def test_fast_preset_on_sphere_scan_reduces_rmse_and_is_deterministic(scan):
     assert res.best_name == best["name"] and best["rank"] == 1
     # every fold of the winner: better than 1/5 of the uncompensated RMSE (measured: ~1/12)
     assert max(best["fold_rmse"]) < baseline / 5
-    assert [r["mean_rmse"] for r in res.leaderboard] == sorted(r["mean_rmse"] for r in res.leaderboard)
+    # ranked by the CV, except a winner the region holdout moved to the front
+    lb = res.leaderboard[1:] if "region holdout" in res.leaderboard[0]["note"] else res.leaderboard
+    assert [r["mean_rmse"] for r in lb] == sorted(r["mean_rmse"] for r in lb)
     assert best["mean_regression_rmse"] < 0.004 and best["fit_time_s"] > 0
     pred = res.best_estimator.predict(X)
     assert pred.shape == (n, 2)
@@ -299,7 +301,7 @@ def test_failing_candidates_do_not_crash_the_run(scan):
     ]
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
-        res = run_automl(X, Y, picky_scorer, preset=preset)
+        res = run_automl(X, Y, picky_scorer, preset=preset, region_top=0)  # the CV alone
     assert not [w for w in rec if "Convergence" in w.category.__name__]  # suppressed ...
     lb = {r["name"]: r for r in res.leaderboard}
     assert res.best_name == "ray_poly1" and res.leaderboard[0]["name"] == "ray_poly1"

@@ -224,7 +224,8 @@ def test_later_iterations_compete_only_the_carried_finalists(field_scan):
     s = field_scan
     cands = _cheap_candidates()
     base = dict(radius=10.0, max_iterations=2, max_points=12000, seed=4, preset=cands, search="halving",
-                min_improvement=0.0)
+                min_improvement=0.0, region_top=0, cv_groups="random", trim_sigma=None)
+    # (the carrying of finalists, by the plain CV: the scan where iteration 2 is the best)
     with threadpool_limits(1):
         rec_all, rec_fin = Recorder(), Recorder()
         r_all = run_iabc(s.x_s, s.z_s, s.tool_position, IabcConfig(**base, later_candidates="all"),

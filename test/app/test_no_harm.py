@@ -1,0 +1,67 @@
+"""No harm off the sphere: after a short calibration path (the sphere's crown under only three
+parts of the line, two depths) with a field of a real sensor's character, flat plates seen in
+combinations the sphere never showed are not made worse by the error model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from iabc_ros.app.calibrate import run_calibration
+from iabc_ros.app.compensate import compensate_cell_points
+from iabc_ros.app.settings import CalibrationSettings
+from iabc_ros.calibration.support import SupportStats
+from iabc_ros.core.sync import synchronise
+from iabc_ros.sim.errorfield import RealisticField
+from iabc_ros.sim.freeform import evaluate_freeform, plate_scenario
+from iabc_ros.sim.scenarios import calibration_scenario
+
+
+@pytest.fixture(scope="module")
+def short_calibration():
+    field = RealisticField()
+    scen = calibration_scenario(0, (3, 2), error_field=field)
+    scan, enc, _ = scen.run()
+    out = run_calibration(synchronise(scan, enc),
+                          CalibrationSettings(sphere_radius_mm=float(scen.scene[0].radius)))
+    return out, field
+
+
+@pytest.mark.parametrize("tilt", [(0.0, 0.0), (0.0, 0.6), (0.6, 0.0)])
+def test_plates_are_not_made_worse_after_a_short_path(short_calibration, tilt):
+    out, field = short_calibration
+    cal = out.calibration
+    assert cal.support is not None and out.summary["support"]["occupied_fraction"] < 0.6
+    scen, truth = plate_scenario(*tilt, error_field=field)
+    scan, enc, tr = scen.run()
+    pts = synchronise(scan, enc)
+    p_true = tr["per_point"]["p_w_true"]
+
+    def plate(**kw):
+        st = SupportStats()
+        P = compensate_cell_points(pts, cal, stats=st, **kw)
+        return evaluate_freeform(P, p_true, truth)["faces"]["plate"], st
+
+    trad, _ = plate(traditional=True)
+    iabc, st = plate()
+    # the truth is the simulator's plane; the bar is the hand-eye alone
+    assert iabc["form_um"] <= 1.02 * trad["form_um"] + 0.2
+    assert abs(iabc["offset_um"]) <= abs(trad["offset_um"]) + 1.0
+    # the plate is (mostly) outside what the sphere showed, and that is reported
+    assert st.points > 1000 and st.outside_fraction > 0.5
+    assert st.profiles_uncorrected > 0
+
+
+def test_the_profile_policy_is_what_keeps_the_untilted_plate(short_calibration):
+    """Without the support check the same model moves the head-on plate (its ends are
+    corrected with what the sphere showed at grazing angles); with it the plate stays."""
+    out, field = short_calibration
+    scen, truth = plate_scenario(0.0, 0.0, error_field=field)
+    scan, enc, tr = scen.run()
+    pts = synchronise(scan, enc)
+    p_true = tr["per_point"]["p_w_true"]
+    off = {}
+    for pol in ("none", "profile"):
+        P = compensate_cell_points(pts, out.calibration, support_policy=pol)
+        off[pol] = abs(evaluate_freeform(P, p_true, truth)["faces"]["plate"]["offset_um"])
+    assert off["none"] > off["profile"] + 2.0
