@@ -31,15 +31,16 @@ def kernel1_calibration(seed: int = 5) -> Calibration:
 
 @lru_cache(maxsize=None)
 def quick_iabc_calibration(seed: int = 2, n_points: int = 30_000) -> Calibration:
-    """Iteration 0 (traditional) and one IABC iteration with the fast preset's first
-    candidate, on a 3 x 3 calibration scan with the default error field."""
+    """Iteration 0 (traditional) and one IABC iteration with the fast preset's degree-4
+    candidate (what Kernel 2 chooses on the default field: it wins the CV and the region
+    holdout there), on a 3 x 3 calibration scan with the default error field."""
     scan, enc, _ = calibration_scenario(seed=seed, n_layers=(3, 3)).run()
     pts = synchronise(scan, enc)
     x, z, p = pts.x_s, pts.z_s, pts.tool_position
     k0 = solve_hand_eye(x, z, p, radius=R)
     fs = sphere_features_targets(x, z, p, k0.hand_eye, radius=R, center=np.zeros(3))
     idx = np.random.default_rng(0).choice(len(x), min(n_points, len(x)), replace=False)
-    cand = fast_candidates()[0]
+    cand = next(c for c in fast_candidates() if c.params["trend_degree"] == 4)
     model = cand.make()
     with threadpool_limits(1):  # OpenMP threads only contend on a shared 2-core machine
         model.fit(fs.X[idx], fs.Y[idx])

@@ -104,7 +104,8 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                                         "kernel1_rmse_m": float(r.kernel1_rmse) * 1e-3,
                                         "time_offset_s": float(r.time_offset_s),
                                         "time_offset_std_s": r.time_offset_std_s,
-                                        "kernel2": r.kernel2, "n_trimmed": int(r.n_trimmed)},
+                                        "kernel2": r.kernel2, "n_trimmed": int(r.n_trimmed),
+                                        "rmse_heldout_m": _si(r.rmse_heldout)},
         )
         for r in res.iterations
     ]
@@ -146,6 +147,9 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                    "seed": settings.seed, "max_points": settings.max_points,
                    "cv_folds": settings.cv_folds, "cv_groups": settings.cv_groups,
                    "trim_sigma": settings.trim_sigma, "stop_reason": res.stop_reason,
+                   "rmse_heldout": {"traditional_m": _si(res.rmse_heldout_traditional),
+                                    "final_m": _si(res.rmse_heldout_final)},
+                   "expected_uncertainty": _expected(res),
                    "time_offset": {"estimated": bool(res.time_offset_estimated),
                                    "requested": bool(settings.estimate_time_offset),
                                    "initial_s": float(settings.time_offset_s),
@@ -174,10 +178,34 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "time_offset_estimated": bool(res.time_offset_estimated),
         "time_offset_warning": res.time_offset_warning,
         "n_trimmed": int(best.n_trimmed),
+        # not trained on: the held-out profile blocks, and the winner's grouped CV
+        "rmse_heldout_traditional_m": _si(res.rmse_heldout_traditional),
+        "rmse_heldout_final_m": _si(res.rmse_heldout_final),
+        "expected_uncertainty_m": _expected(res),
         "support": (None if cal.support is None else
                     {**cal.support.describe(), "policy": settings.support_policy}),
     }
     return CalibrationOutcome(cal, res, summary)
+
+
+def _si(mm: float | None) -> float | None:
+    return None if mm is None else float(mm) * 1e-3
+
+
+def _expected(res) -> dict | None:
+    """The compensation uncertainty the calibration expects: the winner's grouped-CV sphere
+    RMSE of points it was not trained on (mean and spread over the folds), metres."""
+    row = next((r for r in res.leaderboard if r.get("name") == res.best_model_name), None)
+    if row is None or not np.isfinite(row.get("mean_rmse", np.nan)):
+        return None
+    # the held-out blocks' RMSE when there are some (the whole compensation, Kernel 1 included),
+    # else the CV's; the spread over the CV folds either way
+    heldout = res.rmse_heldout_final
+    return {"rmse_m": _si(heldout if heldout is not None else row["mean_rmse"]),
+            "source": "held-out profile blocks" if heldout is not None else "grouped CV",
+            "cv_rmse_m": _si(row["mean_rmse"]), "spread_m": _si(row.get("std_rmse") or 0.0),
+            "region_rmse_m": _si(row.get("region_rmse")),
+            "folds": "blocks of profiles" if res.cv_groups == "blocks" else "random points"}
 
 
 def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=None,

@@ -46,6 +46,7 @@ from ..io.bagwrite import PointsBagWriter, XyzCloudEncoder
 from ..io.cloud import scatter_clouds
 from ..io.cloud import warm_up_kernels as _warm_clouds
 from ..live.stream import default_context_profiles
+from ..calibration.support import SupportStats
 from .compensate import compensate_cell_points
 from .distribute import ordered_map, resolve_workers
 from .scanplan import ScanPlan, plan_scan, scan_normal_stats, window_spans
@@ -71,11 +72,13 @@ class ReplayOptions:
     workers: int = 1
     dask_scheduler: str | None = None             # set: the windows / bags go there, not to workers
     spool_dir: str | Path | None = None           # None: beside the output
+    support_policy: str | None = None             # None: the calibration's
 
     def compensate_kwargs(self, traditional: bool | None = None) -> dict:
         t = self.traditional if traditional is None else traditional
         return dict(traditional=t, use_error_model=self.use_error_model,
-                    exact_model=self.exact_model, normals=self.normals)
+                    exact_model=self.exact_model, normals=self.normals,
+                    support_policy=self.support_policy)
 
 
 @dataclass
@@ -89,6 +92,8 @@ class ReplayResult:
     report: Any
     stats: dict | None = None
     times: dict = field(default_factory=dict)
+    #: points outside the model's feature support and what the policy did (None: no support)
+    support: SupportStats | None = None
 
 
 @dataclass
@@ -114,13 +119,15 @@ def _uses_normals(calibration: Any, kwargs: dict) -> bool:
 
 def _window(job: _Job, span: tuple[int, int]):
     """CellPoints of the kept profiles [a, b) with their context, compensated: (points,
-    P (mm), the window's first own profile)."""
+    P (mm), the window's first own profile, the support counts of its own profiles)."""
     a, b = span
     lo, hi = max(0, a - job.context), min(job.plan.n_profiles, b + job.context)
     pts = job.plan.cell_points(lo, hi)
+    st = SupportStats()
     P = compensate_cell_points(pts, job.calibration, threads=job.threads,
-                               normal_options=job.normal_options, **job.kwargs)
-    return pts, P, a - lo
+                               normal_options=job.normal_options, stats=st,
+                               count_profiles=(a - lo, b - lo), **job.kwargs)
+    return pts, P, a - lo, st
 
 
 def _window_clouds(job: _Job, span: tuple[int, int]) -> tuple:
@@ -128,31 +135,39 @@ def _window_clouds(job: _Job, span: tuple[int, int]) -> tuple:
     xyz float32, cloud starts, dense, points) — what ``encode_block`` takes, and what a Dask
     task sends back (a few buffers; a list of thousands of messages costs Dask ~0.25 s of
     serialisation per 250 k-point window, one frame per message)."""
-    pts, P, first = _window(job, span)
+    pts, P, first, st = _window(job, span)
     a, b = span
     sizes = job.plan.height[a:b].astype(np.int64) * job.plan.width[a:b]
     xyz, starts, n_valid = scatter_clouds(P, pts.scan.pixel, pts.scan.offsets,
                                           np.arange(first, first + b - a), sizes)
     return (job.plan.stamp[a:b], job.plan.height[a:b], job.plan.width[a:b], xyz, starts,
-            n_valid == sizes, int(job.plan.offsets[b] - job.plan.offsets[a]))
+            n_valid == sizes, int(job.plan.offsets[b] - job.plan.offsets[a]), st)
 
 
 def _compensate_window(job: _Job, span: tuple[int, int]) -> tuple[list, list, int]:
     """(stamps, serialised output clouds, points) of the kept profiles [a, b) (what a forked
     worker sends back: the parent only writes)."""
-    stamps, heights, widths, xyz, starts, dense, npts = _window_clouds(job, span)
+    stamps, heights, widths, xyz, starts, dense, npts, st = _window_clouds(job, span)
     blobs = XyzCloudEncoder(job.frame_id).encode_block(stamps, heights, widths, xyz, starts,
                                                        dense)
-    return stamps.tolist(), blobs, npts
+    return stamps.tolist(), blobs, npts, st
 
 
-def _points_window(job: _Job, span: tuple[int, int]) -> np.ndarray:
-    """The compensated points of [a, b) (mm) that ``job.box`` selects (all), in order."""
-    pts, P, first = _window(job, span)
+def _points_window(job: _Job, span: tuple[int, int]) -> tuple[np.ndarray, SupportStats]:
+    """The compensated points of [a, b) (mm) that ``job.box`` selects (all), in order, and
+    the support counts of the window's own profiles."""
+    pts, P, first, st = _window(job, span)
     a, b = span
     off = pts.scan.offsets
     P = P[int(off[first]):int(off[first + b - a])]
-    return P if job.box is None else P[job.box(P)]
+    return (P if job.box is None else P[job.box(P)]), st
+
+
+def _support_or_none(calibration: Any, kwargs: dict, counts: SupportStats) -> SupportStats | None:
+    """``counts`` when the run compensated with an error model that has a feature support."""
+    if getattr(calibration, "support", None) is None or not _uses_normals(calibration, kwargs):
+        return None
+    return counts
 
 
 def _prefetch_kernels(normals: bool) -> threading.Thread | None:
@@ -258,6 +273,7 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
         t2, c2 = time.perf_counter(), time.process_time()
         n_out = n_pts = 0
         t_write = 0.0
+        support = SupportStats()
         with PointsBagWriter(out, topic=topic, frame_id=frame_id, storage=storage,
                              overwrite=overwrite) as writer:
             on_dask = bool(opts.dask_scheduler)
@@ -272,6 +288,7 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
                 else:
                     writer.write(r[0], r[1])
                     n, npts = len(r[1]), r[2]
+                support.add(r[-1])
                 t_write += time.perf_counter() - tw
                 n_out += n
                 n_pts += npts
@@ -281,7 +298,7 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
         times["write_s"] = t_write
         times["total_s"] = time.perf_counter() - t0
         return ReplayResult(n_out, plan.n_points, len(spans), plan.summary(), plan.report,
-                            stats, times)
+                            stats, times, _support_or_none(calibration, job.kwargs, support))
     finally:
         if plan is not None:
             plan.spool.close()
@@ -305,12 +322,13 @@ def _progress(progress: Any, stage: str, done: int, plan: ScanPlan, n_pts: int,
 def replay_points(bag: Any, calibration: Any, methods: Sequence[str], *,
                   select: Callable[[np.ndarray], np.ndarray] | None = None,
                   input_kwargs: dict | None = None, options: ReplayOptions | None = None,
-                  progress: Any = None):
+                  progress: Any = None, support: dict | None = None):
     """The bag compensated by each method (``'traditional'`` or anything else = the
     calibration's own), windowed (module docstring), one method after the other:
     yields (method, points (M, 3) mm) with only the points ``select(P) -> mask`` keeps (a
     module-level function or a partial of one: the workers get it too), in scan order —
-    ``iabc verify``'s fits see the arrays the in-memory path gives them."""
+    ``iabc verify``'s fits see the arrays the in-memory path gives them. ``support``: a dict
+    that gets {method: SupportStats} (methods with an error model and a feature support)."""
     opts = options or ReplayOptions()
     times: dict = {}
     first = Path(bag if not isinstance(bag, (list, tuple)) else bag[0])
@@ -330,12 +348,17 @@ def replay_points(bag: Any, calibration: Any, methods: Sequence[str], *,
             parts, n_pts = [], 0
             results = ordered_map(_points_window, job, spans, workers=opts.workers,
                                   dask_scheduler=opts.dask_scheduler)
-            for (a, b), P in zip(spans, results):
+            counts = SupportStats()
+            for (a, b), (P, st) in zip(spans, results):
                 parts.append(P)
+                counts.add(st)
                 n_pts += int(plan.offsets[b] - plan.offsets[a])
                 _progress(progress, "compensate", b, plan, n_pts, t2, f"{m}: ")
             P = np.concatenate(parts) if parts else np.zeros((0, 3))
             del parts
+            found = _support_or_none(calibration, job.kwargs, counts)
+            if support is not None and found is not None:
+                support[m] = found
             yield m, P
     finally:
         if plan is not None:
@@ -481,5 +504,6 @@ def compensate_bags(pairs: Sequence[tuple[Any, Any]], calibration: Any, *,
     for bag, out in pairs:
         r = compensate_bag(bag, calibration, out, options=opts, input_kwargs=input_kwargs,
                            progress=progress, **out_kwargs)
-        res.append((str(out), r.n_clouds, r.summary))
+        res.append((str(out), r.n_clouds, r.summary
+                    + ("" if r.support is None else f"; {r.support.summary()}")))
     return res

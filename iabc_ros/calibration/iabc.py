@@ -119,6 +119,11 @@ class IabcConfig:
             candidates of the CV are also scored on thirds of x_s they were not trained on,
             and among those within 35 % of the best CV score the lowest region score wins;
             0 = the CV alone.
+        holdout_fraction: this fraction of the CV groups (profile blocks; points with
+            random folds) is never trained on: the stop rule compares the sphere RMSE of these
+            held-out points between iterations, and it is reported beside the RMSE of all
+            points (which a model can lower by fitting the scan itself). 0 = the stop rule
+            on all points (the paper's).
         support_bins, support_min_count, support_dilate: the feature support recorded with
             the model (:class:`iabc_ros.calibration.support.FeatureSupport`).
     """
@@ -148,6 +153,7 @@ class IabcConfig:
     cv_block_profiles: int = 50
     trim_sigma: float | None = 6.0
     region_top: int = 3
+    holdout_fraction: float = 0.15
     support_bins: int = 12
     support_min_count: int = 10
     support_dilate: int = 1
@@ -172,6 +178,7 @@ class IterationRecord:
     time_offset_std_s: float | None = None  # its std error (None = not estimated)
     kernel2: str = ""                   # what Kernel 2 ran ('' for iteration 0)
     n_trimmed: int = 0                  # training targets dropped by the robust trimming
+    rmse_heldout: float | None = None   # sphere RMSE of the held-out points (not trained on), mm
 
     def as_dict(self) -> dict:
         return {
@@ -191,6 +198,7 @@ class IterationRecord:
             "time_offset_std_s": None if self.time_offset_std_s is None else float(self.time_offset_std_s),
             "kernel2": self.kernel2,
             "n_trimmed": int(self.n_trimmed),
+            "rmse_heldout_mm": None if self.rmse_heldout is None else float(self.rmse_heldout),
         }
 
 
@@ -218,6 +226,8 @@ class IabcResult:
         time_offset_estimated: δ was solved (requested and observable).
         time_offset_warning: why δ was requested but not estimated ('' otherwise).
         support: the best model's feature support (None without model).
+        rmse_heldout_traditional, rmse_heldout_final: sphere RMSE (mm) of the held-out points
+            (``IabcConfig.holdout_fraction``) at iteration 0 and at the best (None when off).
     """
 
     hand_eye: HandEye
@@ -241,6 +251,9 @@ class IabcResult:
     time_offset_estimated: bool = False
     time_offset_warning: str = ""
     support: Any = None
+    rmse_heldout_traditional: float | None = None
+    rmse_heldout_final: float | None = None
+    cv_groups: str = "blocks"
 
     @property
     def traditional_hand_eye(self) -> HandEye:
@@ -355,6 +368,7 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         x_s, z_s, p = x_s[idx], z_s[idx], p[idx]
         groups = None if groups is None else groups[idx]
     n = x_s.shape[0]
+    held = _holdout(cfg, n, groups)   # (n,) bool: never trained on (None = off)
     takes_groups = _accepts(automl, "groups")
     region_kw = {"region_top": int(cfg.region_top)} if cfg.region_top and _accepts(automl, "region_top") else {}
     k1_opts = dict(radius=cfg.radius, center=cfg.center, residual=cfg.residual, loss=cfg.loss,
@@ -387,10 +401,13 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
     dt_prev = float(k1_0.time_offset_s) if dt_solver is not None else dt_fixed
     t_k1 = time.perf_counter() - t0
     rmse0 = _sphere_rmse(x_s, z_s, p, k1_0.hand_eye, cfg.radius)
+    held0 = None if held is None else _sphere_rmse(x_s[held], z_s[held], p[held], k1_0.hand_eye,
+                                                   cfg.radius)
     rec0 = IterationRecord(0, rmse0, k1_0.rmse, k1_0.hand_eye, k1_0.std_errors,
                            times={"kernel1_s": t_k1, "total_s": time.perf_counter() - t0},
                            ill_conditioned=k1_0.ill_conditioned, reason=k1_0.reason,
-                           time_offset_s=dt_prev, time_offset_std_s=_dt_std(k1_0))
+                           time_offset_s=dt_prev, time_offset_std_s=_dt_std(k1_0),
+                           rmse_heldout=held0)
     records = [rec0]
     dt_msg = (f", time offset {dt_prev * 1e3:+.4f} ms" if dt_solver is not None else "")
     report("kernel1", it_frac(1, 0.0) if max_it else 1.0,
@@ -398,7 +415,7 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
     if dt_warning:
         report("kernel1", it_frac(1, 0.0) if max_it else 1.0, f"warning: {dt_warning}")
 
-    best = {"k": 0, "rmse": rmse0, "he": k1_0.hand_eye, "k1": k1_0, "model": None,
+    best = {"k": 0, "rmse": rmse0, "held": held0, "he": k1_0.hand_eye, "k1": k1_0, "model": None,
             "ranges": None, "leaderboard": [], "name": None, "dt": dt_prev}
     automl_results = []
     full_lb: list[dict] = []   # leaderboard of the last iteration that ran the whole preset
@@ -416,7 +433,7 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         t0 = time.perf_counter()
         fs = sphere_features_targets(x_s, z_s, p, he_prev, radius=cfg.radius, z_l=cfg.z_l)
         times["features_s"] = time.perf_counter() - t0
-        valid = np.flatnonzero(fs.valid)
+        valid = np.flatnonzero(fs.valid if held is None else fs.valid & ~held)
         if valid.size < cfg.min_valid_points:
             raise CalibrationError(
                 f"IABC: only {valid.size} points meet the ideal sphere (need {cfg.min_valid_points})")
@@ -495,24 +512,30 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         times["kernel1_s"] = time.perf_counter() - t0
         # 5. RMSE of the compensated sphere
         rmse = _sphere_rmse(xc, zc, p_k, k1.hand_eye, cfg.radius)
+        rmse_h = None if held is None else _sphere_rmse(xc[held], zc[held], p_k[held], k1.hand_eye,
+                                                        cfg.radius)
         times["total_s"] = time.perf_counter() - t_it
         records.append(IterationRecord(k, rmse, k1.rmse, k1.hand_eye, k1.std_errors, best_model=name,
                                        cv_rmse=cv_rmse, n_train=int(valid.size), times=times,
                                        ill_conditioned=k1.ill_conditioned, reason=k1.reason,
                                        time_offset_s=dt_k, time_offset_std_s=_dt_std(k1),
-                                       kernel2=kernel2, n_trimmed=n_trimmed))
+                                       kernel2=kernel2, n_trimmed=n_trimmed, rmse_heldout=rmse_h))
         dt_msg = (f", time offset {dt_k * 1e3:+.4f} ms" if dt_solver is not None else "")
         report("kernel1", it_frac(k, 1.0), f"iteration {k}: RMSE {rmse * 1e3:.2f} um ({name}){dt_msg}")
-        if rmse < best["rmse"] * (1.0 - cfg.min_improvement):
-            best.update(k=k, rmse=rmse, he=k1.hand_eye, k1=k1, model=model,
+        # the stop rule: on the held-out points when there are any (a model can always
+        # lower the RMSE of the points it was trained on)
+        score, best_score = (rmse, best["rmse"]) if held is None else (rmse_h, best["held"])
+        if score < best_score * (1.0 - cfg.min_improvement):
+            best.update(k=k, rmse=rmse, held=rmse_h, he=k1.hand_eye, k1=k1, model=model,
                         ranges=feature_ranges(Xv), leaderboard=lb, name=name, dt=dt_k,
                         support=FeatureSupport.from_features(
                             Xv, cfg.support_bins, cfg.support_min_count, cfg.support_dilate))
             he_prev = k1.hand_eye
             dt_prev, p = dt_k, p_k
         else:
-            stop_reason = (f"RMSE stopped falling at iteration {k} "
-                           f"({rmse * 1e3:.3f} um vs best {best['rmse'] * 1e3:.3f} um)")
+            what = "RMSE" if held is None else "held-out RMSE"
+            stop_reason = (f"{what} stopped falling at iteration {k} "
+                           f"({score * 1e3:.3f} um vs best {best_score * 1e3:.3f} um)")
             break
     report("done", 1.0, f"best iteration {best['k']}: RMSE {best['rmse'] * 1e3:.2f} um "
                         f"(traditional {rmse0 * 1e3:.2f} um)")
@@ -524,7 +547,8 @@ def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config
         time_s=time.perf_counter() - t_start, automl_results=automl_results,
         time_offset_s=float(best["dt"]), time_offset_std_s=_dt_std(best["k1"]),
         time_offset_estimated=dt_solver is not None, time_offset_warning=dt_warning,
-        support=best.get("support"))
+        support=best.get("support"), rmse_heldout_traditional=held0, cv_groups=cfg.cv_groups,
+        rmse_heldout_final=best["held"])
 
 
 def _later_candidates_mode(cfg: IabcConfig) -> str:
@@ -677,3 +701,21 @@ def _accepts(fn: Callable, name: str) -> bool:
     except (TypeError, ValueError):
         return False
     return any(q.name == name or q.kind is inspect.Parameter.VAR_KEYWORD for q in ps)
+
+
+def _holdout(cfg: IabcConfig, n: int, groups: np.ndarray | None) -> np.ndarray | None:
+    """(n,) bool: the points never trained on — a seeded ``cfg.holdout_fraction`` of the CV
+    groups (whole profile blocks), or of the points with random folds; None when off."""
+    f = float(cfg.holdout_fraction)
+    if not f > 0.0 or n == 0:
+        return None
+    if not f < 0.5:
+        raise CalibrationError(f"IABC: holdout_fraction must be in [0, 0.5), got {f}")
+    rng = np.random.default_rng(cfg.seed + 11)
+    if groups is None:
+        return rng.random(n) < f
+    u = np.unique(groups)
+    if u.size < 10:       # too few blocks to spare some: no held-out set
+        return None
+    pick = rng.choice(u, size=max(1, int(round(f * u.size))), replace=False)
+    return np.isin(groups, pick)

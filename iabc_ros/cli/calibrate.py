@@ -78,6 +78,15 @@ def _print_calibration_summary(outcome, path: Path) -> None:
     if "std_translation_m" in f:
         print("  std errors (IABC): t = [" + ", ".join(f"{v * 1e6:.3f}" for v in f["std_translation_m"])
               + "] um, angles = [" + ", ".join(f"{v * 1e6:.2f}" for v in f["std_euler_xyz_rad"]) + "] urad")
+    if s.get("rmse_heldout_final_m") is not None:
+        print(f"  held-out sphere RMSE (profile blocks not trained on): traditional "
+              f"{s['rmse_heldout_traditional_m'] * 1e6:.2f} um, IABC {s['rmse_heldout_final_m'] * 1e6:.2f} um")
+    if s.get("expected_uncertainty_m"):
+        e = s["expected_uncertainty_m"]
+        print(f"  expected compensation uncertainty: {e['rmse_m'] * 1e6:.2f} um RMS ({e['source']}; "
+              f"spread over the CV folds ({e['folds']}) +-{e['spread_m'] * 1e6:.2f} um)"
+              + (f"; {e['region_rmse_m'] * 1e6:.2f} um where the line's thirds are extrapolated"
+                 if e.get("region_rmse_m") else ""))
     if s.get("support"):
         sp = s["support"]
         print(f"  model support: {100 * sp['occupied_fraction']:.0f} % of the {'x'.join(map(str, sp['bins']))} "

@@ -53,7 +53,8 @@ def replay_options(args: argparse.Namespace, command: str) -> ReplayOptions:
                          exact_model=comp.exact_model, normals=comp.normals, threads=comp.threads,
                          window_points=DEFAULT_WINDOW_POINTS if wp is None else int(wp),
                          workers=int(values["workers"]),
-                         dask_scheduler=str(values["dask_scheduler"]) or None)
+                         dask_scheduler=str(values["dask_scheduler"]) or None,
+                         support_policy=comp.support_policy)
 
 
 @contextmanager

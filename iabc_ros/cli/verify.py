@@ -27,17 +27,19 @@ M = 1000.0  # metres -> mm
 def verify_bag(bag: Path, calibration: Any, spec: ArtifactSpec, *, input_kwargs: dict,
                methods: Sequence[str] = ("traditional", "iabc"), box_mm: Any = None,
                progress: Any = None, exact_model: bool = False, threads: int = 1,
-               options: ReplayOptions | None = None) -> dict:
+               options: ReplayOptions | None = None, support: dict | None = None) -> dict:
     """Fit ``spec`` to the bag compensated by each method; {method: ArtifactResult}.
     ``options``: the replay (windows, workers); None = the default windows, ``exact_model``
-    and ``threads`` as given."""
+    and ``threads`` as given. ``support``: gets {method: SupportStats} (points outside the
+    model's feature support, what the policy did)."""
     opts = options or ReplayOptions(exact_model=exact_model, threads=threads)
     kw = {}
     if box_mm is not None:
         kw = {"box_min": box_mm[:3], "box_max": box_mm[3:]}
     out = {}
     for m, P in replay_points(bag, calibration, methods, select=partial(crop_box, **kw),
-                              input_kwargs=input_kwargs, options=opts, progress=progress):
+                              input_kwargs=input_kwargs, options=opts, progress=progress,
+                              support=support):
         out[m] = verify_points(P, spec, **kw)
         if progress:
             progress("verify", 1.0, f"{bag.name} {m}: {spec.kind} deviation {out[m].deviation_mm * 1000:+.2f} um")
@@ -58,10 +60,11 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
     cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
     methods = ("traditional",) if comp.traditional else ("traditional", "iabc")
     box = [v * M for v in args.box] if args.box else None
+    support: dict = {}
     with sigterm_interrupts():
         res = verify_bag(args.bag, cal, spec, input_kwargs=input_kwargs(args, cal),
                          methods=methods, box_mm=box, progress=progress,
-                         options=_verify_options(args))
+                         options=_verify_options(args), support=support)
     size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height",
                  "plane": "offset"}[spec.kind]
     print(f"{args.bag}: {spec.kind}, " + (f"nominal {size_name} {spec.nominal_mm:.4f} mm"
@@ -76,9 +79,13 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
         rd = _ratio(i.deviation_mm, t.deviation_mm)
         print(f"  IABC / traditional: |deviation| {rd:.3f}, RMSE {i.rmse_mm / t.rmse_mm:.3f}" if rd is not None
               else "  traditional deviation is zero")
+    for m, st in support.items():
+        print(f"  {m}: {st.summary()}")
     if args.json:
         doc = {"bag": str(args.bag), "artifact": {"kind": spec.kind, "nominal_m": spec.nominal_mm / M},
-               "results": {m: _result_si(r) for m, r in res.items()}}
+               "results": {m: {**_result_si(r),
+                               **({"support": support[m].as_dict()} if m in support else {})}
+                           for m, r in res.items()}}
         atomic_write_json(args.json, doc)
     return 0
 

@@ -65,3 +65,30 @@ def test_the_profile_policy_is_what_keeps_the_untilted_plate(short_calibration):
         P = compensate_cell_points(pts, out.calibration, support_policy=pol)
         off[pol] = abs(evaluate_freeform(P, p_true, truth)["faces"]["plate"]["offset_um"])
     assert off["none"] > off["profile"] + 2.0
+
+
+def test_verify_json_and_compensate_report_the_points_outside(short_calibration, tmp_path):
+    """``iabc verify --json`` and ``iabc compensate``'s summary say how much of a scan the
+    calibration has not seen, and what the policy did about it."""
+    import json
+
+    from iabc_ros.calibration.calibfile import save_calibration
+    from iabc_ros.cli.parser import main
+    from iabc_ros.sim.scenarios import write_simulation
+
+    out, field = short_calibration
+    cal_dir = save_calibration(tmp_path / "cal", out.calibration, leaderboard=out.result.leaderboard)
+    scen, truth = plate_scenario(0.0, 0.0, error_field=field, name="plate")
+    write_simulation(tmp_path / "bags", [scen])
+    p0, n0, _ = truth.faces["plate"]
+    plane = [str(v) for v in (*(np.asarray(p0) / 1000.0), *n0)]
+    assert main(["--quiet", "verify", str(tmp_path / "bags" / "plate"), "--calibration", str(cal_dir),
+                 "--artifact", "plane", "--plane", *plane, "--json", str(tmp_path / "v.json")]) == 0
+    sup = json.loads((tmp_path / "v.json").read_text())["results"]["iabc"]["support"]
+    assert sup["policy"] == "profile" and sup["outside_fraction"] > 0.5
+    assert sup["profiles_uncorrected"] > 0 and sup["uncorrected"] <= sup["points"]
+    assert main(["verify", str(tmp_path / "bags" / "plate"), "--calibration", str(cal_dir),
+                 "--artifact", "plane", "--support-policy", "none",
+                 "--json", str(tmp_path / "w.json")]) == 0
+    sup = json.loads((tmp_path / "w.json").read_text())["results"]["iabc"]["support"]
+    assert sup["policy"] == "none" and sup["uncorrected"] == 0

@@ -80,13 +80,16 @@ def test_iabc_beats_traditional_by_more_than_60_percent(field_scan):
     assert r.rmse_traditional == pytest.approx(r.iterations[0].rmse)
     assert r.best_iteration >= 1 and r.error_model is not None
     assert r.rmse_final <= 0.4 * r.rmse_traditional, (r.rmse_final, r.rmse_traditional)
-    assert r.rmse_final == pytest.approx(min(it.rmse for it in r.iterations))
+    assert r.rmse_final == pytest.approx(r.iterations[r.best_iteration].rmse)
+    # the best iteration is the one whose held-out blocks (never trained on) fit best
+    assert r.rmse_heldout_final == pytest.approx(min(it.rmse_heldout for it in r.iterations))
+    assert r.rmse_heldout_final <= 0.4 * r.rmse_heldout_traditional
     assert r.hand_eye is r.iterations[r.best_iteration].hand_eye
     assert r.traditional_hand_eye is r.traditional.hand_eye
     assert r.feature_ranges.shape == (4, 2) and np.all(r.feature_ranges[:, 0] < r.feature_ranges[:, 1])
     assert r.best_model_name in ("hgbm_l2_0", "hgbm_l2_0.1") and r.leaderboard[0]["rank"] == 1
     # the stopping rule: every kept iteration improved, the last one (if early) did not
-    rm = [it.rmse for it in r.iterations]
+    rm = [it.rmse_heldout for it in r.iterations]
     assert all(rm[i] < rm[i - 1] for i in range(1, r.best_iteration + 1))
     assert len(r.iterations) - 1 <= cfg.max_iterations
     # the per-iteration table
@@ -224,7 +227,8 @@ def test_later_iterations_compete_only_the_carried_finalists(field_scan):
     s = field_scan
     cands = _cheap_candidates()
     base = dict(radius=10.0, max_iterations=2, max_points=12000, seed=4, preset=cands, search="halving",
-                min_improvement=0.0, region_top=0, cv_groups="random", trim_sigma=None)
+                min_improvement=0.0, region_top=0, cv_groups="random", trim_sigma=None,
+                holdout_fraction=0.0)
     # (the carrying of finalists, by the plain CV: the scan where iteration 2 is the best)
     with threadpool_limits(1):
         rec_all, rec_fin = Recorder(), Recorder()

@@ -135,6 +135,12 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
     assert st["drops"] == {"outside": 0, "gap": 0, "late": 0, "overload": 0, "stale": 0,
                            "no_calibration": 0}
     assert st["rejected"]["messages"] == 0 and st["errors"] == 0
+    if has_model and load_calibration(cal, load_model=False).support is not None:
+        # the points the calibration has not seen, counted over the published profiles
+        sup = st["support"]
+        assert sup["policy"] == "profile" and sup["profiles"] == len(ref), sup
+        assert 0 < sup["points"] <= sum(int(np.isfinite(c[3][:, 0]).sum()) for c in ref) + 1000
+        assert 0.0 <= sup["outside_fraction"] <= 1.0
     print(f"\n{len(live)} clouds, model {'on' if has_model else 'absent'}: {n_bad} of {n} "
           f"values beyond 2 float32 ulps (max {worst:.3g} m); live run {t_live:.1f} s, "
           f"latency {json.dumps(st['latency'])}")
