@@ -379,6 +379,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="crop to this workpiece-frame box first, metres")
     p.add_argument("--json", type=Path, help="also write the results as JSON here")
+    p.add_argument("--report", type=Path, default=None, metavar="OUT.html",
+                   help="also plot the residuals to the fitted artifact against x_s and alpha, "
+                        "traditional and IABC side by side: a self-contained HTML page, or a PNG "
+                        "when OUT ends in .png (the scan is compensated once more, in memory)")
     _add_window_argument(p)
     add_cli_options(p, "verify", _GROUPS)
     p.set_defaults(func=_handler("iabc_ros.cli.verify", "cmd_verify"))

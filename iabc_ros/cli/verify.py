@@ -12,6 +12,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
+from ..app.inputs import load_cell_points
 from ..app.replay import ReplayOptions, replay_points
 from ..app.settings import CompensationSettings, input_kwargs, values_from_args
 from ..calibration.calibfile import load_calibration
@@ -81,6 +82,8 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
               else "  traditional deviation is zero")
     for m, st in support.items():
         print(f"  {m}: {st.summary()}")
+    if getattr(args, "report", None):
+        _write_report(args, cal, spec, box, res, progress)
     if args.json:
         doc = {"bag": str(args.bag), "artifact": {"kind": spec.kind, "nominal_m": spec.nominal_mm / M},
                "results": {m: {**_result_si(r),
@@ -88,6 +91,25 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
                            for m, r in res.items()}}
         atomic_write_json(args.json, doc)
     return 0
+
+def _write_report(args: argparse.Namespace, cal: Any, spec: ArtifactSpec, box: Any, res: dict,
+                  progress: Any) -> None:
+    """``--report``: the residuals against x_s and alpha (:mod:`iabc_ros.quality.verifyplot`),
+    the scan compensated once more, whole, in memory (the features need the whole scan)."""
+    from ..quality.verifyplot import verification_residuals_of_points, write_verification_report
+
+    opts = _verify_options(args)
+    points, _ = load_cell_points([args.bag], progress=getattr(progress, "bag", None),
+                                 **input_kwargs(args, cal))
+    info = {"bag": str(args.bag), "calibration": str(getattr(cal, "path", None) or "")}
+    vr = verification_residuals_of_points(points, cal, spec, methods=tuple(res), box_mm=box,
+                                          compensate_kwargs=opts.compensate_kwargs(),
+                                          threads=opts.threads, info=info)
+    out = write_verification_report(vr, args.report, results=res)
+    print(f"  residuals against x_s and alpha: {out} (peak-to-peak of the binned medians over x_s: "
+          + ", ".join(f"{m} {r.binned['x_s'].peak_to_peak * 1000:.2f} um" for m, r in vr.methods.items())
+          + ")")
+
 
 def _result_si(r) -> dict:
     return {"size_m": r.size_mm / M, "deviation_m": r.deviation_mm / M, "rmse_m": r.rmse_mm / M,

@@ -18,7 +18,7 @@ from iabc_ros.cli.parser import build_parser
 #: arguments of the subcommands that are not settings of the job but what to run it on
 #: (its input and output paths, the report format) or the dispatch itself
 NOT_SETTINGS = {"bags", "bag", "out", "overwrite", "storage", "json", "png", "box", "artifact", "plane",
-                "command", "quiet", "func",
+                "report", "command", "quiet", "func",
                 # how iabc compensate / verify run on this machine (memory), not what they do
                 "window_points"}
 #: ``iabc coverage``'s own thresholds (quality.coverage.CoverageConfig): they judge a scan,
