@@ -45,8 +45,8 @@ iabc_calibration:
     # preset's default (halving) [auto | exhaustive | halving]
     search: "auto"
     # AutoML candidates of IABC iterations >= 2: all, finalists (those that reached the last
-    # round of iteration 1), auto = the preset's default (finalists for paper, all for fast)
-    # [auto | all | finalists]
+    # round of iteration 1), auto = the preset's default (finalists for both) [auto | all |
+    # finalists]
     later_candidates: "auto"
     # at most this many finalists carried into the later iterations (0 = all) [>= 0]
     max_carried: 0

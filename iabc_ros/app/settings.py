@@ -268,8 +268,8 @@ OPTIONS: tuple[Option, ...] = (
            choices=SEARCH_MODES, constraints="auto | exhaustive | halving"),
     Option("later_candidates", "auto",
            "AutoML candidates of IABC iterations >= 2: all, finalists (those that reached the "
-           "last round of iteration 1), auto = the preset's default (finalists for paper, all "
-           "for fast)", "--later-candidates", ("calibrate",), (CAL,),
+           "last round of iteration 1), auto = the preset's default (finalists for both)",
+           "--later-candidates", ("calibrate",), (CAL,),
            choices=LATER_CANDIDATES,
            constraints="auto | all | finalists"),
     Option("max_carried", 0, "at most this many finalists carried into the later iterations "
@@ -618,7 +618,7 @@ class CalibrationSettings:
     #: Kernel-2 search: 'auto' (the preset's default: halving), 'exhaustive', 'halving'
     search: str = _d("search")
     #: Kernel-2 candidates of IABC iterations >= 2: 'auto' (the preset's default: 'finalists'
-    #: for paper, 'all' for fast), 'all', 'finalists' (``iabc.IabcConfig.later_candidates``)
+    #: for both), 'all', 'finalists' (``iabc.IabcConfig.later_candidates``)
     later_candidates: str = _d("later_candidates")
     #: at most this many finalists carried into the later iterations (None = all)
     max_carried: int | None = None

@@ -665,8 +665,10 @@ LATER_CANDIDATES_MODES = ("auto", "all", "finalists")
 #: ... per preset name ('all' for a candidate list). 'paper': its 108-candidate halving
 #: search costs ~300-400 s per iteration on 2 cores and its later iterations only confirm
 #: (or swap near-ties among) the finalists of iteration 1, whose features move by
-#: micrometres; 'fast' has two candidates and refits its single finalist at once anyway.
-LATER_CANDIDATES_DEFAULT = {"paper": "finalists", "fast": "all"}
+#: micrometres; 'fast': its single finalist is refit without a new search or region
+#: holdout (the search and the holdout cost ~15 s per iteration on 184 k points and chose
+#: the same model or a near-tie).
+LATER_CANDIDATES_DEFAULT = {"paper": "finalists", "fast": "finalists"}
 
 
 def finalists(result, max_n: "int | None" = None) -> list[str]:

@@ -100,7 +100,7 @@ class IabcConfig:
             the candidates of its last search round, best first, at most ``max_carried`` —
             cross-validated on all points with the exhaustive folds; a single one is refit
             without CV) or 'auto' (``automl.LATER_CANDIDATES_DEFAULT``: 'finalists' for
-            'paper', 'all' for 'fast'). Between iterations the features move by
+            both presets). Between iterations the features move by
             micrometres, so the later searches of the whole grid only re-rank the same
             finalists; the leaderboard of the best iteration keeps every candidate (the
             carried rows first, then the others with their earlier scores and a note).

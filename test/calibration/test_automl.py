@@ -539,7 +539,7 @@ def test_refit_carried_is_a_competition_of_one(scan):
     assert prev["note"] == "old note"                       # the caller's row is not modified
     np.testing.assert_array_equal(res.best_estimator.predict(X[:100]), cand.make().fit(X, Y).predict(X[:100]))
     assert [r["round"] for r in res.rounds] == ["refit"]
-    assert automl.LATER_CANDIDATES_DEFAULT == {"paper": "finalists", "fast": "all"}
+    assert automl.LATER_CANDIDATES_DEFAULT == {"paper": "finalists", "fast": "finalists"}
 
 
 def test_declared_structural_duplicates_are_not_fitted_by_halving(scan):

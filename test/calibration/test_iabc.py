@@ -285,8 +285,8 @@ def test_later_candidates_defaults():
     from iabc_ros.calibration.iabc import _later_candidates_mode
 
     assert _later_candidates_mode(IabcConfig(radius=1.0, preset="paper")) == "finalists"
-    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="fast")) == "all"
-    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="fast", later_candidates="finalists")) == "finalists"
+    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="fast")) == "finalists"
+    assert _later_candidates_mode(IabcConfig(radius=1.0, preset="fast", later_candidates="all")) == "all"
     # a Kernel-2 stand-in whose names are not the preset's gets the whole preset again
     stand_in = StandIn()
     s = calibration_scan(HE_A, seed=3, field=DefaultField(seed=1), noise=0.0015, n_profiles=12)
