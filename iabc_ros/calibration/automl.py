@@ -117,7 +117,7 @@ def make_folds(n: int, cv_folds: int = 3, seed: int = 0,
 
 
 #: points of the region holdout's subsample
-REGION_MAX_POINTS = 15_000
+REGION_MAX_POINTS = 8_000
 
 
 def region_groups(X: np.ndarray, n_regions: int = 3) -> np.ndarray:
@@ -134,6 +134,8 @@ def _region_choice(leaderboard: list[dict], cands, X, Y, scorer, cv_folds: int, 
     """Score the best ``top`` rows on the region holdout (``region_rmse``, mm) and move the
     winner under :func:`run_automl`'s rule to the front (in place)."""
     rows = [r for r in leaderboard if math.isfinite(r["mean_rmse"])][:max(top, 0)]
+    # only those that can win (within the tolerance of the CV's best) are scored
+    rows = [r for r in rows if r["mean_rmse"] <= (1.0 + tolerance) * rows[0]["mean_rmse"]] if rows else []
     if len(rows) < 2:
         return
     n = X.shape[0]
@@ -165,6 +167,7 @@ def _region_choice(leaderboard: list[dict], cands, X, Y, scorer, cv_folds: int, 
         return
     win = min(ok, key=lambda r: r["region_rmse"])
     if win is not leaderboard[0]:
+        win["region_choice"] = True
         win["note"] = ((win["note"] + "; ") if win.get("note") else "") + (
             f"chosen by the region holdout ({win['region_rmse'] * 1e3:.2f} um against "
             f"{leaderboard[0]['region_rmse'] * 1e3:.2f} um for the CV's best)")
@@ -590,6 +593,11 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         _region_choice(leaderboard, cands, X, Y, scorer, cv_folds, seed, int(region_top),
                        float(region_tolerance), threads, check_cancel)
         region_s = time.perf_counter() - t_reg
+        if leaderboard[0].get("region_choice") and leaderboard[0]["name"] not in finalist_names[:1]:
+            # what later IABC iterations carry: the winner first
+            # (as many as before: a single finalist stays single)
+            w = leaderboard[0]["name"]
+            finalist_names = ([w] + [f for f in finalist_names if f != w])[:max(len(finalist_names), 1)]
     else:
         region_s = 0.0
 

@@ -46,6 +46,7 @@ does not reverse, or δ correlates with the hand-eye) the run proceeds with δ f
 
 from __future__ import annotations
 
+import functools
 import inspect
 import threading
 import time
@@ -53,6 +54,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..core.errors import CalibrationError, Cancelled
 from ..core.geometry import lds_to_workpiece
@@ -124,6 +126,10 @@ class IabcConfig:
             held-out points between iterations, and it is reported beside the RMSE of all
             points (which a model can lower by fitting the scan itself). 0 = the stop rule
             on all points (the paper's).
+        fit_threads: OpenMP / BLAS threads of the fits in this process (threadpoolctl; None =
+            the libraries' default). 1 by default: on a 2-core machine a HistGradientBoosting
+            fit of the fast preset took 0.12 s with one thread and 0.86 s with two (5 k
+            points; 0.50 against 1.33 s on 150 k), OpenMP's threads spinning against each other.
         support_bins, support_min_count, support_dilate: the feature support recorded with
             the model (:class:`iabc_ros.calibration.support.FeatureSupport`).
     """
@@ -154,6 +160,7 @@ class IabcConfig:
     trim_sigma: float | None = 6.0
     region_top: int = 3
     holdout_fraction: float = 0.15
+    fit_threads: int | None = 1
     support_bins: int = 12
     support_min_count: int = 10
     support_dilate: int = 1
@@ -304,7 +311,7 @@ def _valid_model(result) -> bool:
     return getattr(result, "best_estimator", None) is not None and hasattr(result.best_estimator, "predict")
 
 
-def run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config: IabcConfig, *,
+def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, config: IabcConfig, *,
              progress: ProgressFn | None = None, cancel: threading.Event | None = None,
              automl: Callable | None = None, tool_velocity: np.ndarray | None = None,
              positions_at: Callable[[float], np.ndarray] | None = None,
@@ -719,3 +726,13 @@ def _holdout(cfg: IabcConfig, n: int, groups: np.ndarray | None) -> np.ndarray |
         return None
     pick = rng.choice(u, size=max(1, int(round(f * u.size))), replace=False)
     return np.isin(groups, pick)
+
+
+@functools.wraps(_run_iabc)
+def run_iabc(*args: Any, **kwargs: Any) -> IabcResult:
+    cfg = kwargs.get("config", args[3] if len(args) > 3 else None)
+    threads = getattr(cfg, "fit_threads", None)
+    if threads is None:
+        return _run_iabc(*args, **kwargs)
+    with threadpool_limits(int(threads)):
+        return _run_iabc(*args, **kwargs)

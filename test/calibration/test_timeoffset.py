@@ -368,7 +368,8 @@ def test_iabc_without_a_time_offset_estimating_it_costs_no_accuracy():
     assert est.time_offset_estimated and abs(est.time_offset_s) < 0.1 * MS
     assert est.rmse_final <= 1.05 * ref.rmse_final
     for (dev, rms), (dev0, rms0) in zip(verification(est, 0.0), verification(ref, 0.0)):
-        assert abs(dev) <= 1.05 * abs(dev0) and rms <= 1.05 * rms0
+        # within 5 % or 0.2 µm (a tenth of the simulated noise)
+        assert abs(dev) <= 1.05 * abs(dev0) + 2e-4 and rms <= 1.05 * rms0 + 2e-4
 
 
 def test_iabc_unidirectional_reports_not_observable_and_proceeds():
