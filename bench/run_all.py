@@ -199,7 +199,7 @@ def run_child(args: list[str], timeout: float) -> dict:
 
 def section_kernel1(a, tmp: str, results: dict) -> None:
     header("kernel1")
-    layers = (2, 2) if a.quick else None  # None = the bundled 5x5 scan (~245 k points)
+    layers = (2, 2) if a.quick else None  # None = calibration_scenario's 5x5 scan (~245 k points)
     t0 = time.perf_counter()
     pts = calibration_points(layers, seed=0)
     t_sim = time.perf_counter() - t0
