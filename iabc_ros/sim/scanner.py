@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -58,11 +58,16 @@ __all__ = [
     "incidence_features",
     "cast_rays",
     "simulate_scan",
+    "ScenePose",
     "DEFAULT_EPOCH_NS",
 ]
 
 #: 2023-11-14T22:13:20Z — a realistic ROS time
 DEFAULT_EPOCH_NS = 1_700_000_000_000_000_000
+
+#: a moving scene's rigid pose: (P,) seconds from the recording's start -> (R (P, 3, 3),
+#: a (3,) or (P, 3)), the scene's points at those times being ``a + R p`` (mm, W)
+ScenePose = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass
@@ -195,14 +200,20 @@ def _clock_stamps(t_start_ns: int, period_ns: float, phase_ns: float, windows_ns
 
 
 def simulate_scan(scene: Artifact | Sequence[Artifact], path: Trajectory,
-                  config: SimConfig | None = None, chunk_rays: int = 1_000_000) -> tuple[Scan, EncoderTrack, dict[str, Any]]:
+                  config: SimConfig | None = None, chunk_rays: int = 1_000_000,
+                  scene_pose: ScenePose | None = None) -> tuple[Scan, EncoderTrack, dict[str, Any]]:
     """Simulate one scan of ``scene`` along ``path``.
 
     Args:
-        scene: an artifact or a list of artifacts (mm, W).
+        scene: an artifact or a list of artifacts (mm, W; with ``scene_pose``, in the
+            scene's own frame).
         path: the tool trajectory.
         config: sensor / clocks / truth; default ``SimConfig()``.
         chunk_rays: rays processed at once (memory bound).
+        scene_pose: the scene moving during the scan (:data:`ScenePose`, e.g. a turning
+            table): each profile's rays are cast against the scene at its pose at the
+            exposure (the rays are taken into the scene's frame, the normals back into W);
+            None = the scene stands still as given.
 
     Returns:
         (scan, encoders, truth). ``truth`` (mm, rad, in memory) holds: 'hand_eye' (HandEye),
@@ -251,6 +262,10 @@ def simulate_scan(scene: Artifact | Sequence[Artifact], path: Trajectory,
     P = exp_ns.shape[0]
     tool = path.position((exp_ns - t0_ns) * 1e-9) if P else np.zeros((0, 3))
     O_W = tool + t_TS + R @ L_S  # (P, 3) emission point per profile
+    R_scene = None
+    if scene_pose is not None and P:
+        R_scene, a_scene = scene_pose((exp_ns - t0_ns) * 1e-9)
+        O_W = np.einsum("pji,pj->pi", R_scene, O_W - a_scene)  # into the scene: R_pᵀ (O − a)
 
     # ---- ray casting, chunked by profiles
     per_chunk = max(1, chunk_rays // npx)
@@ -266,7 +281,10 @@ def simulate_scan(scene: Artifact | Sequence[Artifact], path: Trajectory,
     for p0 in range(0, P, per_chunk):
         p1 = min(P, p0 + per_chunk)
         O = np.repeat(O_W[p0:p1], npx, axis=0)
-        D = np.tile(D_W, (p1 - p0, 1))
+        if R_scene is None:
+            D = np.tile(D_W, (p1 - p0, 1))
+        else:
+            D = np.einsum("kj,pji->pki", D_W, R_scene[p0:p1]).reshape(-1, 3)  # R_pᵀ D
         t, n_w, which = cast_rays(arts, O, D)
         hit = np.isfinite(t)
         counts["hits"] += int(hit.sum())
@@ -280,6 +298,8 @@ def simulate_scan(scene: Artifact | Sequence[Artifact], path: Trajectory,
         rng_ok = (zs_t >= z_lo) & (zs_t <= z_hi)
         counts["in_range"] += int(rng_ok.sum())
         xs_t, zs_t, pix, prof, n_w, which, t = (a[rng_ok] for a in (xs_t, zs_t, pix, prof, n_w, which, t))
+        if R_scene is not None:
+            n_w = np.einsum("nij,nj->ni", R_scene[prof], n_w)  # back out of the scene into W
         n_s = n_w @ R
         dsz, alpha, beta, inc = incidence_features(xs_t, zs_t, n_s, cfg.z_L)
         # dropouts

@@ -14,11 +14,11 @@ sweeps planned, as an operator would, from a rough guess of the axis), turns bet
 stations while the tool waits, and finally turns at constant speed under a resting tool, so
 that the turn itself sweeps the sphere through the laser plane (the scan while turning).
 
-Sensor: :func:`simulate_turntable` is the scanner of :func:`iabc_ros.sim.scanner.simulate_scan`
-(same clocks, random streams, error field, noise, dropouts and spikes, in the same order)
-with one change: each profile's rays are cast against the scene moved by the table angle at
-its exposure (the rays are taken into W, the normals back into B). With the table at θ ≡ 0
-and a = 0 it returns exactly what ``simulate_scan`` returns. The rotary joint is sampled on
+Sensor: :func:`simulate_turntable` runs :func:`iabc_ros.sim.scanner.simulate_scan` (its
+clocks, random streams, error field, noise, dropouts and spikes) with the table as the
+scene's pose (``scene_pose``): each profile's rays are cast against the scene moved by the
+table angle at its exposure (the rays are taken into W, the normals back into B). With the
+table at θ ≡ 0 and a = 0 it returns exactly what ``simulate_scan`` returns. The rotary joint is sampled on
 the encoders' clock and written into the same JointState messages (:func:`write_rotary_bag`).
 Lengths mm, angles rad, stamps int64 ns.
 """
@@ -49,7 +49,7 @@ from ..plan.paths import (
     nominal_hand_eye,
 )
 from .errorfield import DefaultField, ErrorField
-from .scanner import SimConfig, cast_rays, incidence_features, pixel_directions
+from .scanner import SimConfig, simulate_scan
 from .scene import Artifact, Sphere
 
 __all__ = ["TableMotion", "RotaryScenario", "rotary_scenario", "simulate_turntable",
@@ -142,21 +142,6 @@ class TableMotion:
 
 
 # =========================================================================== the scanner
-def _clock_stamps(t_start_ns: int, period_ns: float, phase_ns: float,
-                  windows_ns: list[tuple[int, int]]) -> np.ndarray:
-    """int64 stamps t_start + phase + k·period inside any [a, b) window (the scanner's clock)."""
-    out = []
-    for a, b in windows_ns:
-        k0 = math.ceil((a - t_start_ns - phase_ns) / period_ns)
-        k1 = math.ceil((b - t_start_ns - phase_ns) / period_ns)
-        if k1 > k0:
-            k = np.arange(k0, k1, dtype=np.float64)
-            out.append(t_start_ns + np.round(phase_ns + k * period_ns).astype(np.int64))
-    if not out:
-        return np.zeros(0, dtype=np.int64)
-    return np.unique(np.concatenate(out))
-
-
 def simulate_turntable(scene: Sequence[Artifact], path: Trajectory, motion: TableMotion,
                        table: RotaryAxis, config: SimConfig | None = None,
                        chunk_rays: int = 1_000_000) -> tuple[Scan, EncoderTrack, np.ndarray, dict]:
@@ -173,136 +158,23 @@ def simulate_turntable(scene: Sequence[Artifact], path: Trajectory, motion: Tabl
         'p_w_true' are the true points in B, as there) plus 'table' (RotaryAxis),
         per-profile 'theta' and per-point 'p_workpiece_true' (the true points in W).
     """
-    cfg = config if config is not None else SimConfig()
-    arts = list(scene)
-    if not arts:
-        raise SimulationError("empty scene")
-    ss = np.random.SeedSequence([0x51AB, int(cfg.seed)])
-    rng_clock, rng_enc, rng_drop, rng_noise, rng_spike = (np.random.default_rng(s) for s in ss.spawn(5))
-    he = cfg.hand_eye
-    R = he.rotation
-    t_TS = he.translation
-    L_S = np.array([0.0, 0.0, cfg.z_L])
-    d_S = pixel_directions(cfg.n_pixels, cfg.z_L, cfg.half_width_ref)
-    D_B = d_S @ R.T
-    npx = d_S.shape[0]
-    if cfg.profile_rate_hz <= 0 or cfg.encoder_rate_hz <= 0:
-        raise SimulationError("rates must be positive")
-    if cfg.n_pixels < 1 or cfg.noise_mm < 0 or cfg.noise_x_mm < 0 or not cfg.z_range[0] < cfg.z_range[1]:
-        raise SimulationError("bad sensor settings (n_pixels >= 1, noise >= 0, z_range low < high)")
-    # ---- clocks (as the scanner's)
-    t0_ns = int(cfg.epoch_ns) + int(rng_clock.integers(0, 10**9))
-    dur_ns = int(round(path.duration * 1e9))
-    windows = path.record_windows(cfg.record_transitions)
-    win_ns = [(t0_ns + int(round(a * 1e9)), t0_ns + int(round(b * 1e9))) for a, b in windows]
-    p_period = 1e9 / cfg.profile_rate_hz
-    e_period = 1e9 / cfg.encoder_rate_hz
-    exp_ns = _clock_stamps(t0_ns, p_period, float(rng_clock.uniform(0, p_period)), win_ns)
-    enc_ns = _clock_stamps(t0_ns, e_period, float(rng_clock.uniform(0, e_period)),
-                           [(t0_ns, t0_ns + dur_ns + 1)])
-    if cfg.encoder_jitter_s > 0 and enc_ns.size:
-        j = rng_enc.normal(0.0, cfg.encoder_jitter_s * 1e9, enc_ns.size)
-        j = np.clip(j, -0.45 * e_period, 0.45 * e_period)
-        enc_ns = enc_ns + np.round(j).astype(np.int64)
-    enc_pos = path.position((enc_ns - t0_ns) * 1e-9)
-    if cfg.encoder_noise_mm > 0:
-        enc_pos = enc_pos + rng_enc.normal(0.0, cfg.encoder_noise_mm, enc_pos.shape)
-    encoders = EncoderTrack(enc_ns, enc_pos)
-    enc_theta = motion.angle((enc_ns - t0_ns) * 1e-9)
+    def table_pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # P_B = a + Rot(u, θ(t)) P_W
+        return axis_rotation(table.direction, motion.angle(t)), table.origin
 
+    scan, encoders, base = simulate_scan(list(scene), path, config, chunk_rays, scene_pose=table_pose)
+    t0_ns = base["start_ns"]
+    exp_ns = base["per_profile"]["exposure_ns"]
     P = exp_ns.shape[0]
-    tool = path.position((exp_ns - t0_ns) * 1e-9) if P else np.zeros((0, 3))
+    enc_theta = motion.angle((encoders.stamp_ns - t0_ns) * 1e-9)
     theta_p = motion.angle((exp_ns - t0_ns) * 1e-9) if P else np.zeros(0)
-    Rp = axis_rotation(table.direction, theta_p) if P else np.zeros((0, 3, 3))
-    O_B = tool + t_TS + R @ L_S
-    O_W = np.einsum("pji,pj->pi", Rp, O_B - table.origin)       # R_pᵀ (O − a)
-
-    per_chunk = max(1, chunk_rays // npx)
-    keep_prof: list[np.ndarray] = []
-    keep_pix: list[np.ndarray] = []
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "x_s", "z_s", "x_s_true", "z_s_true", "dsz", "alpha", "beta", "incidence", "dx", "dz",
-        "spike", "artifact")}
-    counts = {"profiles": int(P), "rays": int(P * npx), "hits": 0, "in_range": 0,
-              "dropped_incidence": 0, "spikes": 0, "spikes_out_of_range": 0, "points": 0}
-    z_lo, z_hi = cfg.z_range
-    th_s, th_f = math.radians(cfg.dropout_start_deg), math.radians(cfg.dropout_full_deg)
-    for p0 in range(0, P, per_chunk):
-        p1 = min(P, p0 + per_chunk)
-        O = np.repeat(O_W[p0:p1], npx, axis=0)
-        D = np.einsum("kj,pji->pki", D_B, Rp[p0:p1]).reshape(-1, 3)   # R_pᵀ D per profile
-        t, n_w, which = cast_rays(arts, O, D)
-        hit = np.isfinite(t)
-        counts["hits"] += int(hit.sum())
-        pix = np.tile(np.arange(npx, dtype=np.int32), p1 - p0)
-        prof = np.repeat(np.arange(p0, p1, dtype=np.int64), npx)
-        t = t[hit]
-        pix, prof, n_w, which = pix[hit], prof[hit], n_w[hit], which[hit]
-        xs_t = t * d_S[pix, 0]
-        zs_t = cfg.z_L + t * d_S[pix, 2]
-        rng_ok = (zs_t >= z_lo) & (zs_t <= z_hi)
-        counts["in_range"] += int(rng_ok.sum())
-        xs_t, zs_t, pix, prof, n_w, which, t = (a[rng_ok] for a in (xs_t, zs_t, pix, prof, n_w, which, t))
-        n_b = np.einsum("nij,nj->ni", Rp[prof], n_w)                   # back into B
-        n_s = n_b @ R
-        dsz, alpha, beta, inc = incidence_features(xs_t, zs_t, n_s, cfg.z_L)
-        frac = np.clip((inc - th_s) / max(th_f - th_s, 1e-12), 0.0, 1.0)
-        p_drop = np.where(inc >= th_f, 1.0, cfg.dropout_base + (1 - cfg.dropout_base) * frac ** 2)
-        keep = rng_drop.random(inc.shape[0]) >= p_drop
-        counts["dropped_incidence"] += int((~keep).sum())
-        xs_t, zs_t, pix, prof, which, dsz, alpha, beta, inc = (
-            a[keep] for a in (xs_t, zs_t, pix, prof, which, dsz, alpha, beta, inc))
-        dx, dz = cfg.error_field.delta(xs_t, dsz, alpha, beta)
-        xs_m = xs_t - dx
-        zs_m = zs_t - dz
-        k = xs_m.shape[0]
-        if cfg.noise_mm > 0:
-            zs_m = zs_m + rng_noise.normal(0.0, cfg.noise_mm, k)
-        if cfg.noise_x_mm > 0:
-            xs_m = xs_m + rng_noise.normal(0.0, cfg.noise_x_mm, k)
-        spike = np.zeros(k, dtype=bool)
-        if cfg.spike_fraction > 0:
-            spike = rng_spike.random(k) < cfg.spike_fraction
-            ns = int(spike.sum())
-            if ns:
-                amp = rng_spike.uniform(cfg.spike_range_mm[0], cfg.spike_range_mm[1], ns)
-                amp *= rng_spike.choice([-1.0, 1.0], ns)
-                xs_m[spike] += amp * d_S[pix[spike], 0]
-                zs_m[spike] += amp * d_S[pix[spike], 2]
-            counts["spikes"] += ns
-        ok = (zs_m >= z_lo) & (zs_m <= z_hi)
-        counts["spikes_out_of_range"] += int((~ok & spike).sum())
-        for name, arr in (("x_s", xs_m), ("z_s", zs_m), ("x_s_true", xs_t), ("z_s_true", zs_t),
-                          ("dsz", dsz), ("alpha", alpha), ("beta", beta), ("incidence", inc),
-                          ("dx", dx), ("dz", dz), ("spike", spike), ("artifact", which)):
-            cols[name].append(arr[ok])
-        keep_prof.append(prof[ok])
-        keep_pix.append(pix[ok])
-
-    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cols.items()}
-    prof = np.concatenate(keep_prof) if keep_prof else np.zeros(0, np.int64)
-    pix = np.concatenate(keep_pix) if keep_pix else np.zeros(0, np.int32)
-    counts["points"] = int(prof.shape[0])
-    offsets = np.zeros(P + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(np.bincount(prof, minlength=P)) if P else []
-    stamp_ns = exp_ns + int(round(cfg.stamp_latency_s * 1e9))
-    scan = Scan(stamp_ns, offsets, cat["x_s"], cat["z_s"], pix,
-                np.ones(P, np.int32), np.full(P, npx, np.int32), cfg.frame_id)
-    p_b_true = (tool[prof] + t_TS + np.outer(cat["x_s_true"], R[:, 0])
-                + np.outer(cat["z_s_true"], R[:, 2])) if P else np.zeros((0, 3))
-    p_w_true = table.to_workpiece(p_b_true, theta_p[prof]) if P else np.zeros((0, 3))
-    truth = {
-        "hand_eye": HandEye(he.translation.copy(), he.angles.copy()),
-        "error_field": cfg.error_field, "artifacts": arts, "config": cfg,
-        "path": path.describe(), "counts": counts, "start_ns": t0_ns,
-        "table": table, "motion": motion.describe(),
-        "per_profile": {"exposure_ns": exp_ns, "tool_position": tool, "theta": theta_p,
-                        "sweep": path.sweep_index((exp_ns - t0_ns) * 1e-9) if P else np.zeros(0, int)},
-        "per_point": {**{k: cat[k] for k in ("x_s_true", "z_s_true", "dsz", "alpha", "beta",
-                                              "incidence", "dx", "dz")},
-                      "spike": cat["spike"].astype(bool), "artifact": cat["artifact"].astype(np.int32),
-                      "p_w_true": p_b_true, "p_workpiece_true": p_w_true},
-    }
+    p_b_true = base["per_point"]["p_w_true"]
+    p_w_true = table.to_workpiece(p_b_true, theta_p[scan.profile_index()]) if P else np.zeros((0, 3))
+    pp = base["per_profile"]
+    truth = {k: v for k, v in base.items() if k not in ("per_profile", "per_point")}
+    truth.update(table=table, motion=motion.describe(),
+                 per_profile={"exposure_ns": exp_ns, "tool_position": pp["tool_position"],
+                              "theta": theta_p, "sweep": pp["sweep"]},
+                 per_point={**base["per_point"], "p_workpiece_true": p_w_true})
     return scan, encoders, enc_theta, truth
 
 

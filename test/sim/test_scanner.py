@@ -55,3 +55,23 @@ def test_empty_or_blind_inputs():
     far = Sphere((500.0, 0, 0), 5.0)
     scan, enc, truth = simulate_scan(far, calibration_path(n_x=1, n_z=1), SimConfig(n_pixels=50))
     assert scan.n_points == 0 and scan.n_profiles > 0 and len(enc) > 0
+
+
+def test_scene_pose_moves_the_scene():
+    """A scene at a fixed pose (rotated about its centre and shifted) scans as the scene
+    placed there: the same pixels, the same points to rounding."""
+    path = calibration_path(n_x=1, n_z=2)
+    cfg = SimConfig(n_pixels=64, profile_rate_hz=200.0, encoder_rate_hz=500.0, seed=2)
+    shift = np.array([0.2, -0.3, 0.1])
+    Rz = rot_x(0.7) @ rot_y(-0.4)
+
+    def pose(t):
+        return np.repeat(Rz[None], len(t), axis=0), shift
+
+    scan_a, _, truth_a = simulate_scan(Sphere((0, 0, 0), 12.7), path, cfg)
+    scan_b, _, truth_b = simulate_scan(Sphere(shift, 12.7), path, cfg)
+    scan_c, _, truth_c = simulate_scan(Sphere((0, 0, 0), 12.7), path, cfg, scene_pose=pose)
+    assert not np.array_equal(scan_a.pixel, scan_b.pixel)
+    assert np.array_equal(scan_b.pixel, scan_c.pixel) and np.array_equal(scan_b.offsets, scan_c.offsets)
+    np.testing.assert_allclose(scan_c.z_s, scan_b.z_s, atol=1e-9)
+    np.testing.assert_allclose(truth_c["per_point"]["p_w_true"], truth_b["per_point"]["p_w_true"], atol=1e-9)
