@@ -9,6 +9,11 @@ overrides its parameter. Calibrations go to <calibration_dir>/calibration_<UTC t
 <calibration_dir>/latest points to the newest (parameter output_dir). Drive the node with
 `ros2 service call /iabc_calibration/start_capture std_srvs/srv/Trigger` etc. (README.md).
 """
+# This file repeats compensation.launch.py's argument handling (PARAM_ARGS, _launch_node, the
+# common arguments) on purpose: `ros2 launch` loads each launch file by path from
+# share/iabc_ros/launch, where setup.py installs only *.launch.py and no sibling module is
+# importable, and test/test_config.py reads the Node and the arguments from each file
+# itself. A launch file therefore stands alone; change both files together.
 import os  # noqa: I001 - ruff takes launch/ (this folder) for the ROS package launch
 
 from ament_index_python.packages import get_package_share_directory

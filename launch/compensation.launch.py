@@ -9,6 +9,11 @@ empty) overrides its parameter. With a calibration the node publishes the compen
 clouds on output_topic (frame workpiece_frame), the hand-eye on ~/hand_eye and on
 /tf_static tool_frame -> sensor_frame and base_frame -> workpiece_frame (README.md).
 """
+# This file repeats calibration.launch.py's argument handling (PARAM_ARGS, _launch_node, the
+# common arguments) on purpose: `ros2 launch` loads each launch file by path from
+# share/iabc_ros/launch, where setup.py installs only *.launch.py and no sibling module is
+# importable, and test/test_config.py reads the Node and the arguments from each file
+# itself. A launch file therefore stands alone; change both files together.
 import os  # noqa: I001 - ruff takes launch/ (this folder) for the ROS package launch
 
 from ament_index_python.packages import get_package_share_directory
