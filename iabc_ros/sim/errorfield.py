@@ -169,7 +169,54 @@ class NoError(ErrorField):
         return {"kind": self.kind}
 
 
-class DefaultField(ErrorField):
+class _CoefficientField(ErrorField):
+    """A field of nominal coefficients (µm, ``nominal_um``) that a seed varies, with a range
+    part and an optional off-ray part (``range_error``, ``off_ray_error``): the common part of
+    :class:`DefaultField` and :class:`RealisticField`."""
+
+    nominal_um: tuple[float, ...] = ()
+    seed_salt = 0
+
+    def __init__(self, seed: int, scale: float, off_ray_scale: float,
+                 coefficients_um: list[float] | None) -> None:
+        self.seed = int(seed)
+        self.scale = float(scale)
+        self.off_ray_scale = float(off_ray_scale)
+        if coefficients_um is not None:
+            k = np.asarray(coefficients_um, dtype=np.float64)
+            if k.shape != (len(self.nominal_um),):
+                raise ValueError(f"{type(self).__name__}: need {len(self.nominal_um)} coefficients")
+        else:
+            k = np.asarray(self.nominal_um, dtype=np.float64)
+            if self.seed != 0:
+                rng = np.random.default_rng(np.random.SeedSequence([self.seed_salt, self.seed]))
+                k = k * rng.uniform(0.7, 1.3, size=k.shape)
+        self.coefficients_um = k
+
+    def range_error(self, x_s, dsz, alpha, beta) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+    def off_ray_error(self, x_s, dsz, alpha, beta) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+    def delta(self, x_s, dsz, alpha, beta):
+        x_s, dsz, alpha, beta = self._broadcast(x_s, dsz, alpha, beta)
+        dz = self.range_error(x_s, dsz, alpha, beta)
+        off = self.off_ray_error(x_s, dsz, alpha, beta) if self.off_ray_scale != 0.0 else None
+        return _range_to_xz(x_s, dsz, dz, off)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "seed": self.seed,
+            "scale": self.scale,
+            "off_ray_scale": self.off_ray_scale,
+            "coefficients_um": [float(v) for v in self.coefficients_um],
+            "units": "inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um",
+        }
+
+
+class DefaultField(_CoefficientField):
     """The realistic default field (module docstring).
 
     Args:
@@ -182,22 +229,12 @@ class DefaultField(ErrorField):
     """
 
     kind = "default"
+    nominal_um = DEFAULT_COEFFICIENTS_UM
+    seed_salt = 0x1ABC
 
     def __init__(self, seed: int = 0, scale: float = 1.0, off_ray_scale: float = 0.0,
                  coefficients_um: list[float] | None = None) -> None:
-        self.seed = int(seed)
-        self.scale = float(scale)
-        self.off_ray_scale = float(off_ray_scale)
-        if coefficients_um is not None:
-            k = np.asarray(coefficients_um, dtype=np.float64)
-            if k.shape != (len(DEFAULT_COEFFICIENTS_UM),):
-                raise ValueError(f"DefaultField: need {len(DEFAULT_COEFFICIENTS_UM)} coefficients")
-        else:
-            k = np.asarray(DEFAULT_COEFFICIENTS_UM, dtype=np.float64)
-            if self.seed != 0:
-                rng = np.random.default_rng(np.random.SeedSequence([0x1ABC, self.seed]))
-                k = k * rng.uniform(0.7, 1.3, size=k.shape)
-        self.coefficients_um = k
+        super().__init__(seed, scale, off_ray_scale, coefficients_um)
 
     def range_error(self, x_s, dsz, alpha, beta) -> np.ndarray:
         """Δz_s (mm) of the range-error part."""
@@ -226,22 +263,6 @@ class DefaultField(ErrorField):
         m = 4.0 * u * (alpha / 1.35) + 2.0 * u * w + 1.5 * np.sin(np.pi * u)
         return m * (_UM * self.scale * self.off_ray_scale)
 
-    def delta(self, x_s, dsz, alpha, beta):
-        x_s, dsz, alpha, beta = self._broadcast(x_s, dsz, alpha, beta)
-        dz = self.range_error(x_s, dsz, alpha, beta)
-        off = self.off_ray_error(x_s, dsz, alpha, beta) if self.off_ray_scale != 0.0 else None
-        return _range_to_xz(x_s, dsz, dz, off)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "seed": self.seed,
-            "scale": self.scale,
-            "off_ray_scale": self.off_ray_scale,
-            "coefficients_um": [float(v) for v in self.coefficients_um],
-            "units": "inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um",
-        }
-
 
 class LinearField(ErrorField):
     """Range error Δz_s = dz0 + dz_dx · x_s + dz_dd · (d_SZ - 80 mm) (all mm, mm/mm)."""
@@ -263,7 +284,7 @@ class LinearField(ErrorField):
                 "units": "dz0 mm; dz_dx, dz_dd mm per mm"}
 
 
-class RealisticField(ErrorField):
+class RealisticField(_CoefficientField):
     """A non-polynomial realistic field (module docstring), off-ray x error included.
 
     Args:
@@ -275,22 +296,12 @@ class RealisticField(ErrorField):
     """
 
     kind = "realistic"
+    nominal_um = REALISTIC_COEFFICIENTS_UM
+    seed_salt = 0x2EA1
 
     def __init__(self, seed: int = 0, scale: float = 1.0, off_ray_scale: float = 1.0,
                  coefficients_um: list[float] | None = None) -> None:
-        self.seed = int(seed)
-        self.scale = float(scale)
-        self.off_ray_scale = float(off_ray_scale)
-        if coefficients_um is not None:
-            k = np.asarray(coefficients_um, dtype=np.float64)
-            if k.shape != (len(REALISTIC_COEFFICIENTS_UM),):
-                raise ValueError(f"RealisticField: need {len(REALISTIC_COEFFICIENTS_UM)} coefficients")
-        else:
-            k = np.asarray(REALISTIC_COEFFICIENTS_UM, dtype=np.float64)
-            if self.seed != 0:
-                rng = np.random.default_rng(np.random.SeedSequence([0x2EA1, self.seed]))
-                k = k * rng.uniform(0.7, 1.3, size=k.shape)
-        self.coefficients_um = k
+        super().__init__(seed, scale, off_ray_scale, coefficients_um)
 
     @staticmethod
     def _g(t: np.ndarray) -> np.ndarray:
@@ -324,22 +335,6 @@ class RealisticField(ErrorField):
         m = (c[12] * u * np.tanh(alpha / 0.5) + c[13] * np.sin(np.pi * u)
              + c[14] * u * np.tanh(beta / 0.5))
         return m * (_UM * self.scale * self.off_ray_scale)
-
-    def delta(self, x_s, dsz, alpha, beta):
-        x_s, dsz, alpha, beta = self._broadcast(x_s, dsz, alpha, beta)
-        dz = self.range_error(x_s, dsz, alpha, beta)
-        off = self.off_ray_error(x_s, dsz, alpha, beta) if self.off_ray_scale != 0.0 else None
-        return _range_to_xz(x_s, dsz, dz, off)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "seed": self.seed,
-            "scale": self.scale,
-            "off_ray_scale": self.off_ray_scale,
-            "coefficients_um": [float(v) for v in self.coefficients_um],
-            "units": "inputs x_s, dsz mm, alpha, beta rad; output mm; coefficients um",
-        }
 
 
 def field_from_dict(d: dict[str, Any]) -> ErrorField:
