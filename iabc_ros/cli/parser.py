@@ -307,6 +307,15 @@ def _add_window_argument(parser: argparse.ArgumentParser) -> None:
                              "iabc_ros.app.replay.DEFAULT_WINDOW_POINTS)")
 
 
+def _add_calibration_io(parser: argparse.ArgumentParser, command: str, overwrite_help: str) -> None:
+    """The sphere-scan bags, the settings flags, ``--out`` and ``--overwrite`` of ``iabc
+    calibrate`` and ``iabc calibrate-axis``."""
+    parser.add_argument("bags", nargs="+", type=Path, help="rosbag2 directories or .mcap/.db3 files")
+    add_cli_options(parser, command, _GROUPS)
+    parser.add_argument("--out", type=Path, required=True, help="calibration directory to write")
+    parser.add_argument("--overwrite", action="store_true", help=overwrite_help)
+
+
 # ------------------------------------------------------------------ the parser
 
 
@@ -325,10 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="calibrate hand-eye + error model from sphere-scan bags",
                        description="Run IABC (Kernel 1 + AutoML Kernel 2, iterated) on one or more "
                                    "rosbag2 sphere scans and write a calibration directory.")
-    p.add_argument("bags", nargs="+", type=Path, help="rosbag2 directories or .mcap/.db3 files")
-    add_cli_options(p, "calibrate", _GROUPS)
-    p.add_argument("--out", type=Path, required=True, help="calibration directory to write")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing calibration directory")
+    _add_calibration_io(p, "calibrate", "replace an existing calibration directory")
     p.set_defaults(func=_handler("iabc_ros.cli.calibrate", "cmd_calibrate"))
 
     # calibrate-axis ----------------------------------------------------------------
@@ -338,10 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "error model, fit the axis (direction, origin of the turning "
                                    "workpiece frame) and write a new calibration directory with a "
                                    "rotary_axis section; the input calibration is not changed.")
-    p.add_argument("bags", nargs="+", type=Path, help="rosbag2 directories or .mcap/.db3 files")
-    add_cli_options(p, "calibrate-axis", _GROUPS)
-    p.add_argument("--out", type=Path, required=True, help="calibration directory to write")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
+    _add_calibration_io(p, "calibrate-axis", "replace an existing --out directory")
     p.set_defaults(func=_handler("iabc_ros.cli.rotary", "cmd_calibrate_axis"))
 
     # compensate --------------------------------------------------------------------
