@@ -9,6 +9,13 @@ Calibrate on the sphere scan, then compensate the six held-out verification scan
 
 Pass criteria (printed): sphere RMSE IABC <= 0.4 x traditional; every |deviation| IABC <=
 0.3 x traditional. Figures in the README come from this script; the machine is printed.
+
+Free-form scenes (``--freeform``, on by default): flat plates tilted 0 / ±0.3 / ±0.6 rad about
+the sensor's Y and X axes and 5 mm nearer / farther, tilted step gauges, a 40 mm cylinder
+(``iabc_ros.sim.freeform``). No harm: every face's form RMSE with the model <= the
+hand-eye alone (+0.2 µm, a tenth of the noise), and plate offsets <= 0.3 x traditional where
+the traditional offset exceeds 1.5 µm. ``--field realistic`` uses the project's realistic
+field, ``--field real`` a real LJ-V7060 table (bench/realfield.py; never committed).
 """
 
 from __future__ import annotations
@@ -24,7 +31,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from iabc_ros.sim.errorfield import DefaultField  # noqa: E402
+from iabc_ros.sim.errorfield import DefaultField, RealisticField  # noqa: E402
+from iabc_ros.sim.freeform import evaluate_freeform, freeform_scenarios  # noqa: E402
 from iabc_ros.app.settings import CalibrationSettings
 from iabc_ros.app.compensate import compensate_cell_points
 from iabc_ros.app.calibrate import run_calibration
@@ -57,9 +65,55 @@ def hand_eye_for(seed: int) -> HandEye:
     return he
 
 
-def run_seed(seed: int, preset: str) -> dict:
+def field_for(name: str, seed: int):
+    if name == "realistic":
+        return RealisticField()
+    if name == "real":
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from realfield import load_real_field
+
+        f = load_real_field()
+        if f is None:
+            raise SystemExit("the real table is not on this machine (bench/realfield.py)")
+        return f
+    return DefaultField(seed=seed)
+
+
+def freeform_rows(cal, seed: int, he: HandEye, field) -> list[dict]:
+    """Per free-form face: form RMSE and offset (µm), hand-eye alone and IABC; sizes."""
+    rows = []
+    for scen, truth in freeform_scenarios(seed=seed, hand_eye=he, error_field=field):
+        vscan, venc, tr = scen.run()
+        vpts = synchronise(vscan, venc)
+        p_true = tr["per_point"]["p_w_true"]
+        ev = {m: evaluate_freeform(compensate_cell_points(vpts, cal, traditional=(m == "traditional")),
+                                   p_true, truth) for m in ("traditional", "iabc")}
+        for face in ev["traditional"]["faces"]:
+            t, i = ev["traditional"]["faces"][face], ev["iabc"]["faces"].get(face)
+            if i is None:
+                continue
+            rows.append({"name": f"{scen.name}:{face}", "kind": truth.kind,
+                         "trad_form_um": t["form_um"], "iabc_form_um": i["form_um"],
+                         "trad_off_um": t["offset_um"], "iabc_off_um": i["offset_um"]})
+        if "size_dev_um" in ev["traditional"] and "size_dev_um" in ev["iabc"]:
+            rows.append({"name": f"{scen.name}:size", "kind": truth.kind,
+                         "trad_dev_um": ev["traditional"]["size_dev_um"],
+                         "iabc_dev_um": ev["iabc"]["size_dev_um"]})
+    return rows
+
+
+def freeform_ok(row: dict) -> bool:
+    if "trad_form_um" in row:
+        ok = row["iabc_form_um"] <= row["trad_form_um"] + 0.2
+        if row["kind"] == "plate" and abs(row["trad_off_um"]) > 1.5:
+            ok &= abs(row["iabc_off_um"]) <= 0.3 * abs(row["trad_off_um"])
+        return ok
+    return abs(row["iabc_dev_um"]) <= max(0.3 * abs(row["trad_dev_um"]), 1.5)
+
+
+def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True) -> dict:
     he = hand_eye_for(seed)
-    field = DefaultField(seed=seed)
+    field = field_for(field_name, seed)
     t0 = time.perf_counter()
     scan, enc, _ = calibration_scenario(seed=seed, hand_eye=he, error_field=field).run()
     pts = synchronise(scan, enc)
@@ -81,19 +135,24 @@ def run_seed(seed: int, preset: str) -> dict:
                      "trad_rmse_um": res["traditional"].rmse_mm * 1e3, "iabc_rmse_um": res["iabc"].rmse_mm * 1e3})
     return {"seed": seed, "hand_eye_c": float(he.angles[2]),
             "rmse_trad_um": cal.rmse_traditional * 1e3, "rmse_iabc_um": cal.rmse_final * 1e3,
-            "model": outcome.summary["best_model"], "calibration_s": t_cal, "rows": rows}
+            "model": outcome.summary["best_model"], "calibration_s": t_cal, "rows": rows,
+            "freeform": freeform_rows(cal, seed, he, field) if freeform else []}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--preset", default="fast")
+    ap.add_argument("--field", choices=("default", "realistic", "real"), default="default",
+                    help="the simulated error field (default: DefaultField(seed))")
+    ap.add_argument("--no-freeform", dest="freeform", action="store_false",
+                    help="skip the plates, tilted step gauges and the cylinder")
     ap.add_argument("--json")
     a = ap.parse_args()
     print(f"machine: {machine()}")
     results, ok = [], True
     for s in a.seeds:
-        r = run_seed(s, a.preset)
+        r = run_seed(s, a.preset, a.field, a.freeform)
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
         ok &= ratio <= 0.4
@@ -106,6 +165,16 @@ def main() -> int:
             ok &= rd <= 0.3
             print(f"  {row['name']:<16} deviation trad {row['trad_dev_um']:+8.2f} um  IABC {row['iabc_dev_um']:+7.2f} um"
                   f"  |ratio| {rd:.3f}   RMSE {row['trad_rmse_um']:6.2f} -> {row['iabc_rmse_um']:5.2f} um")
+        for row in r["freeform"]:
+            good = freeform_ok(row)
+            ok &= good
+            if "trad_form_um" in row:
+                print(f"  {row['name']:<26} form {row['trad_form_um']:6.2f} -> {row['iabc_form_um']:6.2f} um"
+                      f"  offset {row['trad_off_um']:+7.2f} -> {row['iabc_off_um']:+7.2f} um"
+                      + ("" if good else "   HARM"))
+            else:
+                print(f"  {row['name']:<26} size dev {row['trad_dev_um']:+8.2f} -> {row['iabc_dev_um']:+7.2f} um"
+                      + ("" if good else "   FAIL"))
     print(f"\nall criteria met: {ok}")
     if a.json:
         with open(a.json, "w") as f:

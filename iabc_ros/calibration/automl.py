@@ -117,7 +117,7 @@ def make_folds(n: int, cv_folds: int = 3, seed: int = 0,
 
 
 #: points of the region holdout's subsample
-REGION_MAX_POINTS = 8_000
+REGION_MAX_POINTS = 40_000
 
 
 def region_groups(X: np.ndarray, n_regions: int = 3) -> np.ndarray:
