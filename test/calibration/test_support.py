@@ -188,3 +188,44 @@ def test_trimming_drops_spikes_and_keeps_the_field():
     tr = trim_targets(X, np.column_stack([np.zeros(n), dz]))
     assert not tr.keep[spikes].any()                   # every spike is dropped
     assert tr.n_trimmed < 100 + 0.002 * n              # and hardly anything else
+
+
+def test_a_model_that_memorises_profiles_wins_random_folds_and_loses_grouped_ones():
+    """Per-profile errors (a profile's pose jitter) are not a function of the features, but a
+    model can memorise them through features that are nearly constant along a profile (d_SZ,
+    β: stand-ins for the profile's identity). Random folds reward that, because the
+    validation points' profiles are in the training data; folds of whole profiles do not."""
+    from sklearn.compose import ColumnTransformer
+
+    rng = np.random.default_rng(4)
+    n_prof, per = 150, 80
+    prof = np.repeat(np.arange(n_prof), per)
+    x = np.tile(np.linspace(-7, 7, per), n_prof)
+    d_sz = np.repeat(rng.uniform(73, 87, n_prof), per)
+    beta = np.repeat(rng.normal(0, 0.3, n_prof), per)
+    alpha = 0.15 * x
+    X = np.column_stack([x, d_sz, alpha, beta])
+    dz = 0.01 * np.tanh(2 * alpha) + np.repeat(rng.normal(0, 0.005, n_prof), per) \
+        + rng.normal(0, 0.0005, n_prof * per)
+    Y = np.column_stack([np.zeros_like(dz), dz])
+
+    def scorer(idx, pred):
+        return float(np.sqrt(np.mean((Y[idx] - pred) ** 2)))
+
+    def memoriser():
+        return MultiOutputRegressor(HistGradientBoostingRegressor(
+            max_iter=300, max_leaf_nodes=63, min_samples_leaf=5, early_stopping=False,
+            random_state=1))
+
+    def alpha_only():
+        return Pipeline([("a", ColumnTransformer([("a", "passthrough", [2])])),
+                         ("m", MultiOutputRegressor(HistGradientBoostingRegressor(
+                             max_iter=50, random_state=1)))])
+
+    cands = [Candidate("memoriser", "hgbm", memoriser), Candidate("alpha_only", "hgbm", alpha_only)]
+    rand = run_automl(X, Y, scorer, preset=cands, cv_folds=3)
+    grouped = run_automl(X, Y, scorer, preset=cands, cv_folds=3, groups=prof)
+    assert rand.best_name == "memoriser"
+    assert grouped.best_name == "alpha_only"
+    r = {row["name"]: row["mean_rmse"] for row in grouped.leaderboard}
+    assert r["memoriser"] > 1.1 * r["alpha_only"]
