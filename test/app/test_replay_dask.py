@@ -43,10 +43,10 @@ def cal_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def long_bags(sim_bags, tmp_path_factory):  # noqa: F811
-    """Two bags of 30 copies of the 64-px scan (~670 k points each): long enough to be
+    """Two bags of 100 copies of the 64-px scan (~2.2 M points each): long enough to be
     interrupted."""
     d = tmp_path_factory.mktemp("long")
-    a = repeat_bag(sim_bags["sqlite3"], d / "long_a", 30)
+    a = repeat_bag(sim_bags["sqlite3"], d / "long_a", 100)
     shutil.copytree(a, d / "long_b")
     return [a, d / "long_b"]
 

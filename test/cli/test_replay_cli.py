@@ -132,8 +132,9 @@ def test_truncated_input_bag_one_line_error_and_no_output(sim_bags, cal_dirs, tm
 
 @pytest.fixture(scope="module")
 def long_bag(sim_bags, tmp_path_factory):  # noqa: F811
-    """30 copies of the 64-px scan (~670 k points): a run long enough to be interrupted."""
-    return repeat_bag(sim_bags["sqlite3"], tmp_path_factory.mktemp("long") / "long", 30)
+    """100 copies of the 64-px scan (~2.2 M points): a run long enough to be interrupted
+    even when the test process is slow to send the signal (a busy machine)."""
+    return repeat_bag(sim_bags["sqlite3"], tmp_path_factory.mktemp("long") / "long", 100)
 
 
 @pytest.mark.parametrize("sig, workers", [(signal.SIGINT, 1), (signal.SIGTERM, 1),

@@ -138,7 +138,8 @@ def test_live_clouds_equal_iabc_compensate(verify_bag, procs, tmp_path, tmp_path
     if has_model and load_calibration(cal, load_model=False).support is not None:
         # the points the calibration has not seen, counted over the published profiles
         sup = st["support"]
-        assert sup["policy"] == "profile" and sup["profiles"] == len(ref), sup
+        # (profiles with at least one point that has a normal)
+        assert sup["policy"] == "profile" and 0 < sup["profiles"] <= len(ref), sup
         assert 0 < sup["points"] <= sum(int(np.isfinite(c[3][:, 0]).sum()) for c in ref) + 1000
         assert 0.0 <= sup["outside_fraction"] <= 1.0
     print(f"\n{len(live)} clouds, model {'on' if has_model else 'absent'}: {n_bad} of {n} "
