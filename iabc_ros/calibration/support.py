@@ -26,13 +26,17 @@ plates a short path has not seen.
 Policies (:data:`SUPPORT_POLICIES`, what happens to points outside the support):
 
 ``'profile'`` (default) a laser profile whose points (those with a normal) are inside the
-    support for less than ``min_fraction`` (90 %) of them is not corrected at all (the
+    support for less than ``min_fraction`` (50 %) of them is not corrected at all (the
     hand-eye-only result); every other profile gets the model everywhere
     (:func:`profile_vote`). Measured: per-point zeroing corrects part of a surface and
     leaves the rest, and a surface half corrected can be *less* flat than one not corrected
     at all (plate form ratios up to 3.7 against 1.00 for the profile vote on a short path).
     A profile is also the unit the compensation node processes, and the profiles of one
-    surface usually share their support.
+    surface usually share their support. The same holds between profiles: with 90 % a
+    tilted step gauge (15 % of its points, at its edges, outside) had 229 of 300 profiles
+    left uncorrected and the others corrected, and its upper face came out less flat (5.6
+    µm) than with the hand-eye alone (3.7 µm) or with the model everywhere (2.1 µm); plates
+    the calibration has not seen are 64-100 % outside, so 50 % still leaves them alone.
 ``'point'``  each point outside the support is not corrected.
 ``'none'``   the model everywhere (the behaviour before the support existed).
 
@@ -63,7 +67,7 @@ SUPPORT_BOX = np.array([[-8.3, 8.3], [71.3, 88.7], [-1.4, 1.4], [-1.4, 1.4]])
 SUPPORT_POLICIES = ("profile", "point", "none")
 DEFAULT_SUPPORT_POLICY = "profile"
 #: a profile keeps the model when at least this fraction of its points is supported
-PROFILE_MIN_FRACTION = 0.9
+PROFILE_MIN_FRACTION = 0.5
 
 
 @dataclass
