@@ -137,6 +137,12 @@ def test_workers_and_a_dask_scheduler_are_one_line(sim_bags, cal_dir, tmp_path, 
     assert list(tmp_path.iterdir()) == []
 
 
+def _default_sigint() -> None:
+    """The child's SIGINT as a terminal gives it: a test run started in the background by a
+    non-interactive shell inherits SIGINT ignored, and Python then keeps ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("fleet, sig", [(True, signal.SIGINT), (False, signal.SIGTERM)])
 def test_an_interrupted_run_on_dask_leaves_no_output(sim_bags, long_bags, cal_dir, tmp_path,  # noqa: F811
@@ -149,7 +155,8 @@ def test_an_interrupted_run_on_dask_leaves_no_output(sim_bags, long_bags, cal_di
                           "--calibration", str(cal_dir), "--out", str(out),
                           "--window-points", "2000", "--dask-scheduler", cluster],
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), stderr=subprocess.PIPE,
-                         text=True)
+                         text=True,
+                         preexec_fn=_default_sigint)
     deadline = time.monotonic() + 120
     for line in p.stderr:                 # the first bag written / the first window written
         if ("1/3 bags" if fleet else " compensate ") in line or time.monotonic() > deadline:

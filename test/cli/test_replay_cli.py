@@ -137,6 +137,12 @@ def long_bag(sim_bags, tmp_path_factory):  # noqa: F811
     return repeat_bag(sim_bags["sqlite3"], tmp_path_factory.mktemp("long") / "long", 100)
 
 
+def _default_sigint() -> None:
+    """The child's SIGINT as a terminal gives it: a test run started in the background by a
+    non-interactive shell inherits SIGINT ignored, and Python then keeps ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig, workers", [(signal.SIGINT, 1), (signal.SIGTERM, 1),
                                           (signal.SIGTERM, 2), (signal.SIGINT, 2)])
 def test_interrupted_run_leaves_no_output(long_bag, cal_dirs, tmp_path, sig, workers):
@@ -145,7 +151,8 @@ def test_interrupted_run_leaves_no_output(long_bag, cal_dirs, tmp_path, sig, wor
     p = subprocess.Popen([sys.executable, "-m", "iabc_ros.cli", "compensate", str(long_bag),
                           "--calibration", str(cal_dirs["none"]), "--out", str(out),
                           "--window-points", "2000", "--workers", str(workers)],
-                         env=env, stderr=subprocess.PIPE, text=True)
+                         env=env, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_default_sigint)
     deadline = time.monotonic() + 120
     for line in p.stderr:                  # the first progress line of the compensation
         if "compensate" in line or time.monotonic() > deadline:
