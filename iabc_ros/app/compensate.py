@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..calibration.features import FEATURE_NAMES
-from ..calibration.support import DEFAULT_SUPPORT_POLICY, SupportStats, support_stats
+from ..calibration.support import DEFAULT_SUPPORT_POLICY, SupportStats
 from ..compensation.compensate import compensate_points
 from ..core.types import CellPoints
 
@@ -69,16 +69,13 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
         kw["normals"] = normals
     if normal_options is not None:
         kw["normal_options"] = normal_options
-    res = compensate_points(points.x_s, points.z_s, points.tool_position, points.scan.profile_index(),
+    pi = points.scan.profile_index()
+    if stats is not None and count_profiles is not None:
+        kw["count_select"] = (pi >= count_profiles[0]) & (pi < count_profiles[1])
+    res = compensate_points(points.x_s, points.z_s, points.tool_position, pi,
                             points.scan.pixel, he, model, z_l=calibration.emitter_z,
                             feature_ranges=ranges, policy=policy, max_angle=max_angle,
                             threads=threads, **kw)
     if stats is not None and res.support is not None:
-        st = res.support
-        if count_profiles is not None:
-            pi = points.scan.profile_index()
-            sel = (pi >= count_profiles[0]) & (pi < count_profiles[1])
-            st = support_stats(res.support_keep, res.support_inside, ~res.no_normal, pi,
-                               st.policy, sel)
-        stats.add(st)
+        stats.add(res.support)
     return res.P_W

@@ -47,7 +47,7 @@ The clipping of features to the trained ranges (``error_model.policy``, 'clip' /
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -234,8 +234,9 @@ class SupportStats:
     policy: str = DEFAULT_SUPPORT_POLICY
 
     def add(self, other: "SupportStats") -> None:
-        for k in ("points", "outside", "uncorrected", "profiles", "profiles_uncorrected"):
-            setattr(self, k, getattr(self, k) + getattr(other, k))
+        for f in fields(self):
+            if f.type in (int, "int"):
+                setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
         self.policy = other.policy
 
     @property

@@ -182,7 +182,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
                       policy: str = "clip", max_angle: float | None = None,
                       normal_options: dict | None = None, passes: int = 1,
                       threads: int = 1, support=None,
-                      support_policy: str = DEFAULT_SUPPORT_POLICY) -> CompensationResult:
+                      support_policy: str = DEFAULT_SUPPORT_POLICY,
+                      count_select: np.ndarray | None = None) -> CompensationResult:
     """Compensate measured points of any surface (Algorithm 2).
 
     Args:
@@ -209,6 +210,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         support: the model's :class:`~iabc_ros.calibration.support.FeatureSupport`, or None
             (no support check).
         support_policy: what points outside it get (module docstring).
+        count_select: (N,) bool, the points ``CompensationResult.support`` counts (default
+            all; a streaming window counts its own profiles, not its context).
     Returns:
         :class:`CompensationResult`.
     """
@@ -287,7 +290,8 @@ def compensate_points(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarra
         t0 = time.perf_counter()
         # the features as predicted (clipped to the trained ranges and max_angle)
         keep, inside = support_keep(support, Xc, profile_index, ~no_normal, support_policy)
-        stats = support_stats(keep, inside, ~no_normal, profile_index, support_policy)
+        stats = support_stats(keep, inside, ~no_normal, profile_index, support_policy,
+                              count_select)
         revert = ~keep
         if policy == "nan":
             revert &= ~oor
