@@ -144,16 +144,17 @@ def interpolate_bracketed(tp: np.ndarray, te: np.ndarray, pe: np.ndarray,
     Args:
         tp: (n,) float64 profile times (stamp − t0 + offset), ns.
         te: (m,) float64 encoder times (stamp − t0), strictly increasing, ns.
-        pe: (m, 3) encoder positions, mm.
+        pe: (m, k) encoder positions, mm (k = 3; the live stream adds the rotary joint's
+            angle as a fourth column, interpolated by the same formula).
         max_gap_ns: largest bracketing interval, ns.
 
     Returns:
-        (position (n, 3) NaN where not ok, ok (n,), gap (n,) bool: inside but across a gap;
+        (position (n, k) NaN where not ok, ok (n,), gap (n,) bool: inside but across a gap;
         a time exactly on a sample uses that sample even next to a gap).
     """
     n = tp.shape[0]
     m = te.shape[0]
-    pos = np.full((n, 3), np.nan)
+    pos = np.full((n, pe.shape[1]), np.nan)
     ok = np.zeros(n, dtype=bool)
     gap = np.zeros(n, dtype=bool)
     if m == 0 or n == 0:

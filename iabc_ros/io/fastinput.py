@@ -240,19 +240,17 @@ class EncoderDecoder:
         self.mapper = mapper
         self._key: bytes | None = None
         self._len = 0
-        self._offs: tuple[int, int, int] = (0, 0, 0)
+        self._offs: tuple[int, ...] = (0, 0, 0)
         self.n_fast = 0
         self.n_generic = 0
 
-    def decode(self, raw: bytes | bytearray | memoryview) -> tuple[int, tuple[float, float, float]]:
+    def decode(self, raw: bytes | bytearray | memoryview) -> tuple[int, tuple[float, ...]]:
         key = self._key
         if (key is not None and len(raw) == self._len and raw[1] == 1 and raw[0] == 0
                 and raw[12:12 + len(key)] == key):
             sec, nsec = _STAMP(raw, 4)
-            i, j, k = self._offs
             self.n_fast += 1
-            return (sec * 1_000_000_000 + nsec,
-                    (_F64(raw, i)[0], _F64(raw, j)[0], _F64(raw, k)[0]))
+            return sec * 1_000_000_000 + nsec, tuple(_F64(raw, o)[0] for o in self._offs)
         js, start = joint_state_cdr_with_offset(raw)
         pos = self.mapper.positions(js.name, js.position)
         self.n_generic += 1

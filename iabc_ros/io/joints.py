@@ -34,27 +34,38 @@ class AxisMapper:
     Args:
         axis_names: the joint names of the X, Y, Z axes.
         topic: named in the error messages (e.g. ``/axes/joint_states``), if given.
+        extra: further joints read after X, Y, Z (e.g. the rotary table's axis), each
+            required exactly once like the axes; :meth:`positions` returns them after
+            x, y, z, in the message's unit (a rotary joint: radians).
     """
 
-    def __init__(self, axis_names: Sequence[str], topic: str | None = None) -> None:
+    def __init__(self, axis_names: Sequence[str], topic: str | None = None,
+                 extra: Sequence[str] = ()) -> None:
         self.axis_names = check_axis_names(axis_names)
+        self.extra = tuple(str(e) for e in extra)
+        if any(not e or e in self.axis_names for e in self.extra) or \
+                len(set(self.extra)) != len(self.extra):
+            raise AxisError(f"extra joints {list(self.extra)} must be non-empty, different "
+                            f"and none of the axes {list(self.axis_names)}")
         self.topic = topic
         self._cache: dict[tuple[str, ...], np.ndarray] = {}
 
     def index(self, names: Sequence[str]) -> np.ndarray:
-        """(3,) intp positions of the X, Y, Z axes in ``names``."""
+        """(3 + len(extra),) intp positions of the X, Y, Z axes (then the extra joints) in
+        ``names``."""
         key = tuple(names)
         idx = self._cache.get(key)
         if idx is not None:
             return idx
         on = f" on {self.topic}" if self.topic else ""
         out = []
-        for a in self.axis_names:
+        for q, a in enumerate(self.axis_names + self.extra):
             hits = [i for i, n in enumerate(key) if n == a]
             if not hits:
                 have = ", ".join(repr(n) for n in key) or "none"
-                raise AxisError(f"axis '{a}' is not among the JointState names{on} "
-                                f"(names: {have}); set axis_names")
+                what = ("axis", "axis_names") if q < 3 else ("joint", "rotary_axis")
+                raise AxisError(f"{what[0]} '{a}' is not among the JointState names{on} "
+                                f"(names: {have}); set {what[1]}")
             if len(hits) > 1:
                 raise AxisError(f"JointState{on} names the joint '{a}' {len(hits)} times")
             out.append(hits[0])
@@ -71,8 +82,8 @@ class AxisMapper:
                             "positions")
 
     def positions(self, names: Sequence[str], position: Sequence[float]) -> tuple:
-        """(x, y, z) float metres of the configured axes; AxisError if absent / short."""
+        """(x, y, z) float metres of the configured axes (then the extra joints); AxisError
+        if absent / short."""
         idx = self.index(names)
         self.check_count(names, position)
-        i, j, k = idx
-        return (float(position[i]), float(position[j]), float(position[k]))
+        return tuple(float(position[i]) for i in idx)

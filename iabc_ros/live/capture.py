@@ -69,7 +69,7 @@ class EncoderStore:
 
     def check(self, stamp_ns: int, pos_m: Any) -> str:
         p = pos_m if isinstance(pos_m, tuple) else self._tuple(pos_m)
-        if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+        if not all(math.isfinite(v) for v in p):
             return "nonfinite"
         if self._t:
             last = self._t[-1]

@@ -60,7 +60,8 @@ class _Prof:
 
 
 class _Track:
-    """Encoder samples of one epoch: t0 (first stamp), trimmed stamps and positions (mm)."""
+    """Encoder samples of one epoch: t0 (first stamp), trimmed stamps and positions (mm;
+    extra joints after x, y, z — the rotary table's angle — as they came, radians)."""
 
     __slots__ = ("t0", "te", "pe")
 
@@ -72,12 +73,19 @@ class _Track:
     def append(self, new_t: list[int], new_p: list[tuple]) -> None:
         if not new_t:
             return
+        width = len(new_p[0])
+        if any(len(p) != width for p in new_p) or (self.te.size and self.pe.shape[1] != width):
+            # the joints read changed (a calibration with / without a rotary axis): a new track
+            keep = [k for k, p in enumerate(new_p) if len(p) == len(new_p[-1])]
+            new_t, new_p = [new_t[k] for k in keep], [new_p[k] for k in keep]
+            width = len(new_p[0])
+            self.t0, self.te, self.pe = None, np.zeros(0, np.int64), np.zeros((0, width))
         if self.t0 is None:
             self.t0 = int(new_t[0])
-        pm = np.array(new_p, dtype=np.float64).reshape(-1, 3)
-        pm *= 1000.0  # metres -> mm exactly like the offline reader
+        pm = np.array(new_p, dtype=np.float64).reshape(-1, width)
+        pm[:, :3] *= 1000.0  # metres -> mm exactly like the offline reader
         self.te = np.concatenate([self.te, np.array(new_t, np.int64)])
-        self.pe = np.concatenate([self.pe, pm])
+        self.pe = pm if not self.pe.size else np.concatenate([self.pe, pm])
         new_t.clear()
         new_p.clear()
 
@@ -169,6 +177,7 @@ class StreamCompensator:
         self._in_prof: deque[_Prof] = deque()
         self._in_enc: deque[tuple[int, np.ndarray]] = deque()
         self._in_lock = threading.Lock()
+        self.own_extra = np.zeros((0, 0))
         self.reset()
 
     # -- configuration / state
@@ -222,7 +231,9 @@ class StreamCompensator:
             self._last_prof_time = p.recv_time
 
     def push_encoder(self, stamp_ns: int, position_m: Any) -> None:
-        """One encoder sample: (x, y, z) metres of the configured axes."""
+        """One encoder sample: (x, y, z) metres of the configured axes, then any extra
+        joints (the rotary table's angle, radians), interpolated at the profile stamps like
+        the axes; a compensate callable finds them in :attr:`own_extra`."""
         p = tuple(float(v) for v in position_m)
         with self._in_lock:
             self._in_enc.append((int(stamp_ns), p))
@@ -486,7 +497,14 @@ class StreamCompensator:
                     np.concatenate([p.pixel for p in profs]).astype(np.int32, copy=False),
                     np.array([p.height for p in profs], np.int32),
                     np.array([p.width for p in profs], np.int32))
-        prof_pos = np.array([p.position for p in profs], dtype=np.float64).reshape(-1, 3)
+        width = max(p.position.shape[0] for p in profs) if profs else 3
+        full = np.full((len(profs), width), np.nan)
+        for k, p in enumerate(profs):
+            full[k, :p.position.shape[0]] = p.position
+        #: the extra joints (after x, y, z) at each profile of the block, context included:
+        #: (P, k), NaN for a profile decided before they were read
+        self.own_extra = full[:, 3:]
+        prof_pos = np.ascontiguousarray(full[:, :3])
         tool = np.repeat(prof_pos, counts, axis=0)
         return CellPoints(scan, tool, prof_pos, len(profs), 0, 0), offsets
 

@@ -111,6 +111,10 @@ class _Active:
     normals: str | None
     path: str
     traditional: bool = False
+    #: the calibration's rotary workpiece axis (``core.rotary.RotaryAxis``) or None, and the
+    #: JointState joint it is read from (the parameter ``rotary_axis``, else the file's)
+    axis: Any = None
+    joint: str = ""
 
     def mode(self) -> str:
         if self.traditional:
@@ -218,11 +222,25 @@ class CompensationNode(Node):
     def _load(self, path: str, params: dict | None = None) -> _Active:
         """Load a calibration completely (model verified) into a new _Active."""
         p = self.p if params is None else params
+        from ..app.rotary import load_rotary_axis
+
         calib = load_calibration(Path(path).expanduser(), load_model="lazy")
+        axis = load_rotary_axis(Path(path).expanduser())
+        joint = (str(p.get("rotary_axis") or "") or axis.joint) if axis is not None else ""
         self._support = SupportStats(policy=str(p.get("support_policy") or "")
                                      or getattr(calib.error_model, "support_policy", "profile"))
         return _Active(calib, bool(p["use_error_model"]), p["normals"] or None, str(path),
-                       bool(p["traditional"]))
+                       bool(p["traditional"]), axis, joint)
+
+    def _set_mapper(self, axis_names: Any, act: "_Active | None") -> None:
+        """The JointState decoding of the axes (and of the rotary joint with a rotary
+        calibration: the stream then interpolates the table angle with the axes)."""
+        extra = (act.joint,) if act is not None and act.axis is not None else ()
+        if getattr(self, "mapper", None) is not None and self.mapper.extra == extra \
+                and self.mapper.axis_names == tuple(axis_names):
+            return
+        self.mapper = AxisMapper(axis_names, extra=extra)
+        self._enc_decoder = EncoderDecoder(self.mapper)
 
     def _activate(self, act: _Active) -> None:
         """Swap the active calibration (one reference) and the time offset."""
@@ -231,10 +249,13 @@ class CompensationNode(Node):
             off = float(getattr(act.calibration, "time_offset_s", 0.0) or 0.0)
         self.comp.set_timing(time_offset_s=off)
         new_calibration = self._active is None or self._active.calibration is not act.calibration
+        self._set_mapper(self.p["axis_names"], act)
         self._active = act
         self._load_error = None
         self.get_logger().info(f"calibration {act.path} active: {act.mode()}, time offset "
-                               f"{off:g} s")
+                               f"{off:g} s" + (f", points in the turning workpiece frame "
+                                               f"(rotary joint '{act.joint}')"
+                                               if act.axis is not None else ""))
         if new_calibration:
             self._publish_tf()
 
@@ -272,13 +293,22 @@ class CompensationNode(Node):
         act = self._active  # read once: the whole block uses one calibration
         if act is None:
             return np.full((points.n_points, 3), np.nan)
-        return compensate_cell_points(points, act.calibration, traditional=act.traditional,
-                                      normals=act.normals, use_error_model=act.use_model,
-                                      exact_model=bool(self.p.get("exact_model", False)),
-                                      threads=max(int(self.p.get("threads", 1) or 1), 1),
-                                      support_policy=str(self.p.get("support_policy") or "") or None,
-                                      stats=self._support,
-                                      count_profiles=getattr(self.comp, "own_profiles", None))
+        kw = dict(traditional=act.traditional, normals=act.normals,
+                  use_error_model=act.use_model,
+                  exact_model=bool(self.p.get("exact_model", False)),
+                  threads=max(int(self.p.get("threads", 1) or 1), 1),
+                  support_policy=str(self.p.get("support_policy") or "") or None,
+                  stats=self._support, count_profiles=getattr(self.comp, "own_profiles", None))
+        if act.axis is None:
+            return compensate_cell_points(points, act.calibration, **kw)
+        from ..app.rotary import compensate_cell_points_turning
+
+        extra = self.comp.own_extra
+        if extra.shape[0] != points.scan.n_profiles or extra.shape[1] < 1 \
+                or not np.all(np.isfinite(extra[:, 0])):
+            raise AxisError(f"no table angle (joint '{act.joint}') for some profiles of the "
+                            "block: were they decided before the rotary calibration was loaded?")
+        return compensate_cell_points_turning(points, extra[:, 0], act.calibration, act.axis, **kw)
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         new, reason = changed_parameters(params, self.p, validate_parameter)
@@ -297,8 +327,7 @@ class CompensationNode(Node):
         with self._lock:
             self.p.update(new)
             if "axis_names" in new:
-                self.mapper = AxisMapper(new["axis_names"])
-                self._enc_decoder = EncoderDecoder(self.mapper)
+                self._set_mapper(new["axis_names"], act)
             if "max_encoder_gap" in new:
                 self.comp.set_timing(max_gap_s=new["max_encoder_gap"])
             if "flush_timeout" in new:
@@ -314,9 +343,12 @@ class CompensationNode(Node):
             if "encoder_wait" in new:
                 self.comp.encoder_wait_s = float(new["encoder_wait"])
             if act is not None and any(k in new for k in ("use_error_model", "normals",
-                                                          "traditional")):
+                                                          "traditional", "rotary_axis")):
+                joint = ((str(self.p.get("rotary_axis") or "") or act.axis.joint)
+                         if act.axis is not None else "")
                 act = _Active(act.calibration, bool(self.p["use_error_model"]),
-                              self.p["normals"] or None, act.path, bool(self.p["traditional"]))
+                              self.p["normals"] or None, act.path, bool(self.p["traditional"]),
+                              act.axis, joint)
             if act is None:
                 self._active = None
             elif act is not self._active or "profile_time_offset" in new:

@@ -1,0 +1,109 @@
+"""The compensation node with a rotary calibration over DDS (separate processes): the table
+angle comes with the axes in the JointState, and the clouds the node publishes for a played
+rotary bag equal the offline compensation into the turning workpiece frame W."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from test_nodes_compensation import assert_same_clouds, collect
+from test_nodes_support import (  # noqa: F401 - procs is a fixture
+    Watch,
+    iabc_cmd,
+    load_collected,
+    node_exe,
+    procs,
+    ros_params,
+    run,
+    shared_calibration,
+)
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def rotary_case(tmp_path_factory):
+    """(rotary bag, calibration directory with a rotary_axis section, the scenario)."""
+    from iabc_ros.sim.errorfield import DefaultField
+    from iabc_ros.sim.turntable import rotary_scenario, write_rotary_bag
+
+    base = tmp_path_factory.mktemp("rotary_node")
+    s = rotary_scenario(seed=4, error_field=DefaultField(), station_angles=(0.0, 2.5))
+    scan, enc, theta, _ = s.run()
+    bag = write_rotary_bag(base / "bag", scan, enc, theta, joint="table_c")
+    cal = base / "calibration"
+    shutil.copytree(shared_calibration(tmp_path_factory), cal)
+    doc = yaml.safe_load((cal / "calibration.yaml").read_text())
+    doc["rotary_axis"] = {"joint": "table_c", "direction": [float(v) for v in s.table.direction],
+                          "origin_m": [float(v) * 1e-3 for v in s.table.origin]}
+    (cal / "calibration.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return bag, cal, s
+
+
+def offline_turning(bag: Path, cal: Path):
+    from threadpoolctl import threadpool_limits
+
+    from iabc_ros.app.inputs import load_cell_points
+    from iabc_ros.app.rotary import compensate_cell_points_turning, load_rotary_axis, rotary_for_points
+    from iabc_ros.calibration.calibfile import load_calibration
+    from iabc_ros.io.cloud import output_clouds
+    from iabc_ros.io.rotary import read_rotary_track
+
+    c = load_calibration(cal)
+    axis = load_rotary_axis(cal)
+    pts, _ = load_cell_points([bag], time_offset_s=c.time_offset_s)
+    pts, th, dropped = rotary_for_points(pts, read_rotary_track(bag, axis.joint),
+                                         time_offset_s=c.time_offset_s)
+    assert dropped == 0
+    with threadpool_limits(limits=1):
+        P = compensate_cell_points_turning(pts, th, c, axis)
+    return list(output_clouds(pts.scan, P)), P
+
+
+def test_live_clouds_in_the_turning_frame(rotary_case, procs, tmp_path):
+    bag, cal, s = rotary_case
+    ref, P = offline_turning(bag, cal)
+    node = procs(node_exe("compensation_node") + ros_params(calibration=str(cal), max_latency=0.0),
+                 "compensation_node", env={"OMP_NUM_THREADS": "1"})
+    node.wait_for("ready:")
+    assert any("rotary joint 'table_c'" in ln for ln in node.lines), node.output
+    status = Watch(procs, "/iabc_compensation/status")
+    coll = collect(procs, tmp_path / "live.npz", "collector", expect=len(ref))
+    run(iabc_cmd("play", str(bag), "--fast"), timeout=120)
+    assert coll.wait(240) == 0, coll.output
+    live = load_collected(tmp_path / "live.npz")
+    assert len(live) == len(ref)
+    # within a micrometre everywhere, to 2 float32 ulps nearly everywhere (the angle blocks
+    # of the normals start elsewhere in a stream block: test/live/test_stream_rotary.py)
+    assert_same_clouds(live, ref, strict_fraction=0.95, max_m=1e-6)
+    st = status.wait(lambda x: x["published"] == len(ref), timeout=30, what="published all")
+    assert st["errors"] == 0 and st["rejected"]["messages"] == 0, st
+    # the points are in W: the sphere lies still there while the table turns under it
+    pw = P[np.all(np.isfinite(P), axis=1)]
+    assert np.linalg.norm(np.median(pw, axis=0) - s.sphere_center_w) < 10.0  # mm, on the sphere
+    assert node.sigint() == 0, node.output
+    assert "Traceback" not in node.output, node.output
+
+
+def test_a_joint_state_without_the_rotary_joint_is_refused(rotary_case, procs, tmp_path):
+    """A 3-axis bag under a rotary calibration: every encoder sample is refused with the
+    joint named, nothing is published, the node keeps running."""
+    _bag, cal, _s = rotary_case
+    from test_nodes_support import make_bags
+
+    plain = make_bags(tmp_path / "bags", calibration=False)["verify"]
+    node = procs(node_exe("compensation_node") + ros_params(calibration=str(cal)),
+                 "compensation_node")
+    node.wait_for("ready:")
+    status = Watch(procs, "/iabc_compensation/status")
+    run(iabc_cmd("play", str(plain), "--fast"), timeout=120)
+    st = status.wait(lambda x: x["rejected"]["encoder_samples"] > 0, timeout=60,
+                     what="refusing the encoder samples")
+    assert "table_c" in (st.get("last_error") or ""), st
+    assert st["published"] == 0
+    assert node.sigint() == 0, node.output
