@@ -109,6 +109,9 @@ iabc_calibration:
     # where calibrations (calibration_<time>/, latest -> newest) and saved captures
     # (capture_<time>/) go; empty = $ROS_HOME/iabc (~/.ros/iabc)
     output_dir: ""
+    # the hand-eye calibration directory ~/calibrate_axis measures the table's sphere
+    # stations with; empty = <output_dir>/latest (the newest ~/calibrate)
+    axis_calibration: ""
     # optional [tx, ty, tz (m), a, b, c (rad)] tool_T_lds guess: at stop_capture the buffer
     # is shown (marker + cloud) with it before any calibration [empty or 6 finite values]
     # preview_hand_eye: []  (default; a params file cannot hold an empty list)

@@ -379,6 +379,10 @@ OPTIONS: tuple[Option, ...] = (
            "where calibrations (calibration_<time>/, latest -> newest) and saved captures "
            "(capture_<time>/) go; empty = $ROS_HOME/iabc (~/.ros/iabc)", nodes=(CAL,),
            check=_string),
+    Option("axis_calibration", "",
+           "the hand-eye calibration directory ~/calibrate_axis measures the table's sphere "
+           "stations with; empty = <output_dir>/latest (the newest ~/calibrate)", nodes=(CAL,),
+           check=_string),
     Option("preview_hand_eye", [],
            "optional [tx, ty, tz (m), a, b, c (rad)] tool_T_lds guess: at stop_capture the "
            "buffer is shown (marker + cloud) with it before any calibration", nodes=(CAL,),

@@ -333,8 +333,13 @@ class CaptureBuffer:
             self.spool.stop()
 
     def clear(self) -> None:
+        """Forget the capture, and the encoder samples seen before it: a bag played again
+        after a clear starts a new time base (the ring's samples of the first run would be
+        added as the new capture's preroll, and then every replayed sample refused as older)."""
         self.profiles.clear()
         self.encoders.clear()
+        self._ring.clear()
+        self._ring_store.clear()
         self._tail_open = False
         self.n_segments = 1 if self.capturing else 0
         self.counts = dict.fromkeys(self.counts, 0)
@@ -385,6 +390,11 @@ class CaptureBuffer:
     @property
     def empty(self) -> bool:
         return self.profiles.n_profiles == 0
+
+    @property
+    def recording(self) -> bool:
+        """Encoder samples go into the capture: capturing, or the tail after a stop."""
+        return self.capturing or self._tail_open
 
     # -- data
     def add_profile(self, prof: ParsedProfile) -> bool:

@@ -19,7 +19,11 @@ Topics (``~`` = ``/iabc_calibration``)
          transient local)
 Services (std_srvs/Trigger)
     ``~/start_capture``, ``~/stop_capture``, ``~/clear``, ``~/calibrate``, ``~/cancel``,
-    ``~/save_capture``
+    ``~/save_capture``, ``~/calibrate_axis`` (the rotary table's axis from sphere stations
+    in the buffer: the parameter ``rotary_axis`` names the joint, read with the axes; the
+    stations are measured with ``axis_calibration`` or ``<output_dir>/latest``; the new
+    directory ``calibration_<UTC time>_axis`` has the ``rotary_axis`` section and becomes
+    ``latest``; the outcome on ``~/result``, :mod:`iabc_ros.app.axiscapture`)
 
 Capture spool: while capturing, every buffered profile and encoder sample is appended to
 ``<spool_dir>/<node name>.spool`` (default ``spool_dir`` = ``<output_dir>/spool``; see
@@ -39,6 +43,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 import sys
 import threading
 import time
@@ -56,6 +61,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
+from ..app.axiscapture import RotarySamples, calibrate_axis_capture
 from ..app.calibrate import calibrate_capture, default_output_dir, utc_stamp
 from ..app.compensate import compensate_cell_points
 from ..app.settings import check_value, node_options
@@ -131,6 +137,9 @@ class CalibrationNode(Node):
         self._job_started = 0.0
         self._job_frozen: tuple[int, int, int] | None = None  # generation, profiles, encoders
         self._spool_recovered: dict | None = None
+        #: the rotary joint's samples of the captured JointStates (parameter rotary_axis)
+        self._rotary = RotarySamples(str(self.p.get("rotary_axis") or ""))
+        self._rotary_ring: deque = deque(maxlen=20_000)
         self._spool_error: str | None = None
         self._open_spool()
 
@@ -158,7 +167,8 @@ class CalibrationNode(Node):
         self._reader.start()
         for name, cb in (("start_capture", self._srv_start), ("stop_capture", self._srv_stop),
                          ("clear", self._srv_clear), ("calibrate", self._srv_calibrate),
-                         ("cancel", self._srv_cancel), ("save_capture", self._srv_save)):
+                         ("cancel", self._srv_cancel), ("save_capture", self._srv_save),
+                         ("calibrate_axis", self._srv_calibrate_axis)):
             self.create_service(Trigger, f"~/{name}", cb, callback_group=self._srv_group)
         self.create_timer(1.0 / float(self.p["status_rate"]), self._on_timer,
                           callback_group=self._timer_group)
@@ -230,6 +240,12 @@ class CalibrationNode(Node):
                 self.capture.set_axis_names(new["axis_names"])
             if "max_capture_points" in new:
                 self.capture.max_points = int(new["max_capture_points"])
+            if "rotary_axis" in new and str(new["rotary_axis"]) != self._rotary.joint:
+                if len(self._rotary):
+                    self.get_logger().warning(f"rotary_axis changed: {len(self._rotary)} "
+                                              "buffered samples of the old joint dropped")
+                self._rotary.clear(joint=str(new["rotary_axis"]))
+                self._rotary_ring.clear()
             self.p.update(new)
             self._sync_cache = None
         return SetParametersResult(successful=True)
@@ -268,8 +284,18 @@ class CalibrationNode(Node):
             return
         with self._lock:
             self._received["encoder_samples"] += 1
+            recording = self.capture.recording  # (a stop's tail may close with this sample)
             st = self.capture.add_encoder(js.stamp_ns, js.name, js.position,
                                           self.time_offset_s)
+            joint = self._rotary.joint
+            if joint and st == "ok":
+                hits = [i for i, n in enumerate(js.name) if n == joint]
+                if len(hits) == 1 and hits[0] < len(js.position):
+                    sample = (int(js.stamp_ns), float(js.position[hits[0]]))
+                    if recording:
+                        self._rotary.add(*sample)
+                    else:
+                        self._rotary_ring.append(sample)
         if st in ("rejected", "backwards", "conflict"):
             self.get_logger().warning(f"encoder sample refused: {self.capture.last_error}",
                                       throttle_duration_sec=5.0)
@@ -334,6 +360,9 @@ class CalibrationNode(Node):
                 "qos": [s.describe() for s in self._subs],
                 "sphere_radius_m": self.p["sphere_radius"] or None,
                 "spool": self._spool_status(),
+                # the rotary table's joint (rotary_axis) and its buffered samples
+                "rotary": ({"joint": self._rotary.joint, "samples": len(self._rotary)}
+                           if self._rotary.joint else None),
             }
         return st
 
@@ -400,6 +429,12 @@ class CalibrationNode(Node):
             if self.capture.capturing:
                 return self._answer(response, True, "already capturing")
             self.capture.start()
+            if self._rotary_ring:  # the table angle just before the capture, as the axes'
+                lo = self._rotary_ring[-1][0] - int(self.capture.preroll_s * 1e9)
+                for t, th in self._rotary_ring:
+                    if t >= lo:
+                        self._rotary.add(t, th)
+                self._rotary_ring.clear()
             self._capture_bag = None
             n = self.capture.profiles.n_profiles
         return self._answer(response, True, "capture started" + (
@@ -432,6 +467,7 @@ class CalibrationNode(Node):
         with self._lock:
             n = self.capture.profiles.n_profiles
             self.capture.clear()
+            self._rotary.clear()
             self._capture_bag = None
             self._sync_cache = None
             if not self._job_running() and self._state in ("done", "failed", "cancelled"):
@@ -495,6 +531,79 @@ class CalibrationNode(Node):
                             f"calibration started on {profiles.n_profiles} profiles, "
                             f"{profiles.n_points} points (progress on ~/status, result on "
                             "~/result)")
+
+    @safe_service
+    def _srv_calibrate_axis(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            if self._job_running():
+                return self._answer(response, False,
+                                    "a calibration is already running (~/cancel stops it)")
+            if self.capture.capturing:
+                return self._answer(response, False,
+                                    "capture is still running: call ~/stop_capture first")
+            if self.capture.empty:
+                return self._answer(response, False,
+                                    "the buffer is empty: set rotary_axis, ~/start_capture, "
+                                    "scan the table's sphere at three or more still table "
+                                    "angles, ~/stop_capture, then ~/calibrate_axis")
+            if not self._rotary.joint:
+                return self._answer(response, False,
+                                    "rotary_axis is not set: name the table's joint in the "
+                                    "JointState (ros2 param set /iabc_calibration rotary_axis "
+                                    "c) and capture the stations again")
+            reason = self._settings_reason()
+            if reason:
+                return self._answer(response, False, reason)
+            try:
+                rotary = self._rotary.track(self.p["encoder_topic"])
+            except IabcError as exc:
+                return self._answer(response, False, str(exc))
+            profiles, encoders = self.capture.frozen()
+            params = dict(self.p)
+            self._job_frozen = None  # the buffer stays spooled: the axis does not retire it
+            self._cancel = threading.Event()
+            self._progress = {"fraction": 0.0, "stage": "starting", "message": ""}
+            self._last_error = None
+            self._job_started = time.monotonic()
+            self._running = True
+            self._job = threading.Thread(
+                target=self._run_axis_job, args=(profiles, encoders, rotary, params, self._cancel),
+                name="iabc-axis-calibration", daemon=True)
+            self._job.start()
+        return self._answer(response, True,
+                            f"axis calibration started on {profiles.n_profiles} profiles and "
+                            f"{len(rotary)} samples of '{rotary.joint}' (result on ~/result)")
+
+    def _run_axis_job(self, profiles: Any, encoders: Any, rotary: Any, params: dict,
+                      cancel: threading.Event) -> None:
+        job = calibrate_axis_capture(profiles, encoders, rotary, params, cancel=cancel,
+                                     progress=self._on_progress)
+        state, result = job.state, job.result
+        with self._lock:
+            if state == "done":
+                self._last_output = result["output_dir"]
+            self._state = state
+            self._running = False
+            self._last_result = result
+            if state == "failed":
+                self._last_error = result.get("error")
+            self._progress = {"fraction": 1.0 if state == "done" else self._progress["fraction"],
+                              "stage": state, "message": result.get("error", "")}
+        if self._closing:
+            return
+        log = self.get_logger()
+        if state == "done":
+            s = result["summary"]
+            log.info(f"rotary axis calibrated in {result['duration_s']:.1f} s from "
+                     f"{s['n_stations']} stations (residual {s['residual_rms_m'] * 1e6:.1f} um): "
+                     f"{result['output_dir']}")
+        else:
+            log.warning(f"axis calibration {state}: {result.get('error')}")
+        try:
+            self._pub_result.publish(json_string(result))
+        except Exception as exc:  # noqa: BLE001
+            log.warning(f"result not published: {exc}")
+        self.publish_status(force=True)
 
     @safe_service
     def _srv_save(self, request: Any, response: Any) -> Any:

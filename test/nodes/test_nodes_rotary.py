@@ -107,3 +107,67 @@ def test_a_joint_state_without_the_rotary_joint_is_refused(rotary_case, procs, t
     assert "table_c" in (st.get("last_error") or ""), st
     assert st["published"] == 0
     assert node.sigint() == 0, node.output
+
+
+def test_calibrate_axis_service(procs, tmp_path):
+    """The calibration node's ~/calibrate_axis on sphere stations captured live: the axis of
+    the simulator's table (no error field) within 20 µrad and 5 µm, from the hand-eye in
+    <output_dir>/latest; the new directory becomes latest and names the joint; the
+    refusals say what to do."""
+    import os
+
+    from fixtures_rotary import R, kernel1_calibration
+
+    from iabc_ros.app.rotary import load_rotary_axis
+    from iabc_ros.calibration.calibfile import save_calibration
+    from iabc_ros.sim.errorfield import NoError
+    from iabc_ros.sim.turntable import rotary_scenario, write_rotary_bag
+    from test_nodes_support import call, echo_once, set_param
+
+    s = rotary_scenario(seed=7, error_field=NoError(), turn=False,
+                        station_angles=(0.4, 1.9, 3.5, 5.0))
+    scan, enc, theta, _ = s.run()
+    bag = write_rotary_bag(tmp_path / "stations", scan, enc, theta, joint="c")
+    out = tmp_path / "cals"
+    out.mkdir()
+    save_calibration(out / "calibration_hand_eye", kernel1_calibration())
+    os.symlink("calibration_hand_eye", out / "latest")
+
+    node = procs(node_exe("calibration_node") + ros_params(sphere_radius=R * 1e-3,
+                                                           output_dir=str(out)),
+                 "calibration_node", env={"OMP_NUM_THREADS": "1"})
+    node.wait_for("ready:")
+    status = Watch(procs, "/iabc_calibration/status")
+    assert call("/iabc_calibration/start_capture")["success"]
+    run(iabc_cmd("play", str(bag), "--fast"), timeout=120)
+    status.wait(lambda x: x["profiles"] == scan.n_profiles, timeout=60, what="every profile")
+    assert call("/iabc_calibration/stop_capture")["success"]
+    r = call("/iabc_calibration/calibrate_axis", check=False)
+    assert r["success"] is False and "rotary_axis is not set" in r["message"], r
+    # the joint named after the capture: its samples were not kept, so capture again
+    assert set_param("/iabc_calibration", "rotary_axis", "c")["successful"]
+    r = call("/iabc_calibration/calibrate_axis", check=False)
+    assert r["success"] is False and "no sample of the rotary joint 'c'" in r["message"], r
+    assert call("/iabc_calibration/clear")["success"]
+    mark = status.count()
+    assert call("/iabc_calibration/start_capture")["success"]
+    run(iabc_cmd("play", str(bag), "--fast"), timeout=120)
+    st = status.wait(lambda x: x["profiles"] == scan.n_profiles and x["rotary"] is not None,
+                     timeout=60, what="every profile", since=mark)
+    assert st["rotary"]["joint"] == "c" and st["rotary"]["samples"] > 0.9 * len(enc), st
+    assert call("/iabc_calibration/stop_capture")["success"]
+    r = call("/iabc_calibration/calibrate_axis")
+    assert "axis calibration started" in r["message"], r
+    res = echo_once("/iabc_calibration/result", timeout=300)
+    assert res["success"] is True and res["job"] == "calibrate_axis", res
+    assert res["summary"]["n_stations"] == 4
+    new = Path(res["output_dir"])
+    assert (out / "latest").resolve() == new.resolve()
+    axis = load_rotary_axis(new)
+    assert axis.joint == "c"
+    assert np.linalg.norm(axis.direction - s.table.direction) < 20e-6
+    assert np.linalg.norm(axis.origin - s.table.origin) < 0.005
+    # the hand-eye directory it was measured with is untouched
+    assert load_rotary_axis(out / "calibration_hand_eye") is None
+    assert node.sigint() == 0, node.output
+    assert "Traceback" not in node.output, node.output
