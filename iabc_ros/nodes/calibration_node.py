@@ -23,7 +23,8 @@ Services (std_srvs/Trigger)
     in the buffer: the parameter ``rotary_axis`` names the joint, read with the axes; the
     stations are measured with ``axis_calibration`` or ``<output_dir>/latest``; the new
     directory ``calibration_<UTC time>_axis`` has the ``rotary_axis`` section and becomes
-    ``latest``; the outcome on ``~/result``, :mod:`iabc_ros.app.axiscapture`)
+    ``latest``; the outcome on ``~/result``, :mod:`iabc_ros.app.axiscapture`; the joint's
+    samples are not spooled)
 
 Capture spool: while capturing, every buffered profile and encoder sample is appended to
 ``<spool_dir>/<node name>.spool`` (default ``spool_dir`` = ``<output_dir>/spool``; see
