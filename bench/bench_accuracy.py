@@ -8,13 +8,18 @@ Calibrate on the sphere scan, then compensate the six held-out verification scan
     .venv/bin/python bench/bench_accuracy.py --seeds 1 2 3 [--preset fast] [--json out.json]
 
 Pass criteria (printed): sphere RMSE IABC <= 0.4 x traditional; every |deviation| IABC <=
-0.3 x traditional. Figures in the README come from this script; the machine is printed.
+0.3 x traditional or within 1.5 µm (``SIZE_FLOOR_UM``: where the traditional deviation is
+itself at the noise of the fits, a ratio says nothing). Figures in the README come from this
+script; the machine is printed.
 
 Free-form scenes (``--freeform``, on by default): flat plates tilted 0 / ±0.3 / ±0.6 rad about
 the sensor's Y and X axes and 5 mm nearer / farther, tilted step gauges, a 40 mm cylinder
 (``iabc_ros.sim.freeform``). No harm: every face's form RMSE with the model <= the
 hand-eye alone (+0.2 µm, a tenth of the noise), and plate offsets <= 0.3 x traditional where
-the traditional offset exceeds 1.5 µm. ``--field realistic`` uses the project's realistic
+the traditional offset exceeds 1.5 µm. The cylinder is judged like a plate: its form RMSE
+(about the fitted cylinder) and its offset from the true surface; its fitted diameter is
+printed but not judged (over a 28 mm arc of R = 40 mm a 1 µm sagitta error moves the radius
+by ~16 µm: ``iabc_ros.sim.freeform.cylinder_surface_offset``). ``--field realistic`` uses the project's realistic
 field, ``--field real`` a real LJ-V7060 table (bench/realfield.py; never committed).
 """
 
@@ -40,6 +45,9 @@ from iabc_ros.core.sync import synchronise
 from iabc_ros.sim import calibration_scenario, default_hand_eye, verification_scenarios  # noqa: E402
 from iabc_ros.core.types import HandEye  # noqa: E402
 from iabc_ros.quality.verify import ArtifactSpec, verify_points  # noqa: E402
+
+#: size deviations within this are at the noise of the verification fits (µm): judged as met
+SIZE_FLOOR_UM = 1.5
 
 NOMINAL = {"big_sphere": ArtifactSpec("sphere", 12.7075), "pin_gauge": ArtifactSpec("cylinder", 9.0),
            "step_gauge": ArtifactSpec("step", 10.0)}
@@ -95,20 +103,38 @@ def freeform_rows(cal, seed: int, he: HandEye, field) -> list[dict]:
             rows.append({"name": f"{scen.name}:{face}", "kind": truth.kind,
                          "trad_form_um": t["form_um"], "iabc_form_um": i["form_um"],
                          "trad_off_um": t["offset_um"], "iabc_off_um": i["offset_um"]})
+        if "surface_offset_um" in ev["traditional"]:
+            # the cylinder: form about its fitted cylinder, offset from the true surface
+            rows.append({"name": f"{scen.name}:surface", "kind": truth.kind,
+                         "trad_form_um": ev["traditional"]["form_um"],
+                         "iabc_form_um": ev["iabc"]["form_um"],
+                         "trad_off_um": ev["traditional"]["surface_offset_um"],
+                         "iabc_off_um": ev["iabc"]["surface_offset_um"]})
         if "size_dev_um" in ev["traditional"] and "size_dev_um" in ev["iabc"]:
             rows.append({"name": f"{scen.name}:size", "kind": truth.kind,
                          "trad_dev_um": ev["traditional"]["size_dev_um"],
-                         "iabc_dev_um": ev["iabc"]["size_dev_um"]})
+                         "iabc_dev_um": ev["iabc"]["size_dev_um"],
+                         # a large cylinder's fitted diameter over a short arc: reported, not
+                         # judged (ill-conditioned; its surface offset is judged instead)
+                         "judged": truth.kind != "cylinder"})
     return rows
 
 
 def freeform_ok(row: dict) -> bool:
     if "trad_form_um" in row:
         ok = row["iabc_form_um"] <= row["trad_form_um"] + 0.2
-        if row["kind"] == "plate" and abs(row["trad_off_um"]) > 1.5:
+        if row["kind"] in ("plate", "cylinder") and abs(row["trad_off_um"]) > 1.5:
             ok &= abs(row["iabc_off_um"]) <= 0.3 * abs(row["trad_off_um"])
         return ok
-    return abs(row["iabc_dev_um"]) <= max(0.3 * abs(row["trad_dev_um"]), 1.5)
+    if not row.get("judged", True):
+        return True
+    return size_ok(row["iabc_dev_um"], row["trad_dev_um"])
+
+
+def size_ok(iabc_um: float, trad_um: float) -> bool:
+    """A size deviation at most 0.3 x the traditional one, or within 1.5 µm (where the
+    traditional deviation is itself at the noise a ratio says nothing)."""
+    return abs(iabc_um) <= max(0.3 * abs(trad_um), SIZE_FLOOR_UM)
 
 
 def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True) -> dict:
@@ -162,9 +188,11 @@ def main() -> int:
               f"  ratio {ratio:.3f}")
         for row in r["rows"]:
             rd = abs(row["iabc_dev_um"]) / abs(row["trad_dev_um"])
-            ok &= rd <= 0.3
+            good = size_ok(row["iabc_dev_um"], row["trad_dev_um"])
+            ok &= good
             print(f"  {row['name']:<16} deviation trad {row['trad_dev_um']:+8.2f} um  IABC {row['iabc_dev_um']:+7.2f} um"
-                  f"  |ratio| {rd:.3f}   RMSE {row['trad_rmse_um']:6.2f} -> {row['iabc_rmse_um']:5.2f} um")
+                  f"  |ratio| {rd:.3f}   RMSE {row['trad_rmse_um']:6.2f} -> {row['iabc_rmse_um']:5.2f} um"
+                  + ("" if good else "   FAIL"))
         for row in r["freeform"]:
             good = freeform_ok(row)
             ok &= good
@@ -173,8 +201,9 @@ def main() -> int:
                       f"  offset {row['trad_off_um']:+7.2f} -> {row['iabc_off_um']:+7.2f} um"
                       + ("" if good else "   HARM"))
             else:
+                note = "" if row.get("judged", True) else "   (not judged: ill-conditioned)"
                 print(f"  {row['name']:<26} size dev {row['trad_dev_um']:+8.2f} -> {row['iabc_dev_um']:+7.2f} um"
-                      + ("" if good else "   FAIL"))
+                      + ("" if good else "   FAIL") + note)
     print(f"\nall criteria met: {ok}")
     if a.json:
         with open(a.json, "w") as f:

@@ -83,13 +83,15 @@ class FreeformTruth:
 
     kind: 'plate' | 'step' | 'cylinder'. ``faces``: {name: (point, normal, selector)} for
     plane faces, where ``selector(P_true (N, 3)) -> (N,) bool`` picks the points whose true
-    position lies on the face away from its edges; ``nominal``: size of a step / cylinder.
+    position lies on the face away from its edges; ``nominal``: size of a step / cylinder;
+    ``surface``: (point on the axis (3,), axis direction (3,), radius) of a cylinder, mm.
     """
 
     kind: str
     faces: dict = field(default_factory=dict)
     nominal: float | None = None
     tilt: tuple[float, float] = (0.0, 0.0)
+    surface: tuple | None = None
 
 
 @dataclass
@@ -210,7 +212,8 @@ def large_cylinder_scenario(tilt_y: float = 0.35, radius: float = 40.0, *, seed:
     crown = c + radius * top
     path = straight_sweeps([crown], he.rotation[:, 1], sweep_length, guess, speed, name=cyl.name)
     cfg = _cfg(seed, he, error_field, n_pixels, profile_rate_hz, encoder_rate_hz, **config_overrides)
-    truth = FreeformTruth("cylinder", nominal=2.0 * radius, tilt=(0.0, float(tilt_y)))
+    truth = FreeformTruth("cylinder", nominal=2.0 * radius, tilt=(0.0, float(tilt_y)),
+                          surface=(c.copy(), _unit(axis), float(radius)))
     scen = Scenario(cyl.name, [cyl], path, cfg, "mcap",
                     f"cylinder r={radius} mm, axis along the laser line tilted {tilt_y:+.2f} rad about Y")
     return scen, truth
@@ -308,7 +311,27 @@ def evaluate_freeform(points: np.ndarray, p_true: np.ndarray, truth: FreeformTru
         r = verify_points(P[ok], ArtifactSpec("cylinder", truth.nominal))
         out["size_dev_um"] = r.deviation_mm * 1e3
         out["form_um"] = r.rmse_mm * 1e3
+        if truth.surface is not None:
+            out["surface_offset_um"] = cylinder_surface_offset(P[ok], *truth.surface) * 1e3
     return out
+
+
+def cylinder_surface_offset(points: np.ndarray, axis_point, axis_direction, radius: float,
+                            trim_sigma: float = 4.0) -> float:
+    """Mean radial distance (mm) of points (N, 3) from a known cylinder surface (positive =
+    outside), after a robust trim at ``trim_sigma`` (MAD) of the residuals.
+
+    The well-conditioned position measure of a large cylinder seen over a short arc: its
+    fitted diameter is not — on the R = 40 mm cylinder across a 28 mm sweep, a 1 µm error
+    of the arc's sagitta moves the fitted radius by about 16 µm (dR/ds = −8R²/c²)."""
+    P = np.asarray(points, dtype=np.float64)
+    a = _unit(axis_direction)
+    d = P - np.asarray(axis_point, dtype=np.float64)
+    r = np.linalg.norm(d - np.outer(d @ a, a), axis=1) - float(radius)
+    med = float(np.median(r))
+    mad = 1.4826 * float(np.median(np.abs(r - med))) or 1e-12
+    keep = np.abs(r - med) <= trim_sigma * mad
+    return float(np.mean(r[keep]))
 
 
 def plane_residuals_by_pixel(points: np.ndarray, pixel: np.ndarray, p0, n0, select=None,

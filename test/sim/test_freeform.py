@@ -8,7 +8,7 @@ import pytest
 from iabc_ros.core.geometry import lds_to_workpiece
 from iabc_ros.core.sync import synchronise
 from iabc_ros.sim.errorfield import NoError, RealisticField
-from iabc_ros.sim.freeform import (evaluate_freeform, freeform_scenarios, large_cylinder_scenario,
+from iabc_ros.sim.freeform import (cylinder_surface_offset, evaluate_freeform, freeform_scenarios, large_cylinder_scenario,
                                    plane_residuals_by_pixel, plate_scenario, tilted_step_scenario)
 from iabc_ros.sim.scene import Plate, _artifact_from_description
 
@@ -76,6 +76,23 @@ def test_step_and_cylinder_scenes_evaluate():
     P = lds_to_workpiece(pts.x_s, pts.z_s, pts.tool_position, scen.config.hand_eye)
     r = evaluate_freeform(P, pp["p_w_true"], truth)
     assert r["form_um"] < 2.5 and abs(r["size_dev_um"]) < 20.0
+    # the offset from the true surface is well conditioned where the diameter is not
+    assert abs(r["surface_offset_um"]) < 1.0
+
+
+def test_cylinder_surface_offset_of_constructed_points():
+    rng = np.random.default_rng(3)
+    c, a, R = np.array([1.0, -2.0, 3.0]), np.array([0.2, 0.1, 1.0]), 40.0
+    a = a / np.linalg.norm(a)
+    u = np.cross(a, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(a, u)
+    phi = rng.uniform(-0.35, 0.35, 5000)           # a short arc, as a sweep sees it
+    t = rng.uniform(-8.0, 8.0, 5000)
+    r = R + 0.004 + rng.normal(0.0, 0.002, 5000)   # 4 µm outside, 2 µm noise
+    r[:20] += 0.5                                  # spikes: trimmed
+    P = c + np.outer(t, a) + (np.cos(phi) * r)[:, None] * u + (np.sin(phi) * r)[:, None] * v
+    assert cylinder_surface_offset(P, c, a, R) == pytest.approx(0.004, abs=2e-4)
 
 
 def test_scene_list_names_and_pickling():
