@@ -25,6 +25,17 @@ Windows run in this process, in ``workers`` forked processes or as tasks of a Da
 workers share; ``dask_scheduler`` wins over ``workers``, the command line refuses both);
 :func:`compensate_bags` sends a fleet of bags to a Dask cluster as one task per bag, staged
 beside the outputs and renamed into place in order.
+
+With a rotary axis (``ReplayOptions.rotary_axis``, the calibration's ``rotary_axis``
+section: :func:`iabc_ros.app.rotary.load_rotary_axis`) every point goes into the turning
+workpiece frame W: the joint is read from the bag's JointState topic
+(:func:`iabc_ros.io.rotary.read_rotary_track`), θ interpolated at each profile's stamp with
+the job's time offset (profiles without one are dropped, as the axes drop theirs), and each
+window compensated by :func:`iabc_ros.app.rotary.compensate_cell_points_turning`. Its
+normals run block by block of table angle with each block's own statistics, so the windows
+start only where the blocks of the whole scan restart
+(:func:`iabc_ros.app.rotary.turning_window_spans`) and need no statistics pass: the output
+again equals the in-memory path's (load, θ at the profiles, compensate the whole scan in W).
 """
 
 from __future__ import annotations
@@ -41,14 +52,18 @@ import numpy as np
 
 from ..compensation import compensate_jit as _cjit
 from ..compensation.compensate import warm_up_kernels as _warm_compensation
-from ..core.errors import IabcError
+from ..core.errors import CalibrationError, IabcError
 from ..io.bagwrite import PointsBagWriter, XyzCloudEncoder
 from ..io.cloud import scatter_clouds
 from ..io.cloud import warm_up_kernels as _warm_clouds
 from ..live.stream import default_context_profiles
 from ..calibration.support import SupportStats
+from ..core.rotary import RotaryAxis
+from ..core.sync import DEFAULT_MAX_ENCODER_GAP_S
+from ..io.rotary import RotaryJointError, read_rotary_track, rotary_at_profiles
 from .compensate import compensate_cell_points
 from .distribute import ordered_map, resolve_workers
+from .rotary import compensate_cell_points_turning, turning_window_spans
 from .scanplan import ScanPlan, plan_scan, scan_normal_stats, window_spans
 
 __all__ = ["DEFAULT_WINDOW_POINTS", "ReplayOptions", "ReplayResult", "compensate_bag",
@@ -73,6 +88,7 @@ class ReplayOptions:
     dask_scheduler: str | None = None             # set: the windows / bags go there, not to workers
     spool_dir: str | Path | None = None           # None: beside the output
     support_policy: str | None = None             # None: the calibration's
+    rotary_axis: RotaryAxis | None = None         # set: the points in the turning frame W
 
     def compensate_kwargs(self, traditional: bool | None = None) -> dict:
         t = self.traditional if traditional is None else traditional
@@ -108,6 +124,8 @@ class _Job:
     context: int
     frame_id: str = "workpiece"
     box: Callable | None = None       # replay_points' selection
+    axis: RotaryAxis | None = None    # a rotary axis: the points in W ...
+    theta: np.ndarray | None = None   # ... at these (P,) table angles of the kept profiles
 
 
 def _uses_normals(calibration: Any, kwargs: dict) -> bool:
@@ -124,9 +142,14 @@ def _window(job: _Job, span: tuple[int, int]):
     lo, hi = max(0, a - job.context), min(job.plan.n_profiles, b + job.context)
     pts = job.plan.cell_points(lo, hi)
     st = SupportStats()
-    P = compensate_cell_points(pts, job.calibration, threads=job.threads,
-                               normal_options=job.normal_options, stats=st,
-                               count_profiles=(a - lo, b - lo), **job.kwargs)
+    if job.axis is not None:
+        P = compensate_cell_points_turning(pts, job.theta[lo:hi], job.calibration, job.axis,
+                                           threads=job.threads, stats=st,
+                                           count_profiles=(a - lo, b - lo), **job.kwargs)
+    else:
+        P = compensate_cell_points(pts, job.calibration, threads=job.threads,
+                                   normal_options=job.normal_options, stats=st,
+                                   count_profiles=(a - lo, b - lo), **job.kwargs)
     return pts, P, a - lo, st
 
 
@@ -194,9 +217,54 @@ def _prefetch_kernels(normals: bool) -> threading.Thread | None:
     return th
 
 
+@dataclass
+class _Turning:
+    """The rotary axis of a replay and the table angle of each kept profile."""
+
+    axis: RotaryAxis
+    theta: np.ndarray
+    n_dropped: int = 0      # profiles without a table angle (outside the joint's record)
+
+    def summary(self) -> str:
+        return (f"in the turning workpiece frame W of rotary joint '{self.axis.joint}'"
+                + (f" ({self.n_dropped} profiles without a table angle dropped)"
+                   if self.n_dropped else ""))
+
+
+def _with_angles(plan: ScanPlan, bag: Any, axis: RotaryAxis,
+                 input_kwargs: dict) -> tuple[ScanPlan, _Turning]:
+    """The plan's profiles that have a table angle and their angles: the rotary joint of the
+    bag's JointState topic at each profile's stamp + the time offset, interpolated and
+    dropped as :func:`iabc_ros.app.rotary.rotary_for_points` does."""
+    from dataclasses import replace
+
+    bags = list(bag) if isinstance(bag, (list, tuple)) else [bag]
+    track = read_rotary_track(bags, axis.joint,
+                              input_kwargs.get("encoder_topic", "/axes/joint_states"))
+    th, ok = rotary_at_profiles(plan.stamp, track,
+                                offset_s=float(input_kwargs.get("time_offset_s", 0.0)),
+                                max_gap_s=float(input_kwargs.get("max_encoder_gap_s",
+                                                                 DEFAULT_MAX_ENCODER_GAP_S)))
+    n_drop = int(np.count_nonzero(~ok))
+    if n_drop:
+        count = plan.count[ok]
+        offsets = np.zeros(count.shape[0] + 1, np.int64)
+        np.cumsum(count, out=offsets[1:])
+        plan = replace(plan, orig=plan.orig[ok], stamp=plan.stamp[ok], height=plan.height[ok],
+                       width=plan.width[ok], count=count, offsets=offsets,
+                       position=plan.position[ok])
+        if plan.n_profiles == 0:
+            raise RotaryJointError(f"no profile lies inside the record of the rotary joint "
+                                   f"'{axis.joint}' on {track.topic}")
+        if plan.n_points == 0:
+            raise CalibrationError("the profiles with a table angle contain no valid point")
+    return plan, _Turning(axis, th[ok], n_drop)
+
+
 def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict,
              spool_base: Path, progress: Any, times: dict, traditional_only: bool = False):
-    """Read the bag, plan its windows, compute the normal statistics when needed."""
+    """Read the bag (and the rotary joint), plan its windows, compute the normal statistics
+    when needed."""
     t0, c0 = time.perf_counter(), time.process_time()
     wp = int(opts.window_points)
     kw = opts.compensate_kwargs()
@@ -209,9 +277,16 @@ def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict
     if not one_window:
         sdir = Path(tempfile.mkdtemp(prefix=f".{spool_base.name}.", suffix=".spool",
                                      dir=spool_base.parent))
+    turning = None
     try:
         plan = plan_scan(bag, spool_dir=sdir, memory_points=memory,
                          progress=getattr(progress, "bag", None), **input_kwargs)
+        if opts.rotary_axis is not None:
+            try:
+                plan, turning = _with_angles(plan, bag, opts.rotary_axis, input_kwargs)
+            except BaseException:
+                plan.spool.close()
+                raise
     except BaseException:
         if sdir is not None:
             shutil.rmtree(sdir, ignore_errors=True)
@@ -226,11 +301,14 @@ def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict
             calibration.get_model()        # once here, not in every worker
     if one_window or plan.n_points <= wp or (normals_needed and not _cjit.AVAILABLE):
         spans = [(0, plan.n_profiles)]
+    elif turning is not None and normals_needed:
+        # windows where the normals' blocks of table angle restart (module docstring)
+        spans = turning_window_spans(turning.theta, plan.count, wp, default_context_profiles())
     else:
         context = default_context_profiles() if normals_needed else 0
         spans = window_spans(plan, wp, context=context)
     stats = nopts = None
-    if normals_needed and len(spans) > 1:
+    if normals_needed and len(spans) > 1 and turning is None:
         stats = scan_normal_stats(plan, calibration.hand_eye, calibration.emitter_z,
                                   half_window_profiles=default_context_profiles(),
                                   chunk_points=max(wp, 100_000))
@@ -239,7 +317,16 @@ def _prepare(bag: Any, calibration: Any, opts: ReplayOptions, input_kwargs: dict
     if kernels is not None:
         kernels.join()
     times["plan_s"], times["plan_cpu_s"] = time.perf_counter() - t1, time.process_time() - c1
-    return plan, spans, stats, nopts, sdir
+    return plan, spans, stats, nopts, sdir, turning
+
+
+def _context(calibration: Any, kwargs: dict, spans: list, nopts: dict | None,
+             turning: _Turning | None) -> int:
+    """The context profiles a window takes on each side: the normals' (windowed, with an
+    error model), else none."""
+    if nopts or (turning is not None and len(spans) > 1 and _uses_normals(calibration, kwargs)):
+        return default_context_profiles()
+    return 0
 
 
 def _threads(opts: ReplayOptions) -> int:
@@ -266,10 +353,14 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
     plan = None
     sdir = None
     try:
-        plan, spans, stats, nopts, sdir = _prepare(bag, calibration, opts, input_kwargs or {},
-                                                   base, progress, times)
-        job = _Job(plan, calibration, opts.compensate_kwargs(), _threads(opts),
-                   nopts, default_context_profiles() if nopts else 0, frame_id)
+        plan, spans, stats, nopts, sdir, turning = _prepare(bag, calibration, opts,
+                                                            input_kwargs or {}, base, progress,
+                                                            times)
+        kw = opts.compensate_kwargs()
+        job = _Job(plan, calibration, kw, _threads(opts), nopts,
+                   _context(calibration, kw, spans, nopts, turning), frame_id,
+                   axis=None if turning is None else turning.axis,
+                   theta=None if turning is None else turning.theta)
         t2, c2 = time.perf_counter(), time.process_time()
         n_out = n_pts = 0
         t_write = 0.0
@@ -297,7 +388,8 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
         times["compensate_write_cpu_s"] = time.process_time() - c2
         times["write_s"] = t_write
         times["total_s"] = time.perf_counter() - t0
-        return ReplayResult(n_out, plan.n_points, len(spans), plan.summary(), plan.report,
+        summary = plan.summary() + ("" if turning is None else f"; {turning.summary()}")
+        return ReplayResult(n_out, plan.n_points, len(spans), summary, plan.report,
                             stats, times, _support_or_none(calibration, job.kwargs, support))
     finally:
         if plan is not None:
@@ -336,14 +428,16 @@ def replay_points(bag: Any, calibration: Any, methods: Sequence[str], *,
     plan = None
     sdir = None
     try:
-        plan, spans, stats, nopts, sdir = _prepare(
+        plan, spans, stats, nopts, sdir, turning = _prepare(
             bag, calibration, opts, input_kwargs or {}, base, progress, times,
             traditional_only=tuple(methods) == ("traditional",))
         for m in methods:
             trad = m == "traditional"
-            job = _Job(plan, calibration, opts.compensate_kwargs(traditional=trad),
-                       _threads(opts), None if trad else nopts,
-                       default_context_profiles() if nopts and not trad else 0, box=select)
+            kw = opts.compensate_kwargs(traditional=trad)
+            job = _Job(plan, calibration, kw, _threads(opts), None if trad else nopts,
+                       _context(calibration, kw, spans, None if trad else nopts, turning),
+                       box=select, axis=None if turning is None else turning.axis,
+                       theta=None if turning is None else turning.theta)
             t2 = time.perf_counter()
             parts, n_pts = [], 0
             results = ordered_map(_points_window, job, spans, workers=opts.workers,

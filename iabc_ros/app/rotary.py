@@ -40,7 +40,13 @@ from ..calibration.rotary import (
     fit_axis,
     fit_station,
 )
-from ..compensation.rotary import compensate_points_turning
+from ..calibration.support import (
+    DEFAULT_SUPPORT_POLICY,
+    SupportStats,
+    support_keep,
+    support_stats,
+)
+from ..compensation.rotary import DEFAULT_MAX_BLOCK_TURN, compensate_points_turning, turn_blocks
 from ..core.errors import CalibrationError, CalibrationFileError
 from ..core.fsutil import atomic_write, fsync_dir
 from ..core.rotary import RotaryAxis
@@ -57,7 +63,8 @@ from .inputs import load_cell_points
 
 __all__ = ["AxisOutcome", "AxisJobConfig", "select_profiles", "rotary_for_points",
            "calibrate_axis", "calibrate_axis_bags", "rotary_section", "save_axis_calibration",
-           "load_rotary_axis", "compensate_cell_points_turning", "ROTARY_SECTION"]
+           "load_rotary_axis", "compensate_cell_points_turning", "turning_window_spans",
+           "ROTARY_SECTION"]
 
 ROTARY_SECTION = "rotary_axis"
 M = 1000.0  # m -> mm
@@ -388,14 +395,24 @@ def _model_for(calibration: Any, traditional: bool, use_error_model: bool, exact
 def compensate_cell_points_turning(points: CellPoints, theta: np.ndarray, calibration: Any,
                                    axis: RotaryAxis, *, traditional: bool = False,
                                    normals: str | None = None, use_error_model: bool = True,
-                                   exact_model: bool = False, threads: int = 1) -> np.ndarray:
+                                   exact_model: bool = False, threads: int = 1,
+                                   normal_options: dict | None = None,
+                                   support_policy: str | None = None,
+                                   stats: SupportStats | None = None,
+                                   count_profiles: tuple[int, int] | None = None) -> np.ndarray:
     """(N, 3) points in the turning workpiece frame W, mm (NaN = dropped): Algorithm 2 with
     normals in W (:mod:`iabc_ros.compensation.rotary`) and the model chosen as
     :func:`~iabc_ros.app.compensate.compensate_cell_points` chooses it.
 
+    With a model that has a feature support (``calibration.support``), the points outside it
+    get ``support_policy`` (None = the calibration's) as in ``compensate_cell_points``: the
+    points that lose their correction are the ideal-model points in W; ``stats`` gets the
+    counts (of the profiles ``count_profiles`` [a, b) of ``points`` only, when given).
+
     Args:
         points: synchronised points; theta: (P,) angle per profile or (N,) per point, rad.
         axis: the calibrated rotary axis.
+        normal_options: passed to each block's normal estimator.
     """
     th = np.asarray(theta, dtype=np.float64).ravel()
     if th.shape[0] == points.scan.n_profiles and th.shape[0] != points.n_points:
@@ -405,9 +422,92 @@ def compensate_cell_points_turning(points: CellPoints, theta: np.ndarray, calibr
     he = calibration.hand_eye_for(traditional)
     model, ranges, policy, max_angle = _model_for(calibration, traditional, use_error_model,
                                                   exact_model)
+    pi = points.scan.profile_index()
     res = compensate_points_turning(points.x_s, points.z_s, points.tool_position, th,
-                                    points.scan.profile_index(), points.scan.pixel, he, axis,
+                                    pi, points.scan.pixel, he, axis,
                                     model, z_l=calibration.emitter_z,
                                     normals=normals or "organised", feature_ranges=ranges,
-                                    policy=policy, max_angle=max_angle, threads=threads)
-    return res.P_W
+                                    policy=policy, max_angle=max_angle,
+                                    normal_options=normal_options, threads=threads)
+    support = getattr(calibration, "support", None)
+    if model is None or support is None or res.features is None:
+        return res.P_W
+    # compensate_points' support step, on the features as predicted (NaN: no normal)
+    info = calibration.error_model
+    sp = support_policy or (info.support_policy if info is not None else DEFAULT_SUPPORT_POLICY)
+    has_normal = np.all(np.isfinite(res.features), axis=1)
+    keep, inside = support_keep(support, res.features, pi, has_normal, sp)
+    if stats is not None:
+        sel = None
+        if count_profiles is not None:
+            sel = (pi >= count_profiles[0]) & (pi < count_profiles[1])
+        stats.add(support_stats(keep, inside, has_normal, pi, sp, sel))
+    revert = ~keep
+    if policy == "nan":
+        revert &= ~res.out_of_range
+    P = res.P_W
+    if revert.any():
+        P[revert] = res.P_W_ideal[revert]
+    return P
+
+
+def _profile_angles(theta: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """The angle per profile as :func:`~iabc_ros.compensation.rotary.compensate_points_turning`
+    blocks them: over the profiles from the first to the last with points, a profile
+    without points taking the angle of the nearest one before it with points (or after)."""
+    has = np.asarray(counts) > 0
+    idx = np.flatnonzero(has)
+    if idx.size == 0:
+        return np.zeros(0)
+    lo, hi = int(idx[0]), int(idx[-1]) + 1
+    th = np.where(has[lo:hi], np.asarray(theta, np.float64)[lo:hi], np.nan)
+    k = np.where(has[lo:hi], np.arange(hi - lo), 0)
+    np.maximum.accumulate(k, out=k)
+    return th[k]
+
+
+def turning_window_spans(theta: np.ndarray, counts: np.ndarray, window_points: int,
+                         context: int, max_block_turn: float = DEFAULT_MAX_BLOCK_TURN
+                         ) -> list[tuple[int, int]]:
+    """Windows [a, b) of profiles of about ``window_points`` points each whose turning
+    compensation, with ``context`` profiles on each side, equals that of the whole scan bit
+    for bit (the streaming replay, :mod:`iabc_ros.app.replay`).
+
+    The organised normals in W run block by block of table angle, the blocks
+    (:func:`~iabc_ros.compensation.rotary.turn_blocks`) taken in order from the first
+    profile given, each with its context. A window therefore starts only at a block start
+    of the whole scan where its own blocks start too, counted from its first context
+    profile: a profile with points at which the blocks of the window's context profiles
+    and it restart. Elsewhere the window grows on; a block (a table standing still for the
+    whole scan, say) is never cut.
+
+    Args:
+        theta: (P,) table angle of each profile, rad; counts: (P,) points of each profile.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    theta = np.asarray(theta, dtype=np.float64)
+    n = counts.shape[0]
+    has = np.flatnonzero(counts > 0)
+    if n == 0 or has.size == 0:
+        return [(0, n)] if n else []
+    first = int(has[0])
+    starts = [a + first for a, _ in turn_blocks(_profile_angles(theta, counts), max_block_turn)]
+    m = max(int(context), 0)
+
+    def exact_cut(A: int) -> bool:
+        if counts[A] == 0:
+            return False
+        lo = max(A - m, 0)
+        blocks = turn_blocks(_profile_angles(theta[lo:A + 1], counts[lo:A + 1]), max_block_turn)
+        lead = int(np.flatnonzero(counts[lo:A + 1] > 0)[0])
+        return blocks[-1][0] + lead == A - lo
+
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    spans = []
+    a = 0
+    for A in starts[1:]:
+        if offsets[A] - offsets[a] >= window_points and exact_cut(A):
+            spans.append((a, A))
+            a = A
+    spans.append((a, n))
+    return spans

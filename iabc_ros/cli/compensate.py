@@ -1,7 +1,9 @@
 """``iabc compensate``: write ``/iabc/points`` for a bag, exactly as the compensation node
 publishes it — in windows of profiles (:mod:`iabc_ros.app.replay`), so a bag of any length
 runs in bounded memory; several bags each into their own output bag, a fleet of them on a
-Dask cluster with ``--dask-scheduler``."""
+Dask cluster with ``--dask-scheduler``. A calibration with a ``rotary_axis`` section puts
+every point into the turning workpiece frame W (the joint it names read from the bag's
+JointState topic); without one nothing changes."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 from ..app.compensate import compensate_cell_points
 from ..app.inputs import load_cell_points
 from ..app.replay import DEFAULT_WINDOW_POINTS, ReplayOptions, compensate_bags
+from ..app.rotary import load_rotary_axis
 from ..app.settings import CompensationSettings, input_kwargs, values_from_args
 from ..calibration.calibfile import load_calibration
 from ..core.errors import IabcError
@@ -93,11 +96,12 @@ def cmd_compensate(args: argparse.Namespace, progress: Any = None) -> int:
     opts = replay_options(args, "compensate")
     comp = CompensationSettings.from_values(values_from_args(args, "compensate"))
     cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
+    opts.rotary_axis = load_rotary_axis(comp.calibration)
     with sigterm_interrupts():
         done = compensate_bags(pairs, cal, options=opts, input_kwargs=input_kwargs(args, cal),
                                progress=progress, storage=args.storage, topic=comp.output_topic,
                                frame_id=comp.workpiece_frame, overwrite=args.overwrite)
-    for out, n, summary in done:
+    for out, n, summary in done:   # with a rotary axis the summary names W and the joint
         print(f"{out}: {n} clouds on {comp.output_topic} (frame {comp.workpiece_frame}); "
               f"{summary}")
     return 0

@@ -3,7 +3,9 @@ hand-eye, fit the reference artifact (:mod:`iabc_ros.quality.verify`), print bot
 
 The compensation runs in windows of profiles (:func:`iabc_ros.app.replay.replay_points`),
 one method after the other, keeping only the points the fit takes (finite, inside
-``--box``): the fits see the arrays of the whole scan compensated at once."""
+``--box``): the fits see the arrays of the whole scan compensated at once. With a
+calibration that has a ``rotary_axis`` section both methods put the points into the turning
+workpiece frame W (the same axis for both; ``--box`` is then in W)."""
 
 from __future__ import annotations
 
@@ -14,8 +16,10 @@ from typing import Any, Sequence
 
 from ..app.inputs import load_cell_points
 from ..app.replay import ReplayOptions, replay_points
+from ..app.rotary import load_rotary_axis
 from ..app.settings import CompensationSettings, input_kwargs, values_from_args
 from ..calibration.calibfile import load_calibration
+from ..core.errors import IabcError
 from ..core.fsutil import atomic_write_json
 from ..quality.verify import ArtifactSpec, crop_box, parse_artifact, verify_points
 from .compensate import replay_options, sigterm_interrupts
@@ -59,19 +63,26 @@ def cmd_verify(args: argparse.Namespace, progress: Any = None) -> int:
     spec = parse_artifact(args.artifact, getattr(args, "plane", None))
     comp = CompensationSettings.from_values(values_from_args(args, "verify"))
     cal = load_calibration(comp.calibration, load_model="lazy" if not comp.traditional else False)
+    opts = _verify_options(args)
+    opts.rotary_axis = load_rotary_axis(comp.calibration)
+    if opts.rotary_axis is not None and getattr(args, "report", None):
+        raise IabcError("--report takes no calibration with a rotary axis: its residuals are "
+                        "computed in the base frame, not in the turning frame W")
     methods = ("traditional",) if comp.traditional else ("traditional", "iabc")
     box = [v * M for v in args.box] if args.box else None
     support: dict = {}
     with sigterm_interrupts():
         res = verify_bag(args.bag, cal, spec, input_kwargs=input_kwargs(args, cal),
                          methods=methods, box_mm=box, progress=progress,
-                         options=_verify_options(args), support=support)
+                         options=opts, support=support)
     size_name = {"sphere": "radius", "cylinder": "diameter", "step": "height",
                  "plane": "offset"}[spec.kind]
     print(f"{args.bag}: {spec.kind}, " + (f"nominal {size_name} {spec.nominal_mm:.4f} mm"
                                           if spec.kind != "plane" else
                                           "offset along the true plane's normal" if spec.plane_point
-                                          else "form only (no true plane given: --plane)"))
+                                          else "form only (no true plane given: --plane)")
+          + ("" if opts.rotary_axis is None else
+             f"; in the turning workpiece frame W of rotary joint '{opts.rotary_axis.joint}'"))
     print(f"  {'method':<12} {size_name + ' mm':>12} {'deviation um':>13} {'form RMSE um':>13} {'points':>8}")
     for m, r in res.items():
         print(f"  {m:<12} {r.size_mm:12.5f} {r.deviation_mm * 1000:+13.2f} {r.rmse_mm * 1000:13.2f} {r.n_used:8d}")
