@@ -137,11 +137,13 @@ def size_ok(iabc_um: float, trad_um: float) -> bool:
     return abs(iabc_um) <= max(0.3 * abs(trad_um), SIZE_FLOOR_UM)
 
 
-def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True) -> dict:
+def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True,
+             layers: tuple[int, int] | None = None) -> dict:
     he = hand_eye_for(seed)
     field = field_for(field_name, seed)
     t0 = time.perf_counter()
-    scan, enc, _ = calibration_scenario(seed=seed, hand_eye=he, error_field=field).run()
+    scan, enc, _ = calibration_scenario(seed=seed, n_layers=layers, hand_eye=he,
+                                        error_field=field).run()
     pts = synchronise(scan, enc)
     settings = CalibrationSettings(sphere_radius_mm=9.9969, preset=preset, seed=seed)
     outcome = run_calibration(pts, settings)
@@ -173,12 +175,15 @@ def main() -> int:
                     help="the simulated error field (default: DefaultField(seed))")
     ap.add_argument("--no-freeform", dest="freeform", action="store_false",
                     help="skip the plates, tilted step gauges and the cylinder")
+    ap.add_argument("--layers", type=int, nargs=2, metavar=("NX", "NZ"),
+                    help="the calibration path: offsets along the line x depth layers "
+                         "(default 5 5; the bundled calibration bag has 7 5)")
     ap.add_argument("--json")
     a = ap.parse_args()
     print(f"machine: {machine()}")
     results, ok = [], True
     for s in a.seeds:
-        r = run_seed(s, a.preset, a.field, a.freeform)
+        r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None)
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
         ok &= ratio <= 0.4

@@ -81,6 +81,14 @@ def test_live_clouds_in_the_turning_frame(rotary_case, procs, tmp_path):
     # within a micrometre everywhere, to 2 float32 ulps nearly everywhere (the angle blocks
     # of the normals start elsewhere in a stream block: test/live/test_stream_rotary.py)
     assert_same_clouds(live, ref, strict_fraction=0.95, max_m=1e-6)
+    # ... and equal to what `iabc compensate` writes for the bag
+    from iabc_ros.io.bag import read_points_bag
+
+    off_bag = tmp_path / "offline"
+    run(iabc_cmd("--quiet", "compensate", str(bag), "--calibration", str(cal), "--out",
+                 str(off_bag)), timeout=300, env={"OMP_NUM_THREADS": "1"})
+    cli = [(st, h, w, xyz.astype(np.float32)) for st, h, w, xyz in read_points_bag(off_bag)]
+    assert_same_clouds(live, cli, strict_fraction=0.95, max_m=1e-6)
     st = status.wait(lambda x: x["published"] == len(ref), timeout=30, what="published all")
     assert st["errors"] == 0 and st["rejected"]["messages"] == 0, st
     # the points are in W: the sphere lies still there while the table turns under it
