@@ -53,6 +53,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.time import Time
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -84,10 +85,11 @@ from .frames import (
     FRAME_PARAMS,
     calibration_transforms,
     frames_from_params,
+    rotary_transform,
     tf_hand_eye_choice,
 )
 from .qos import AdaptiveSubscription, DirectReader, latched_qos, output_qos, status_qos
-from .tf import StaticBroadcaster, transform_msg
+from .tf import DynamicBroadcaster, StaticBroadcaster, transform_msg
 
 __all__ = ["CompensationNode", "main", "PARAMS", "validate_parameter"]
 
@@ -163,6 +165,8 @@ class CompensationNode(Node):
         self._pub_hand_eye = self.create_publisher(TransformStamped, "~/hand_eye",
                                                    latched_qos())
         self._tf = StaticBroadcaster(self)
+        self._tf_dynamic = DynamicBroadcaster(self)
+        self._theta_by_stamp: dict[int, float] = {}  # table angle of computed profiles
 
         if self.p["calibration"]:
             try:
@@ -268,11 +272,14 @@ class CompensationNode(Node):
         log = self.get_logger()
         try:
             which = tf_hand_eye_choice(act.calibration)
-            transforms = calibration_transforms(act.calibration, frames, which)
+            transforms = calibration_transforms(act.calibration, frames, which,
+                                                rotary=act.axis is not None)
         except IabcError as exc:
             self._tf_state = {"published": False, "hand_eye": None, "error": str(exc)}
             log.error(f"TF not published: {exc}")
             return
+        if act.axis is not None:
+            self._tf_dynamic.ensure()
         stamp = self.get_clock().now().to_msg()
         msgs = [transform_msg(t, stamp) for t in transforms]
         self._pub_hand_eye.publish(msgs[0])
@@ -287,7 +294,10 @@ class CompensationNode(Node):
         log.info(f"TF: {frames['tool']} -> {frames['sensor']} ({which} hand-eye) on "
                  f"~/hand_eye{' and /tf_static' if on_tf else ''}"
                  + (f", {frames['base']} -> {frames['workpiece']} (identity)"
-                    if on_tf and len(msgs) > 1 else ""))
+                    if on_tf and len(msgs) > 1 else "")
+                 + (f"; {frames['base']} -> {frames['workpiece']} turns with the rotary joint "
+                    f"'{act.joint}': on /tf at every cloud's stamp"
+                    if act.axis is not None and frames["base"] != frames["workpiece"] else ""))
 
     def _compensate(self, points: Any) -> np.ndarray:
         act = self._active  # read once: the whole block uses one calibration
@@ -308,6 +318,11 @@ class CompensationNode(Node):
                 or not np.all(np.isfinite(extra[:, 0])):
             raise AxisError(f"no table angle (joint '{act.joint}') for some profiles of the "
                             "block: were they decided before the rotary calibration was loaded?")
+        a, b = kw["count_profiles"] or (0, points.scan.n_profiles)
+        if len(self._theta_by_stamp) > 100_000:  # computed but never published (overload)
+            self._theta_by_stamp.clear()
+        self._theta_by_stamp.update(zip(points.scan.stamp_ns[a:b].tolist(),
+                                        extra[a:b, 0].tolist()))
         return compensate_cell_points_turning(points, extra[:, 0], act.calibration, act.axis, **kw)
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
@@ -505,6 +520,24 @@ class CompensationNode(Node):
             self._counts["published"] += 1
             self._latency.add(time.monotonic() - o.recv_time)
         self._rate_out.add(len(outs))
+        act = self._active
+        if act is not None and act.axis is not None and self._theta_by_stamp:
+            self._publish_turning_tf(outs, act)
+
+    def _publish_turning_tf(self, outs: list, act: "_Active") -> None:
+        """base -> workpiece on /tf at the stamp of every cloud of the block (one message)."""
+        base, wp = self.p["base_frame"], self.p["workpiece_frame"]
+        msgs = []
+        for o in outs:
+            th = self._theta_by_stamp.pop(o.stamp_ns, None)
+            if th is None or base == wp:
+                continue
+            t = rotary_transform(act.axis.direction, act.axis.origin, th, base, wp)
+            msgs.append(transform_msg(t, Time(nanoseconds=int(o.stamp_ns)).to_msg()))
+        try:
+            self._tf_dynamic.send(msgs)
+        except Exception as exc:  # noqa: BLE001 - the clouds are out; TF is best effort
+            self.get_logger().warning(f"/tf not published: {exc}", throttle_duration_sec=5.0)
 
     # ------------------------------------------------------------------ status
     @safe_callback

@@ -19,7 +19,10 @@ Frames (the nodes' parameters ``base_frame``, ``tool_frame``, ``sensor_frame``,
     observable (DESIGN §1), so the calibration fixes the origin of both: in base =
     workpiece the calibration sphere's centre is at ``sphere_center`` (default: the
     origin) and the tool frame is at the axis readings (x, y, z). The compensated clouds
-    (``/iabc/points``, frame ``workpiece_frame``) are in this frame.
+    (``/iabc/points``, frame ``workpiece_frame``) are in this frame. With a rotary
+    workpiece axis (a calibration's ``rotary_axis``: u, a, the joint θ) W turns with the
+    table and the transform is dynamic: ``p_base = Rot(u, θ) p_workpiece + a``
+    (:func:`rotary_transform`), on ``/tf`` at the stamp of every published cloud.
 ``base_frame -> tool_frame``
     the machine's, moving with the axes (e.g. robot_state_publisher from the axes'
     JointState): not published by iabc_ros.
@@ -104,16 +107,31 @@ def hand_eye_transform(hand_eye: HandEye, parent: str, child: str) -> StaticTran
 
 
 def calibration_transforms(calibration: Any, frames: Mapping[str, str],
-                           which: str | None = None) -> list[StaticTransform]:
+                           which: str | None = None,
+                           rotary: bool = False) -> list[StaticTransform]:
     """[tool -> sensor (the TF hand-eye), base -> workpiece (identity; left out when the
-    two frames have the same name)] for ``frames`` (keys ``base``, ``tool``, ``sensor``,
+    two frames have the same name, or with a rotary axis: then it is dynamic,
+    :func:`rotary_transform`)] for ``frames`` (keys ``base``, ``tool``, ``sensor``,
     ``workpiece``)."""
     out = [hand_eye_transform(tf_hand_eye(calibration, which), frames["tool"],
                               frames["sensor"])]
-    if frames["base"] != frames["workpiece"]:
+    if frames["base"] != frames["workpiece"] and not rotary:
         out.append(StaticTransform(frames["base"], frames["workpiece"], (0.0, 0.0, 0.0),
                                    (0.0, 0.0, 0.0, 1.0)))
     return out
+
+
+def rotary_transform(direction: np.ndarray, origin_mm: np.ndarray, theta: float,
+                     parent: str, child: str) -> StaticTransform:
+    """base -> workpiece of a rotary table at the angle θ (rad): the rotation by θ about
+    the unit axis u (in base) at W's origin a (mm), ``p_base = Rot(u, θ) p_workpiece + a``
+    — the inverse of ``core.rotary``'s ``P_W = Rot(u, θ)ᵀ (P_B − a)``. Metres, xyzw."""
+    u = np.asarray(direction, dtype=np.float64).reshape(3)
+    u = u / np.linalg.norm(u)
+    h = 0.5 * float(theta)
+    q = (*(float(v) for v in np.sin(h) * u), float(np.cos(h)))
+    t = tuple(float(v) for v in np.asarray(origin_mm, dtype=np.float64).reshape(3) * 1e-3)
+    return StaticTransform(parent, child, t, q)
 
 
 def frames_from_params(params: Mapping[str, Any]) -> dict[str, str]:

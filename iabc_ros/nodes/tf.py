@@ -29,7 +29,7 @@ try:
 except ImportError:
     TFMessage = None
 
-__all__ = ["STATIC_QOS", "StaticBroadcaster", "transform_msg", "backend"]
+__all__ = ["STATIC_QOS", "StaticBroadcaster", "DynamicBroadcaster", "transform_msg", "backend"]
 
 #: tf2_ros's StaticBroadcasterQoS: a late listener gets the one latched message
 STATIC_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
@@ -104,4 +104,28 @@ class StaticBroadcaster:
                 self._pub = self.node.create_publisher(TFMessage, "/tf_static", STATIC_QOS)
             self._pub.publish(TFMessage(transforms=msgs))
         self._sent = key
+        return True
+
+
+class DynamicBroadcaster:
+    """``tf2_msgs/TFMessage`` on ``/tf`` (tf2_ros's TransformBroadcaster QoS: depth 100,
+    RELIABLE, VOLATILE): one message may carry many stamps of one transform (a block of
+    clouds). Created on first use; without tf2_msgs :meth:`send` returns False."""
+
+    def __init__(self, node: Any) -> None:
+        self.node = node
+        self._pub: Any = None
+
+    def ensure(self) -> bool:
+        """Create the publisher now (listeners find the topic before the first transform)."""
+        if TFMessage is None:
+            return False
+        if self._pub is None:
+            self._pub = self.node.create_publisher(TFMessage, "/tf", 100)
+        return True
+
+    def send(self, msgs: list[TransformStamped]) -> bool:
+        if not msgs or not self.ensure():
+            return False
+        self._pub.publish(TFMessage(transforms=list(msgs)))
         return True

@@ -4,7 +4,9 @@ rotary bag equal the offline compensation into the turning workpiece frame W."""
 
 from __future__ import annotations
 
+import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +14,10 @@ import pytest
 import yaml
 
 from test_nodes_compensation import assert_same_clouds, collect
+from test_nodes_tf import tf2_msgs_available
 from test_nodes_support import (  # noqa: F401 - procs is a fixture
     Watch,
+    echo_once,
     iabc_cmd,
     load_collected,
     node_exe,
@@ -74,6 +78,10 @@ def test_live_clouds_in_the_turning_frame(rotary_case, procs, tmp_path):
     assert any("rotary joint 'table_c'" in ln for ln in node.lines), node.output
     status = Watch(procs, "/iabc_compensation/status")
     coll = collect(procs, tmp_path / "live.npz", "collector", expect=len(ref))
+    has_tf = tf2_msgs_available()
+    if has_tf:  # base -> workpiece turns: on /tf with the clouds, not on /tf_static
+        tf_echo = procs(iabc_cmd("echo", "/tf", "--once", "--timeout", "120"), "tf echo")
+        time.sleep(5.0)  # the echo starts, finds the node's /tf publisher, subscribes
     run(iabc_cmd("play", str(bag), "--fast"), timeout=120)
     assert coll.wait(240) == 0, coll.output
     live = load_collected(tmp_path / "live.npz")
@@ -91,6 +99,24 @@ def test_live_clouds_in_the_turning_frame(rotary_case, procs, tmp_path):
     assert_same_clouds(live, cli, strict_fraction=0.95, max_m=1e-6)
     st = status.wait(lambda x: x["published"] == len(ref), timeout=30, what="published all")
     assert st["errors"] == 0 and st["rejected"]["messages"] == 0, st
+    if has_tf:
+        from iabc_ros.core.geometry import quaternion_xyzw_to_matrix
+        from iabc_ros.core.rotary import axis_rotation
+        from iabc_ros.io.rotary import read_rotary_track, rotary_at_profiles
+
+        assert tf_echo.wait(150) == 0, tf_echo.output
+        tfs = json.loads(tf_echo.lines[-1])["transforms"]
+        track = read_rotary_track(bag, "table_c")
+        for t in tfs:
+            assert (t["header"]["frame_id"], t["child_frame_id"]) == ("base", "workpiece")
+            stamp = t["header"]["stamp"]["sec"] * 10**9 + t["header"]["stamp"]["nanosec"]
+            theta = rotary_at_profiles(np.array([stamp]), track)[0][0]
+            tr, q = t["transform"]["translation"], t["transform"]["rotation"]
+            assert np.allclose([tr["x"], tr["y"], tr["z"]], s.table.origin * 1e-3, atol=1e-12)
+            R = quaternion_xyzw_to_matrix(np.array([q["x"], q["y"], q["z"], q["w"]]))
+            assert np.abs(R - axis_rotation(s.table.direction, theta)).max() < 1e-9
+        static = echo_once("/tf_static", timeout=30)["transforms"]
+        assert [t["child_frame_id"] for t in static] == ["lds"]
     # the points are in W: the sphere lies still there while the table turns under it
     pw = P[np.all(np.isfinite(P), axis=1)]
     assert np.linalg.norm(np.median(pw, axis=0) - s.sphere_center_w) < 10.0  # mm, on the sphere
@@ -179,3 +205,23 @@ def test_calibrate_axis_service(procs, tmp_path):
     assert load_rotary_axis(out / "calibration_hand_eye") is None
     assert node.sigint() == 0, node.output
     assert "Traceback" not in node.output, node.output
+
+
+def test_rotary_transform_maps_workpiece_points_into_base():
+    """The TF base -> workpiece of a table angle: p_base = R p_workpiece + t, the inverse of
+    core.rotary's P_W = Rot(u, θ)ᵀ (P_B − a) (checked on points, with scipy's quaternion)."""
+    from scipy.spatial.transform import Rotation
+
+    from iabc_ros.core.rotary import RotaryAxis
+    from iabc_ros.nodes.frames import rotary_transform
+
+    u, a = np.array([0.01, -0.02, 1.0]), np.array([120.0, -35.0, -60.0])
+    axis = RotaryAxis("c", u, a)
+    P_B = np.random.default_rng(0).normal(0.0, 50.0, (20, 3))
+    for theta in (0.0, 0.7, -2.5, 4.0):
+        t = rotary_transform(u, a, theta, "base", "workpiece")
+        assert (t.parent, t.child) == ("base", "workpiece")
+        P_W = axis.to_workpiece(P_B, np.full(20, theta))
+        R = Rotation.from_quat(t.quaternion_xyzw).as_matrix()
+        back = P_W * 1e-3 @ R.T + np.asarray(t.translation_m)
+        assert np.abs(back - P_B * 1e-3).max() < 1e-12
