@@ -1,7 +1,8 @@
 """The rotary workpiece axis on the simulator (issue "The workpiece on a rotary axis"): IABC vs
 the traditional hand-eye, each with the same axis fit.
 
-For each seed: a realistic error field (``DefaultField(seed)``, coefficients varied ±30 %),
+For each seed: an error field (``--field``: ``DefaultField(seed)``, coefficients varied ±30 %,
+by default; the project's ``RealisticField``; a real LJ-V7060 table where it is present),
 for odd seeds the other mounting (laser line along machine Y); ``iabc calibrate``'s job
 (``run_calibration``, preset fast) on the sphere scan at the workpiece origin; then the
 calibration sphere fixed on the turning table (axis 2.5 mrad off vertical, not through B's
@@ -36,31 +37,25 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from iabc_ros.app.calibrate import run_calibration  # noqa: E402
 from iabc_ros.app.rotary import (calibrate_axis_bags, compensate_cell_points_turning,  # noqa: E402
                                  rotary_for_points, select_profiles)
 from iabc_ros.app.settings import CalibrationSettings  # noqa: E402
 from iabc_ros.core.sync import synchronise  # noqa: E402
-from iabc_ros.core.types import HandEye  # noqa: E402
 from iabc_ros.io.rotary import read_rotary_track  # noqa: E402
 from iabc_ros.quality.verify import ArtifactSpec, verify_points  # noqa: E402
 from iabc_ros.sim import CALIBRATION_SPHERE_RADIUS as R  # noqa: E402
-from iabc_ros.sim import calibration_scenario, default_hand_eye  # noqa: E402
+from iabc_ros.sim import calibration_scenario  # noqa: E402
 from iabc_ros.sim.errorfield import DefaultField  # noqa: E402
 from iabc_ros.sim.turntable import rotary_scenario, write_rotary_bag  # noqa: E402
+
+from bench_accuracy import field_for, hand_eye_for  # noqa: E402
 
 BARS = {"centre_um": 10.0, "spread_um": 12.0, "radius_um": 5.0, "turn_rmse_ratio": 1.5}
 INPUT = dict(profile_topic="/lds/profile", encoder_topic="/axes/joint_states",
              axis_names=("x", "y", "z"), time_offset_s=0.0, max_encoder_gap_s=0.02)
-
-
-def hand_eye_for(seed: int) -> HandEye:
-    he = default_hand_eye()
-    if seed % 2 == 1:  # laser line along machine Y (as bench_accuracy)
-        return HandEye(he.translation + np.array([0.5, -0.3, 0.0]),
-                       np.array([-0.015, 0.018, np.pi / 2 + 0.02]))
-    return he
 
 
 def measure(scenario, truth, pts, th, cal, axis, traditional: bool) -> list[dict]:
@@ -103,9 +98,9 @@ def judge(rows: list[dict]) -> dict:
     return out
 
 
-def run_seed(seed: int, stations, preset: str, workdir: Path) -> dict:
+def run_seed(seed: int, stations, preset: str, workdir: Path, field_name: str = "default") -> dict:
     he = hand_eye_for(seed)
-    field = DefaultField(seed=seed)
+    field = DefaultField(seed=seed) if field_name == "default" else field_for(field_name, seed)
     t0 = time.perf_counter()
     scan, enc, _ = calibration_scenario(seed=seed, hand_eye=he, error_field=field).run()
     outcome = run_calibration(synchronise(scan, enc),
@@ -149,6 +144,9 @@ def main() -> int:
     ap.add_argument("--stations", type=float, nargs="+", default=[0.0, 2.0944, 4.1888],
                     metavar="RAD", help="table angles of the stations")
     ap.add_argument("--preset", default="fast")
+    ap.add_argument("--field", choices=("default", "realistic", "real"), default="default",
+                    help="the error field: DefaultField(seed), the project's RealisticField, or "
+                         "a real LJ-V7060 table (bench/realfield.py, never committed)")
     ap.add_argument("--json")
     a = ap.parse_args()
     here = Path(__file__).resolve().parent
@@ -159,7 +157,7 @@ def main() -> int:
     results, ok = [], {"traditional": True, "iabc": True}
     with tempfile.TemporaryDirectory(prefix="bench_rotary.") as tmp:
         for s in a.seeds:
-            r = run_seed(s, a.stations, a.preset, Path(tmp))
+            r = run_seed(s, a.stations, a.preset, Path(tmp), a.field)
             results.append(r)
             print(f"\nseed {s} (hand-eye c = {r['hand_eye_c']:.3f} rad, model {r['model']}, "
                   f"calibration {r['calibration_s']:.0f} s; sphere RMSE trad "
