@@ -19,8 +19,10 @@ hand-eye alone (+0.2 µm, a tenth of the noise), and plate offsets <= 0.3 x trad
 the traditional offset exceeds 1.5 µm. The cylinder is judged like a plate: its form RMSE
 (about the fitted cylinder) and its offset from the true surface; its fitted diameter is
 printed but not judged (over a 28 mm arc of R = 40 mm a 1 µm sagitta error moves the radius
-by ~16 µm: ``iabc_ros.sim.freeform.cylinder_surface_offset``). ``--field realistic`` uses the project's realistic
-field, ``--field real`` a real LJ-V7060 table (bench/realfield.py; never committed).
+by ~16 µm: ``iabc_ros.sim.freeform.cylinder_surface_offset``). ``--rotary`` adds the
+workpiece on a rotary table (``bench/bench_rotary.py``: IABC and the traditional hand-eye,
+each with the same axis fit). ``--field realistic`` uses the project's realistic field,
+``--field real`` a real LJ-V7060 table (bench/realfield.py; never committed).
 """
 
 from __future__ import annotations
@@ -178,6 +180,10 @@ def main() -> int:
     ap.add_argument("--layers", type=int, nargs=2, metavar=("NX", "NZ"),
                     help="the calibration path: offsets along the line x depth layers "
                          "(default 5 5; the bundled calibration bag has 7 5)")
+    ap.add_argument("--rotary", action="store_true",
+                    help="also the workpiece on a rotary table per seed (bench/bench_rotary.py: "
+                         "the sphere at three table angles and while turning, IABC and the "
+                         "traditional hand-eye each with the same axis fit)")
     ap.add_argument("--json")
     a = ap.parse_args()
     print(f"machine: {machine()}")
@@ -209,6 +215,25 @@ def main() -> int:
                 note = "" if row.get("judged", True) else "   (not judged: ill-conditioned)"
                 print(f"  {row['name']:<26} size dev {row['trad_dev_um']:+8.2f} -> {row['iabc_dev_um']:+7.2f} um"
                       + ("" if good else "   FAIL") + note)
+    if a.rotary:
+        import tempfile
+        from pathlib import Path
+
+        from bench_rotary import run_seed as rotary_seed
+
+        print("\nrotary table (centre in W vs truth, spread of the centres, radius, turning / "
+              "stations form RMSE; bars 10 um, 12 um, 5 um, 1.5 x):")
+        with tempfile.TemporaryDirectory(prefix="bench_accuracy_rotary.") as tmp:
+            for s in a.seeds:
+                r = rotary_seed(s, (0.0, 2.0944, 4.1888), a.preset, Path(tmp), a.field)
+                for name, m in r["methods"].items():
+                    good = all(m["pass"].values())
+                    if name == "iabc":
+                        ok &= good
+                    print(f"  seed {s} {name:<11} centre {m['max_centre_err_um']:6.2f} um  spread "
+                          f"{m['spread_um']:6.2f} um  radius {m['max_radius_dev_um']:6.2f} um  turn "
+                          f"{m['turn_rmse_ratio']:.2f} x  {'ok' if good else 'MISS'}")
+                results[[x["seed"] for x in results].index(s)]["rotary"] = r["methods"]
     print(f"\nall criteria met: {ok}")
     if a.json:
         with open(a.json, "w") as f:

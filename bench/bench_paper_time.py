@@ -25,7 +25,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -42,22 +41,12 @@ from iabc_ros.sim import calibration_scenario  # noqa: E402
 from iabc_ros.sim.errorfield import RealisticField  # noqa: E402
 from iabc_ros.sim.freeform import bundled_plate_scenarios, evaluate_freeform  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_accuracy import machine  # noqa: E402
+
 #: preset -> (wall-time bar s, points the bar is stated for)
 BARS = {"paper": (600.0, 1_000_000), "fast": (60.0, 250_000)}
 BASE_PIXELS = 128  # the bundled bag's pixels per profile
-
-
-def machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def load() -> list[float]:

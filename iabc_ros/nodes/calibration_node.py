@@ -489,19 +489,23 @@ class CalibrationNode(Node):
                     "e.g. ros2 param set /iabc_calibration sphere_radius 0.0099969)")
         return None
 
+    def _job_refusal(self, empty_hint: str) -> str | None:
+        """Why a job cannot start now (running, capturing, empty buffer), or None."""
+        if self._job_running():
+            return "a calibration is already running (~/cancel stops it)"
+        if self.capture.capturing:
+            return "capture is still running: call ~/stop_capture first"
+        if self.capture.empty:
+            return f"the buffer is empty: {empty_hint}"
+        return None
+
     @safe_service
     def _srv_calibrate(self, request: Any, response: Any) -> Any:
         with self._lock:
-            if self._job_running():
-                return self._answer(response, False,
-                                    "a calibration is already running (~/cancel stops it)")
-            if self.capture.capturing:
-                return self._answer(response, False,
-                                    "capture is still running: call ~/stop_capture first")
-            if self.capture.empty:
-                return self._answer(response, False,
-                                    "the buffer is empty: ~/start_capture, scan the sphere, "
-                                    "~/stop_capture, then ~/calibrate")
+            why = self._job_refusal("~/start_capture, scan the sphere, ~/stop_capture, then "
+                                    "~/calibrate")
+            if why:
+                return self._answer(response, False, why)
             if self.capture.profiles.n_points == 0:
                 return self._answer(response, False,
                                     "the buffered profiles contain no valid point")
@@ -536,17 +540,11 @@ class CalibrationNode(Node):
     @safe_service
     def _srv_calibrate_axis(self, request: Any, response: Any) -> Any:
         with self._lock:
-            if self._job_running():
-                return self._answer(response, False,
-                                    "a calibration is already running (~/cancel stops it)")
-            if self.capture.capturing:
-                return self._answer(response, False,
-                                    "capture is still running: call ~/stop_capture first")
-            if self.capture.empty:
-                return self._answer(response, False,
-                                    "the buffer is empty: set rotary_axis, ~/start_capture, "
-                                    "scan the table's sphere at three or more still table "
-                                    "angles, ~/stop_capture, then ~/calibrate_axis")
+            why = self._job_refusal("set rotary_axis, ~/start_capture, scan the table's sphere "
+                                    "at three or more still table angles, ~/stop_capture, "
+                                    "then ~/calibrate_axis")
+            if why:
+                return self._answer(response, False, why)
             if not self._rotary.joint:
                 return self._answer(response, False,
                                     "rotary_axis is not set: name the table's joint in the "
@@ -575,14 +573,14 @@ class CalibrationNode(Node):
                             f"axis calibration started on {profiles.n_profiles} profiles and "
                             f"{len(rotary)} samples of '{rotary.joint}' (result on ~/result)")
 
-    def _run_axis_job(self, profiles: Any, encoders: Any, rotary: Any, params: dict,
-                      cancel: threading.Event) -> None:
-        job = calibrate_axis_capture(profiles, encoders, rotary, params, cancel=cancel,
-                                     progress=self._on_progress)
-        state, result = job.state, job.result
+    def _job_finished(self, state: str, result: dict, retire: bool = False) -> None:
+        """A job's outcome into the node's state (``retire``: a calibrated buffer leaves the
+        spool)."""
         with self._lock:
             if state == "done":
                 self._last_output = result["output_dir"]
+                if retire:
+                    self._retire_spooled()
             self._state = state
             self._running = False
             self._last_result = result
@@ -590,6 +588,13 @@ class CalibrationNode(Node):
                 self._last_error = result.get("error")
             self._progress = {"fraction": 1.0 if state == "done" else self._progress["fraction"],
                               "stage": state, "message": result.get("error", "")}
+
+    def _run_axis_job(self, profiles: Any, encoders: Any, rotary: Any, params: dict,
+                      cancel: threading.Event) -> None:
+        job = calibrate_axis_capture(profiles, encoders, rotary, params, cancel=cancel,
+                                     progress=self._on_progress)
+        state, result = job.state, job.result
+        self._job_finished(state, result)
         if self._closing:
             return
         log = self.get_logger()
@@ -644,17 +649,7 @@ class CalibrationNode(Node):
         job = calibrate_capture(profiles, encoders, params, cancel=cancel,
                                 progress=self._on_progress, capture_bag=capture_bag)
         state, result = job.state, job.result
-        with self._lock:
-            if state == "done":
-                self._last_output = result["output_dir"]
-                self._retire_spooled()
-            self._state = state
-            self._running = False
-            self._last_result = result
-            if state == "failed":
-                self._last_error = result.get("error")
-            self._progress = {"fraction": 1.0 if state == "done" else self._progress["fraction"],
-                              "stage": state, "message": result.get("error", "")}
+        self._job_finished(state, result, retire=True)
         if self._closing:
             return
         log = self.get_logger()
