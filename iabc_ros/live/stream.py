@@ -43,6 +43,8 @@ class CompensatedProfile:
     xyz: np.ndarray  # (height*width, 3) float32 metres
     recv_time: float  # time.monotonic() when the input profile arrived
     n_valid: int = 0
+    #: the extra joints (the rotary table's angle, rad) at the profile's stamp, or None
+    extra: np.ndarray | None = None
 
 
 @dataclass
@@ -497,10 +499,12 @@ class StreamCompensator:
                     np.concatenate([p.pixel for p in profs]).astype(np.int32, copy=False),
                     np.array([p.height for p in profs], np.int32),
                     np.array([p.width for p in profs], np.int32))
-        width = max(p.position.shape[0] for p in profs) if profs else 3
-        full = np.full((len(profs), width), np.nan)
-        for k, p in enumerate(profs):
-            full[k, :p.position.shape[0]] = p.position
+        try:  # every profile decided with the same joints (the usual case)
+            full = np.array([p.position for p in profs], dtype=np.float64).reshape(len(profs), -1)
+        except ValueError:  # some decided before the joints read changed: NaN where missing
+            full = np.full((len(profs), max(p.position.shape[0] for p in profs)), np.nan)
+            for k, p in enumerate(profs):
+                full[k, :p.position.shape[0]] = p.position
         #: the extra joints (after x, y, z) at each profile of the block, context included:
         #: (P, k), NaN for a profile decided before they were read
         self.own_extra = full[:, 3:]
@@ -540,7 +544,8 @@ class StreamCompensator:
             p = self._kept[k]
             out.append(CompensatedProfile(p.stamp_ns, p.height, p.width,
                                           xyz[starts[q]:starts[q + 1]], p.recv_time,
-                                          int(n_valid[q])))
+                                          int(n_valid[q]),
+                                          p.position[3:] if p.position.shape[0] > 3 else None))
         return self._done(out, t_start, profs)
 
     def _done(self, out: list, t_start: float, profs: list) -> list[CompensatedProfile]:

@@ -589,6 +589,14 @@ class CalibrationNode(Node):
             self._progress = {"fraction": 1.0 if state == "done" else self._progress["fraction"],
                               "stage": state, "message": result.get("error", "")}
 
+    def _publish_result(self, result: dict) -> None:
+        """~/result (latched) and a fresh ~/status after a job."""
+        try:
+            self._pub_result.publish(json_string(result))
+        except Exception as exc:  # noqa: BLE001
+            self.get_logger().warning(f"result not published: {exc}")
+        self.publish_status(force=True)
+
     def _run_axis_job(self, profiles: Any, encoders: Any, rotary: Any, params: dict,
                       cancel: threading.Event) -> None:
         job = calibrate_axis_capture(profiles, encoders, rotary, params, cancel=cancel,
@@ -605,11 +613,7 @@ class CalibrationNode(Node):
                      f"{result['output_dir']}")
         else:
             log.warning(f"axis calibration {state}: {result.get('error')}")
-        try:
-            self._pub_result.publish(json_string(result))
-        except Exception as exc:  # noqa: BLE001
-            log.warning(f"result not published: {exc}")
-        self.publish_status(force=True)
+        self._publish_result(result)
 
     @safe_service
     def _srv_save(self, request: Any, response: Any) -> Any:
@@ -658,11 +662,7 @@ class CalibrationNode(Node):
             self._publish_hand_eye(Path(result["output_dir"]), params)
         else:
             log.warning(f"calibration {state}: {result.get('error')}")
-        try:
-            self._pub_result.publish(json_string(result))
-        except Exception as exc:  # noqa: BLE001
-            log.warning(f"result not published: {exc}")
-        self.publish_status(force=True)
+        self._publish_result(result)
         if state == "done" and job.points is not None:
             self._visualise_calibrated(job.points, Path(result["output_dir"]), params)
 

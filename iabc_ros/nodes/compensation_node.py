@@ -166,7 +166,6 @@ class CompensationNode(Node):
                                                    latched_qos())
         self._tf = StaticBroadcaster(self)
         self._tf_dynamic = DynamicBroadcaster(self)
-        self._theta_by_stamp: dict[int, float] = {}  # table angle of computed profiles
 
         if self.p["calibration"]:
             try:
@@ -318,11 +317,6 @@ class CompensationNode(Node):
                 or not np.all(np.isfinite(extra[:, 0])):
             raise AxisError(f"no table angle (joint '{act.joint}') for some profiles of the "
                             "block: were they decided before the rotary calibration was loaded?")
-        a, b = kw["count_profiles"] or (0, points.scan.n_profiles)
-        if len(self._theta_by_stamp) > 100_000:  # computed but never published (overload)
-            self._theta_by_stamp.clear()
-        self._theta_by_stamp.update(zip(points.scan.stamp_ns[a:b].tolist(),
-                                        extra[a:b, 0].tolist()))
         return compensate_cell_points_turning(points, extra[:, 0], act.calibration, act.axis, **kw)
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
@@ -521,7 +515,7 @@ class CompensationNode(Node):
             self._latency.add(time.monotonic() - o.recv_time)
         self._rate_out.add(len(outs))
         act = self._active
-        if act is not None and act.axis is not None and self._theta_by_stamp:
+        if act is not None and act.axis is not None:
             self._publish_turning_tf(outs, act)
 
     def _publish_turning_tf(self, outs: list, act: "_Active") -> None:
@@ -529,9 +523,9 @@ class CompensationNode(Node):
         base, wp = self.p["base_frame"], self.p["workpiece_frame"]
         msgs = []
         for o in outs:
-            th = self._theta_by_stamp.pop(o.stamp_ns, None)
-            if th is None or base == wp:
+            if o.extra is None or not o.extra.size or base == wp:
                 continue
+            th = float(o.extra[0])
             t = rotary_transform(act.axis.direction, act.axis.origin, th, base, wp)
             msgs.append(transform_msg(t, Time(nanoseconds=int(o.stamp_ns)).to_msg()))
         try:
