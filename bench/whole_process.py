@@ -19,7 +19,8 @@ mode's (message by message: topic, type, log time, bytes).
 
 Modes (``whole``): ``old`` / ``new`` (``iabc compensate`` of that tree, its defaults),
 ``new-w2`` (``--workers 2``), ``new-whole`` (``--window-points 0``: the whole scan at once),
-``new-win=N`` (``--window-points N``).
+``new-win=N`` (``--window-points N``), ``new-jit`` (``IABC_NO_AOT=1``: Numba's JIT instead of
+the kernels built ahead of time by ``iabc build-kernels``).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ def load1() -> float:
 
 def env_for(tree: Path) -> dict:
     env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)    # as a user runs it: the bytecode cached
     env["PYTHONPATH"] = str(tree)
     env.setdefault("HOME", "/root")
     return env
@@ -222,11 +224,15 @@ def cmd_imports(a) -> None:
 
 
 # --------------------------------------------------------------------------- whole
-def _mode_cmd(mode: str, bag: Path, cal: Path, out: Path, storage: str) -> tuple[str, list[str]]:
+def _mode_cmd(mode: str, bag: Path, cal: Path, out: Path,
+              storage: str) -> tuple[str, list[str], dict]:
     tree, _, variant = mode.partition("-")
     cmd = [PY, "-m", "iabc_ros.cli", "-q", "compensate", str(bag), "--calibration", str(cal),
            "--out", str(out), "--storage", storage]
-    if variant == "w2":
+    env = {}
+    if variant == "jit":
+        env["IABC_NO_AOT"] = "1"
+    elif variant == "w2":
         cmd += ["--workers", "2"]
     elif variant == "whole":
         cmd += ["--window-points", "0"]
@@ -234,7 +240,7 @@ def _mode_cmd(mode: str, bag: Path, cal: Path, out: Path, storage: str) -> tuple
         cmd += ["--window-points", variant[4:]]
     elif variant:
         raise SystemExit(f"unknown mode {mode}")
-    return tree, cmd
+    return tree, cmd, env
 
 
 def cmd_whole(a) -> None:
@@ -244,13 +250,14 @@ def cmd_whole(a) -> None:
     ref = None
     for r in range(a.repeat):
         for mode in a.modes:
-            tree, _ = _mode_cmd(mode, a.bag, a.cal, Path("x"), a.storage)
+            tree, _, _ = _mode_cmd(mode, a.bag, a.cal, Path("x"), a.storage)
             d = work / mode
             shutil.rmtree(d, ignore_errors=True)
             d.mkdir()
             out = d / "out"                 # the same output name for every mode: whole files
-            _, cmd = _mode_cmd(mode, a.bag, a.cal, out, a.storage)
-            res = run_child(cmd, env_for(trees[tree]), sample_tree="w2" in mode, cwd=str(work))
+            _, cmd, extra = _mode_cmd(mode, a.bag, a.cal, out, a.storage)
+            res = run_child(cmd, {**env_for(trees[tree]), **extra}, sample_tree="w2" in mode,
+                            cwd=str(work))
             res.update(mode=mode, round=r, bag=str(a.bag))
             if res["rc"] == 0 and a.check:
                 n, dig = bag_digest(out)

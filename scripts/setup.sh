@@ -4,7 +4,8 @@
 # 1. system libraries Open3D / the ROS wheels need (apt, only if missing),
 # 2. .venv (python >= 3.10; PYTHON=/path/to/python3 to choose one),
 # 3. the pinned requirements.txt (ROS 2 Jazzy from the ros-jazzy-* PyPI wheels),
-# 4. iabc_ros itself, editable, so .venv/bin/iabc follows the source tree.
+# 4. iabc_ros itself, editable, so .venv/bin/iabc follows the source tree,
+# 5. its kernels compiled ahead of time (iabc build-kernels, ~1 min; optional).
 # Idempotent: re-running only redoes what is missing. Full pip output: .venv/setup.log.
 set -euo pipefail
 
@@ -99,6 +100,14 @@ run_logged "installing iabc_ros (editable)" "${PIP[@]}" install --no-deps -e "$R
 [ -x "$VENV/bin/iabc" ] || die "$VENV/bin/iabc was not created"
 run_logged "checking imports (numpy, scipy, sklearn, open3d, rosbags, skops, numba, rclpy, iabc_ros)" \
     "$VPY" -c 'import numpy, scipy, sklearn, open3d, rosbags, skops, yaml, numba, rclpy, sensor_msgs.msg, std_srvs.srv, diagnostic_msgs.msg, geometry_msgs.msg, iabc_ros'
+# --- 5. the kernels compiled ahead of time (optional: Numba's JIT serves without them) ---
+if "$VENV/bin/iabc" -q build-kernels --check >/dev/null 2>&1; then
+    log "kernels compiled ahead of time: up to date"
+elif ! "$VENV/bin/iabc" -q build-kernels >>"$LOG" 2>&1; then
+    log "warning: the kernels could not be compiled ahead of time (.venv/setup.log); Numba's JIT serves instead (~1 s more CPU at every start-up)"
+else
+    log "kernels compiled ahead of time (iabc build-kernels): done"
+fi
 cp "$LOG" "$VENV/setup.log" 2>/dev/null || true
 log "ready in $((SECONDS - START)) s: .venv/bin/iabc demo   |   tests: .venv/bin/python -m pytest -q"
 "$VPY" -c 'import tf2_msgs.msg' >/dev/null 2>&1 \

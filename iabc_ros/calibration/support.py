@@ -87,18 +87,16 @@ class FeatureSupport:
     occupied: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        from scipy import ndimage
-
-        self.lo = np.asarray(self.lo, dtype=np.float64).reshape(4)
-        self.hi = np.asarray(self.hi, dtype=np.float64).reshape(4)
+        # own contiguous copies: the compiled lookup has one signature for every support
+        self.lo = np.array(self.lo, dtype=np.float64).reshape(4)
+        self.hi = np.array(self.hi, dtype=np.float64).reshape(4)
         self.counts = np.asarray(self.counts, dtype=np.int32)
         if self.counts.ndim != 4 or not np.all(self.hi > self.lo) or min(self.counts.shape) < 1:
             raise CalibrationError("feature support: counts must be 4-D and hi > lo")
         core = self.counts >= int(self.min_count)
         occ = core
         if int(self.dilate) > 0 and core.any():
-            occ = ndimage.binary_dilation(core, structure=np.ones((3, 3, 3, 3), bool),
-                                          iterations=int(self.dilate))
+            occ = dilate_box(core, int(self.dilate))
         self.occupied = np.ascontiguousarray(occ)
         self._flat = self.occupied.reshape(-1)
         self._n = np.asarray(self.counts.shape, dtype=np.int64)
@@ -167,6 +165,24 @@ class FeatureSupport:
                 return cls(d["lo"], d["hi"], d["counts"], int(d["min_count"]), int(d["dilate"]))
         except (OSError, KeyError, ValueError) as e:
             raise CalibrationError(f"{path}: unreadable feature support ({e})") from None
+
+
+def dilate_box(a: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """Binary dilation of an n-D bool grid by the full 3 × … × 3 box, ``iterations`` times,
+    cells outside the grid False: ``scipy.ndimage.binary_dilation(a, np.ones((3,) * a.ndim),
+    iterations=iterations)``, as 1-D dilations along each axis in turn (the box is their
+    product). Without SciPy: ``scipy.ndimage`` costs ~0.3 s of every compensation's start-up."""
+    out = np.array(a, dtype=bool)
+    for _ in range(int(iterations)):
+        for ax in range(out.ndim):
+            if out.shape[ax] < 2:
+                continue
+            lo = (slice(None),) * ax + (slice(None, -1),)
+            hi = (slice(None),) * ax + (slice(1, None),)
+            prev = out.copy()
+            out[hi] |= prev[lo]
+            out[lo] |= prev[hi]
+    return out
 
 
 @njit(**JIT_OPTIONS)

@@ -51,7 +51,7 @@ class _Progress:
         if self.quiet:
             return
         now = time.monotonic()
-        if stage == self._stage and now - self._last < 2.0 and fraction < 1.0:
+        if stage == self._stage and now - self._last < 2.0 and (fraction or 0.0) < 1.0:
             return
         self._stage, self._last = stage, now
         pct = f"{100 * fraction:5.1f} %" if fraction is not None else ""
@@ -452,6 +452,22 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"{frame} frame name (default: calibration.yaml's)")
     p.add_argument("--out", type=Path, default=None, help="write here instead of stdout")
     p.set_defaults(func=_handler("iabc_ros.cli.export", "cmd_export"))
+
+    # build-kernels -----------------------------------------------------------------
+    p = sub.add_parser("build-kernels", help="compile the kernels ahead of time (faster start-up)",
+                       description="Compile the package's Numba kernels ahead of time into a "
+                                   "library in ~/.cache/iabc_ros/kernels (or $IABC_KERNEL_DIR), "
+                                   "for this source, Numba and CPU (~1 min, needs a C compiler). "
+                                   "Processes then load it instead of starting Numba's JIT: "
+                                   "~1 s of CPU less for every iabc compensate / verify and "
+                                   "node start-up. Without it (or with IABC_NO_AOT=1) the JIT "
+                                   "serves, with the same results bit for bit.")
+    p.add_argument("--force", action="store_true", help="rebuild even if it is up to date")
+    p.add_argument("--check", action="store_true",
+                   help="only say whether it is built (exit 1 if not)")
+    p.add_argument("--json", action="store_true", help="with --check: the status as JSON")
+    p.add_argument("--verbose", action="store_true", help="show the C compiler's commands")
+    p.set_defaults(func=_handler("iabc_ros.cli.kernels", "cmd_build_kernels"))
 
     # ROS helpers (rclpy, imported when they run) -------------------------------------
     add_ros_subcommands(sub)

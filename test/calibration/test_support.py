@@ -229,3 +229,17 @@ def test_a_model_that_memorises_profiles_wins_random_folds_and_loses_grouped_one
     assert grouped.best_name == "alpha_only"
     r = {row["name"]: row["mean_rmse"] for row in grouped.leaderboard}
     assert r["memoriser"] > 1.1 * r["alpha_only"]
+
+
+@pytest.mark.parametrize("shape,iterations", [((6, 5, 7, 4), 1), ((12, 12, 12, 12), 2),
+                                              ((3, 1, 5, 2), 3)])
+def test_dilate_box_is_scipys_binary_dilation_by_the_full_box(shape, iterations):
+    from scipy import ndimage
+
+    from iabc_ros.calibration.support import dilate_box
+
+    a = np.random.default_rng(sum(shape)).random(shape) > 0.93
+    want = ndimage.binary_dilation(a, structure=np.ones((3,) * len(shape), bool),
+                                   iterations=iterations)
+    np.testing.assert_array_equal(dilate_box(a, iterations), want)
+    assert dilate_box(a, iterations).sum() > a.sum()

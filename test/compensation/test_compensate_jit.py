@@ -143,13 +143,14 @@ sys.exit(1 if grew else 0)
 def test_warm_up_compiles_every_kernel_signature_a_live_stream_uses(tmp_path):
     """The node warms its kernels up before it subscribes; a stream must then not compile
     anything (a first compile costs seconds, a stall the node would pay in latency). Run in a
-    fresh process with its own Numba cache, so that nothing compiled by other tests counts."""
+    fresh process with its own Numba cache, so that nothing compiled by other tests counts,
+    and on the JIT (IABC_NO_AOT): the library built ahead of time has the warm-ups' types."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"),
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), IABC_NO_AOT="1",
                PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1]),
                                            os.environ.get("PYTHONPATH", "")]))
     r = subprocess.run([sys.executable, "-c", _STREAM_AFTER_WARM_UP], env=env,
