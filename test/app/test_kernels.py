@@ -21,7 +21,6 @@ from fixtures_replay import bag_diff, sim_bags, smooth_calibration  # noqa: F401
 pytest.importorskip("numba")
 
 from iabc_ros.app import kernels as aot  # noqa: E402
-from iabc_ros.core import jit  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
