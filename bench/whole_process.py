@@ -200,6 +200,11 @@ IMPORT_SNIPPETS = {
         "import iabc_ros.nodes.compensation_node; "
         "from iabc_ros.calibration.calibfile import load_calibration; "
         "load_calibration(CAL, load_model='lazy')",
+    "compensation node (import + calibration + kernels)":
+        "import iabc_ros.nodes.compensation_node as n; "
+        "from iabc_ros.calibration.calibfile import load_calibration; "
+        "load_calibration(CAL, load_model='lazy'); n.warm_up_kernels(); n.warm_up_clouds(); "
+        "from iabc_ros.io.fastinput import ProfileDecoder; ProfileDecoder().warm_up()",
     "calibration node (import)": "import iabc_ros.nodes.calibration_node",
 }
 

@@ -15,7 +15,33 @@ from ..calibration.support import DEFAULT_SUPPORT_POLICY, SupportStats
 from ..compensation.compensate import compensate_points
 from ..core.types import CellPoints
 
-__all__ = ["compensate_cell_points"]
+__all__ = ["compensate_cell_points", "model_choice"]
+
+
+def model_choice(calibration, traditional: bool = False, use_error_model: bool = True,
+                 exact_model: bool = False):
+    """(model, trained ranges (4, 2) or None, out-of-range policy, angle limit) that a
+    compensation with this calibration uses: no model for ``traditional`` or without
+    ``use_error_model``; else the tabulated model (the fast path: the model object itself is
+    never loaded) unless ``exact_model`` asks for the model, or there is no table."""
+    table = getattr(calibration, "model_table", None)
+    has_model = calibration.model is not None or getattr(calibration, "model_loader", None) is not None
+    if traditional or not use_error_model:
+        model = None
+    elif table is not None and has_model and not exact_model:
+        model = table
+    elif hasattr(calibration, "get_model"):
+        model = calibration.get_model()
+    else:
+        model = calibration.model
+    info = calibration.error_model
+    ranges, policy, max_angle = None, "clip", None
+    if model is not None and info is not None:
+        if info.trained_ranges:
+            ranges = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=float)
+        policy = info.policy or "clip"
+        max_angle = info.max_angle
+    return model, ranges, policy, max_angle
 
 
 def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool = False,
@@ -41,24 +67,9 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     profiles, not its context).
     """
     he = calibration.hand_eye_for(traditional)
-    table = getattr(calibration, "model_table", None)
-    has_model = calibration.model is not None or getattr(calibration, "model_loader", None) is not None
-    if traditional or not use_error_model:
-        model = None
-    elif table is not None and has_model and not exact_model:
-        model = table  # the fast path: the model object itself is never loaded
-    elif hasattr(calibration, "get_model"):
-        model = calibration.get_model()
-    else:
-        model = calibration.model
+    model, ranges, policy, max_angle = model_choice(calibration, traditional, use_error_model,
+                                                    exact_model)
     info = calibration.error_model
-    ranges = None
-    policy, max_angle = "clip", None
-    if model is not None and info is not None:
-        if info.trained_ranges:
-            ranges = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=float)
-        policy = info.policy or "clip"
-        max_angle = info.max_angle
     kw = {}
     support = getattr(calibration, "support", None)
     if model is not None and support is not None:

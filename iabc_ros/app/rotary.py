@@ -30,7 +30,6 @@ import numpy as np
 import yaml
 
 from ..calibration import calibfile
-from ..calibration.features import FEATURE_NAMES
 from ..calibration.rotary import (
     AxisFit,
     AxisFitConfig,
@@ -58,7 +57,7 @@ from ..io.rotary import (
     require_turning,
     rotary_at_profiles,
 )
-from .compensate import compensate_cell_points
+from .compensate import compensate_cell_points, model_choice
 from .inputs import load_cell_points
 
 __all__ = ["AxisOutcome", "AxisJobConfig", "select_profiles", "rotary_for_points",
@@ -369,29 +368,6 @@ def load_rotary_axis(calibration_dir: str | Path) -> RotaryAxis | None:
 
 
 # ----------------------------------------------------------------------------- compensation
-def _model_for(calibration: Any, traditional: bool, use_error_model: bool, exact_model: bool):
-    """The error model, trained ranges, policy and angle limit as
-    :func:`~iabc_ros.app.compensate.compensate_cell_points` chooses them."""
-    table = getattr(calibration, "model_table", None)
-    has_model = calibration.model is not None or getattr(calibration, "model_loader", None) is not None
-    if traditional or not use_error_model:
-        model = None
-    elif table is not None and has_model and not exact_model:
-        model = table
-    elif hasattr(calibration, "get_model"):
-        model = calibration.get_model()
-    else:
-        model = calibration.model
-    info = calibration.error_model
-    ranges, policy, max_angle = None, "clip", None
-    if model is not None and info is not None:
-        if info.trained_ranges:
-            ranges = np.array([info.trained_ranges[n] for n in FEATURE_NAMES], dtype=float)
-        policy = info.policy or "clip"
-        max_angle = info.max_angle
-    return model, ranges, policy, max_angle
-
-
 def compensate_cell_points_turning(points: CellPoints, theta: np.ndarray, calibration: Any,
                                    axis: RotaryAxis, *, traditional: bool = False,
                                    normals: str | None = None, use_error_model: bool = True,
@@ -420,8 +396,8 @@ def compensate_cell_points_turning(points: CellPoints, theta: np.ndarray, calibr
     elif th.shape[0] != points.n_points:
         raise CalibrationError("compensate: one table angle per profile or per point is needed")
     he = calibration.hand_eye_for(traditional)
-    model, ranges, policy, max_angle = _model_for(calibration, traditional, use_error_model,
-                                                  exact_model)
+    model, ranges, policy, max_angle = model_choice(calibration, traditional, use_error_model,
+                                                    exact_model)
     pi = points.scan.profile_index()
     res = compensate_points_turning(points.x_s, points.z_s, points.tool_position, th,
                                     pi, points.scan.pixel, he, axis,
