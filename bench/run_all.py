@@ -435,6 +435,13 @@ def section_process(a, cal, tmp: str, results: dict) -> None:
     out: dict = {"small": info}
     print(f"  bags: {info['points']:,} points ({info['profiles']:,} profiles, {info['messages']:,} "
           f"messages, sqlite3); calibration {cal_dir.name} with its table")
+    from iabc_ros.app.kernels import library_status
+
+    ks = library_status()
+    out["kernels"] = ks
+    aot = ks["built"] and not ks["disabled"]
+    print("  kernels: " + (f"built ahead of time, {ks['path']}" if aot else
+                           "Numba's JIT (iabc build-kernels: not built, or IABC_NO_AOT set)"))
     # start-up of every entry point
     rows = []
     for name, code in list(wp.IMPORT_SNIPPETS.items())[:1 if a.quick else None]:

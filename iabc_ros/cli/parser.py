@@ -481,6 +481,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.print_help()
         return 2
     progress = _Progress(args.quiet)
+    if args.command in ("compensate", "verify"):
+        from ..core.memory import keep_freed_memory
+
+        keep_freed_memory()   # windows reuse freed memory instead of faulting it in again
     try:
         return int(args.func(args, progress) or 0)
     except IabcError as exc:
