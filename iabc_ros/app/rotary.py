@@ -51,6 +51,7 @@ from ..core.fsutil import atomic_write, fsync_dir
 from ..core.rotary import RotaryAxis
 from ..core.sync import DEFAULT_MAX_ENCODER_GAP_S
 from ..core.types import CellPoints
+from ..core import yamlio
 from ..io.rotary import (
     RotaryTrack,
     read_rotary_track,
@@ -298,7 +299,7 @@ def save_axis_calibration(calibration_dir: str | Path, out_dir: str | Path,
     if out.exists() and not overwrite:
         raise CalibrationFileError(f"{out} already exists (use --overwrite)")
     text = ypath.read_text(encoding="utf-8")
-    doc = yaml.safe_load(text)
+    doc = yamlio.safe_load(text)
     if not isinstance(doc, dict):
         raise CalibrationFileError(f"{ypath} is empty or not a mapping")
     doc[ROTARY_SECTION] = _plain(rotary_section(outcome))
@@ -342,7 +343,7 @@ def load_rotary_axis(calibration_dir: str | Path) -> RotaryAxis | None:
     """
     ypath = Path(calibration_dir) / calibfile.CALIBRATION_YAML
     try:
-        doc = yaml.safe_load(ypath.read_text(encoding="utf-8"))
+        doc = yamlio.safe_load(ypath.read_text(encoding="utf-8"))
     except (OSError, yaml.YAMLError) as e:
         raise CalibrationFileError(f"cannot read {ypath}: {e}") from None
     sec = doc.get(ROTARY_SECTION) if isinstance(doc, dict) else None

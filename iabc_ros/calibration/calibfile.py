@@ -54,6 +54,7 @@ from ..core.geometry import (
     quaternion_xyzw_to_matrix,
 )
 from ..core.types import HandEye
+from ..core import yamlio
 from .features import FEATURE_NAMES, FEATURE_UNITS, TARGET_NAMES
 from .leaderboard import write_leaderboard_csv
 from .modelfile import load_model as load_model_file
@@ -580,7 +581,7 @@ def load_calibration(cal_dir: "str | os.PathLike", load_model: "bool | str" = Tr
         raise CalibrationFileError(f"{ypath} is missing")
     try:
         text = ypath.read_text(encoding="utf-8")
-        doc = yaml.safe_load(text)
+        doc = yamlio.safe_load(text)
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationFileError(f"cannot read {ypath}: {e}") from e
     except yaml.YAMLError as e:

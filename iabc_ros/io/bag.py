@@ -40,6 +40,7 @@ import numpy as np
 from ..core.errors import BagError, CloudError, IabcError, SyncError
 from ..core.sync import validate_encoders
 from ..core.types import EncoderTrack, Scan
+from ..core import yamlio
 from .bagread import EncoderBatcher, ProfileBatcher
 from .bagwrite import PointsBagWriter, atomic_bag_writer
 from .cloud import (
@@ -125,10 +126,8 @@ class BagReport:
 
 def _storage_id(path: Path) -> str:
     if path.is_dir():
-        import yaml
-
         try:
-            meta = yaml.safe_load((path / "metadata.yaml").read_text())
+            meta = yamlio.safe_load((path / "metadata.yaml").read_text())
             return str(meta["rosbag2_bagfile_information"]["storage_identifier"])
         except Exception:  # the reader reports the real problem
             return "unknown"
