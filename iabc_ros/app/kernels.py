@@ -62,7 +62,23 @@ def collect_signatures() -> dict[jit.Kernel, list]:
     warm_up_kernels()
     warm_up_clouds()
     ProfileDecoder().warm_up()
-    return {k: k.signatures for k in jit.kernels() if k.signatures}
+    helpers = _helpers(jit.kernels())
+    return {k: k.signatures for k in jit.kernels() if k.signatures and k not in helpers}
+
+
+def _helpers(kernels: list) -> set:
+    """The kernels that other kernels of their module call: compiled into their callers,
+    never called from Python. (Numba lists their signatures only when it compiles the
+    callers, not when it loads them from its cache: leaving them out makes the library the
+    same either way.)"""
+    by_name = {(k.__module__, k.__name__): k for k in kernels}
+    out = set()
+    for k in kernels:
+        for name in k.py_func.__code__.co_names:
+            h = by_name.get((k.__module__, name))
+            if h is not None and h is not k:
+                out.add(h)
+    return out
 
 
 @contextmanager
@@ -145,6 +161,7 @@ def build_library(force: bool = False, progress: Callable[[str], None] = lambda 
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)                 # the manifest comes with the modules, at once
+        _prune(path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         jit._LIBRARY = False                  # this process may load it from now on
@@ -152,6 +169,24 @@ def build_library(force: bool = False, progress: Callable[[str], None] = lambda 
             k._aot = None
     progress(f"built {path} in {time.perf_counter() - t0:.0f} s")
     return path
+
+
+#: libraries kept in the kernel directory (the newest; each ~10 MB): other checkouts and
+#: versions of the package share the directory, each under its own key
+KEEP_LIBRARIES = 4
+
+
+def _prune(current: Path) -> None:
+    """Remove all but the :data:`KEEP_LIBRARIES` newest libraries beside ``current``, and
+    build directories left by a killed build (older than an hour)."""
+    libs = sorted((d for d in current.parent.glob("iabc_kernels_*") if d.is_dir()),
+                  key=lambda d: d.stat().st_mtime, reverse=True)
+    for d in libs:
+        if d != current and libs.index(d) >= KEEP_LIBRARIES:
+            shutil.rmtree(d, ignore_errors=True)
+    for d in current.parent.glob(".iabc_kernels_*"):
+        if time.time() - d.stat().st_mtime > 3600:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 def library_status() -> dict:

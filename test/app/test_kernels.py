@@ -21,6 +21,7 @@ from fixtures_replay import bag_diff, sim_bags, smooth_calibration  # noqa: F401
 pytest.importorskip("numba")
 
 from iabc_ros.app import kernels as aot  # noqa: E402
+from iabc_ros.core import jit  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -136,3 +137,30 @@ def test_build_kernels_check_says_what_is_built(library, tmp_path):
             os.environ.pop("IABC_KERNEL_DIR")
         else:
             os.environ["IABC_KERNEL_DIR"] = env_dir
+
+
+def test_helpers_of_other_kernels_are_not_exported():
+    """Kernels that other kernels call are compiled into their callers: the library holds
+    what Python calls, whether Numba compiled the callers or loaded them from its cache."""
+    from iabc_ros.compensation import normals_jit  # noqa: F401
+
+    helpers = {k.__name__ for k in aot._helpers(jit.kernels())}
+    assert {"_fit_frame", "_fit_solve", "_solve6m", "_refit"} <= helpers
+    assert not {"row_tangents", "separable_rows", "window_cells", "emitters"} & helpers
+
+
+def test_only_the_newest_libraries_are_kept(tmp_path):
+    import time
+
+    libs = []
+    for i in range(7):
+        d = tmp_path / f"iabc_kernels_{i:020d}"
+        d.mkdir()
+        os.utime(d, (time.time() - 100 * (7 - i),) * 2)
+        libs.append(d)
+    stale = tmp_path / ".iabc_kernels_x-build"
+    stale.mkdir()
+    os.utime(stale, (time.time() - 7200,) * 2)
+    aot._prune(libs[2])                   # the one just built is kept, whatever its age
+    kept = sorted(p.name for p in tmp_path.iterdir())
+    assert kept == sorted([libs[2].name] + [d.name for d in libs[3:]]), kept
