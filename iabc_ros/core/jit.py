@@ -238,16 +238,17 @@ class Kernel:
         return self._aot
 
     def _load_aot(self) -> dict[tuple, Callable]:
-        if True:
-            lib = _library()
-            table = {}
-            entry = lib[1].get(self.name) if lib is not None else None
-            if entry:
-                mod = _load_extension(lib[0], entry["module"])
-                for symbol, key in entry["exports"] if mod is not None else ():
-                    fn = getattr(mod, symbol, None)
-                    if fn is not None:
-                        table[_as_key(key)] = fn
+        """{argument types: compiled function} of this kernel in the library (empty without)."""
+        lib = _library()
+        entry = lib[1].get(self.name) if lib is not None else None
+        mod = _load_extension(lib[0], entry["module"]) if entry else None
+        if mod is None:
+            return {}
+        table = {}
+        for symbol, key in entry["exports"]:
+            fn = getattr(mod, symbol, None)
+            if fn is not None:
+                table[_as_key(key)] = fn
         return table
 
     @property
