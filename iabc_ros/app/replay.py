@@ -44,6 +44,7 @@ import shutil
 import tempfile
 import threading
 import time
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -368,22 +369,22 @@ def compensate_bag(bag: Any, calibration: Any, out: str | Path, *,
         with PointsBagWriter(out, topic=topic, frame_id=frame_id, storage=storage,
                              overwrite=overwrite) as writer:
             on_dask = bool(opts.dask_scheduler)
-            results = ordered_map(_window_clouds if on_dask else _compensate_window, job,
-                                  spans, workers=opts.workers,
-                                  dask_scheduler=opts.dask_scheduler)
-            for r in results:
-                tw = time.perf_counter()
-                if on_dask:        # the clouds' arrays: encoded here
-                    writer.write_block(*r[:6])
-                    n, npts = len(r[0]), r[6]
-                else:
-                    writer.write(r[0], r[1])
-                    n, npts = len(r[1]), r[2]
-                support.add(r[-1])
-                t_write += time.perf_counter() - tw
-                n_out += n
-                n_pts += npts
-                _progress(progress, "compensate", n_out, plan, n_pts, t2)
+            with closing(ordered_map(_window_clouds if on_dask else _compensate_window, job,
+                                     spans, workers=opts.workers,
+                                     dask_scheduler=opts.dask_scheduler)) as results:
+                for r in results:
+                    tw = time.perf_counter()
+                    if on_dask:        # the clouds' arrays: encoded here
+                        writer.write_block(*r[:6])
+                        n, npts = len(r[0]), r[6]
+                    else:
+                        writer.write(r[0], r[1])
+                        n, npts = len(r[1]), r[2]
+                    support.add(r[-1])
+                    t_write += time.perf_counter() - tw
+                    n_out += n
+                    n_pts += npts
+                    _progress(progress, "compensate", n_out, plan, n_pts, t2)
         times["compensate_write_s"] = time.perf_counter() - t2
         times["compensate_write_cpu_s"] = time.process_time() - c2
         times["write_s"] = t_write
@@ -440,14 +441,14 @@ def replay_points(bag: Any, calibration: Any, methods: Sequence[str], *,
                        theta=None if turning is None else turning.theta)
             t2 = time.perf_counter()
             parts, n_pts = [], 0
-            results = ordered_map(_points_window, job, spans, workers=opts.workers,
-                                  dask_scheduler=opts.dask_scheduler)
-            counts = SupportStats()
-            for (a, b), (P, st) in zip(spans, results):
-                parts.append(P)
-                counts.add(st)
-                n_pts += int(plan.offsets[b] - plan.offsets[a])
-                _progress(progress, "compensate", b, plan, n_pts, t2, f"{m}: ")
+            with closing(ordered_map(_points_window, job, spans, workers=opts.workers,
+                                     dask_scheduler=opts.dask_scheduler)) as results:
+                counts = SupportStats()
+                for (a, b), (P, st) in zip(spans, results):
+                    parts.append(P)
+                    counts.add(st)
+                    n_pts += int(plan.offsets[b] - plan.offsets[a])
+                    _progress(progress, "compensate", b, plan, n_pts, t2, f"{m}: ")
             P = np.concatenate(parts) if parts else np.zeros((0, 3))
             del parts
             found = _support_or_none(calibration, job.kwargs, counts)
