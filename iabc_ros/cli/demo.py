@@ -13,10 +13,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from ..app.settings import CalibrationSettings
 from ..calibration.calibfile import load_calibration
+from ..core import yamlio
 from ..core.errors import IabcError
 from ..core.fsutil import atomic_write_json
 from ..quality.verify import parse_artifact
@@ -38,10 +37,10 @@ def bundled_bags_dir() -> Path:
 def load_manifest(bags_dir: Path) -> dict:
     p = Path(bags_dir) / "demo.yaml"
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yamlio.safe_load(p.read_text())
     except FileNotFoundError:
         raise IabcError(f"{p} not found: the demo needs a manifest (see bags/demo.yaml)") from None
-    except yaml.YAMLError as exc:
+    except yamlio.YAMLError as exc:
         raise IabcError(f"{p} is not valid YAML: {str(exc).splitlines()[0]}") from None
     if not isinstance(doc, dict) or "calibration" not in doc or "verification" not in doc:
         raise IabcError(f"{p} lacks 'calibration' or 'verification'")

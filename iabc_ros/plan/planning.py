@@ -67,6 +67,7 @@ import numpy as np
 import yaml
 
 from .. import __version__
+from ..core import yamlio
 from ..core.errors import IabcError
 from ..core.fsutil import atomic_write_text
 from ..core.types import HandEye
@@ -447,7 +448,7 @@ def load_waypoints(path: "str | os.PathLike") -> Waypoints:
     except OSError as e:
         raise PlanningError(f"cannot read {p}: {e.strerror}") from None
     if p.suffix.lower() in (".yaml", ".yml"):
-        doc = yaml.safe_load(text)
+        doc = yamlio.safe_load(text)
         if not isinstance(doc, dict) or doc.get("schema") != PATH_SCHEMA:
             raise PlanningError(f"{p} is not an iabc_ros calibration path ({PATH_SCHEMA})")
         if list(doc.get("columns") or []) != list(_COLUMNS):

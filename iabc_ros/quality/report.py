@@ -40,7 +40,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-import yaml
 
 from ..calibration.calibfile import CALIBRATION_YAML, LEADERBOARD_FILE, load_calibration
 from ..calibration.features import (
@@ -50,6 +49,7 @@ from ..calibration.features import (
     sphere_features_targets,
 )
 from ..calibration.leaderboard import family_summary, read_leaderboard
+from ..core import yamlio
 from ..core.errors import CalibrationFileError
 from ..core.fsutil import atomic_write_text
 from .coverage import coverage_report, plot_coverage
@@ -452,7 +452,7 @@ def write_report(cal_dir: "str | os.PathLike", points: Any = None, *, out: "str 
         # the YAML is fine but the model is refused: report without it, and say why
         calib = load_calibration(d, load_model=False)
         notes_model = f"The error model could not be loaded: {_e(e)}"
-    doc = yaml.safe_load((d / CALIBRATION_YAML).read_text(encoding="utf-8"))
+    doc = yamlio.safe_load((d / CALIBRATION_YAML).read_text(encoding="utf-8"))
     html_path = Path(out) if out is not None else d / REPORT_HTML
     figs: dict[str, bytes] = {}
     sections: list[str] = []

@@ -54,6 +54,7 @@ from .errorfield import DefaultField, ErrorField, field_from_dict
 from .scanner import SimConfig, simulate_scan
 from .scene import (BIG_SPHERE_RADIUS, PIN_GAUGE_DIAMETER, STEP_HEIGHT, Artifact, Cylinder, Sphere,
                     StepGauge, _artifact_from_description)
+from ..core import yamlio
 from ..core.errors import SimulationError
 from ..core.fsutil import atomic_write
 from ..core.geometry import matrix_to_quaternion_xyzw, rot_x, rot_z
@@ -363,7 +364,7 @@ def load_truth(path: str | Path) -> dict[str, Any]:
         p = p / "truth.yaml"
     try:
         with open(p, encoding="utf-8") as f:
-            d = yaml.safe_load(f)
+            d = yamlio.safe_load(f)
     except OSError as e:
         raise SimulationError(f"cannot read truth file {p}: {e.strerror}") from None
     if not isinstance(d, dict) or "hand_eye" not in d:
