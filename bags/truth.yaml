@@ -25,7 +25,7 @@ bags: [calibration, big_sphere_pos1, pin_gauge_pos1, step_gauge_pos1, big_sphere
   step_gauge_pos2, plate_flat, plate_tilt_y, plate_tilt_x]
 scenarios:
 - scenario: calibration
-  description: calibration sphere r=9.9969 mm at the workpiece origin, 7x5 arc sweeps
+  description: calibration sphere r=9.9969 mm at the workpiece origin, 10x5 arc sweeps
   seed: 20230
   hand_eye:
     frame: tool_T_lds (P_tool = t + Rx(a) Ry(b) Rz(c) P_lds)
@@ -73,32 +73,32 @@ scenarios:
     nominal: {radius_m: 0.0099969}
   path:
     name: calibration
-    duration_s: 22.2720828937853
-    n_sweeps: 35
-    n_segments: 141
+    duration_s: 20.7103170417003
+    n_sweeps: 50
+    n_segments: 201
     kind: calibration
-    n_x: 7
+    n_x: 10
     n_z: 5
     x_span_m: 0.026
     y_span_m: 0.02
     arc_radius_m: 0.0125
     crown_depths_m: [0.007, -0.006]
     record_half_width_m: 0.0085
-    speed_m_s: 0.04
+    speed_m_s: 0.06
     unidirectional: false
     sweep_direction: [0.0, 1.0, 0.0]
     laser_line_direction: [1.0, 0.0, 0.0]
-  counts: {profiles: 3272, rays: 418816, hits: 231334, in_range: 208597, dropped_incidence: 24377, spikes: 14,
-    spikes_out_of_range: 1, points: 184122}
+  counts: {profiles: 3115, rays: 398720, hits: 228277, in_range: 206590, dropped_incidence: 24132, spikes: 13,
+    spikes_out_of_range: 0, points: 182344}
   start_ns: 1700000000199640125
   feature_ranges:
-    x_s_m: [-0.00824784875387599, 0.00824929553170118]
-    dsz_m: [0.0728511155335739, 0.0879990037736366]
-    alpha_rad: [-1.29674127363641, 1.29632033623101]
-    beta_rad: [-1.30384595274478, 1.2979522253131]
+    x_s_m: [-0.00824617951000997, 0.00824745705442864]
+    dsz_m: [0.0728072324685219, 0.08799996313237]
+    alpha_rad: [-1.2978777268924, 1.30098088190989]
+    beta_rad: [-1.2938196011557, 1.2824651605763]
   bag: calibration
   storage: sqlite3
-  bag_bytes: 7316565
+  bag_bytes: 6988885
 - scenario: big_sphere_pos1
   description: big sphere r=12.7075 mm, turntable position 1
   seed: 2023001

@@ -25,7 +25,8 @@ Checks and thresholds (:class:`CoverageConfig`, all adjustable)
       reach ±``angle_extent`` (0.7 rad, the range the paper trusts the model in). Short
       spans → *warn*.
     * **joint pairs** (``joint_pairs``: x_s × α, d_SZ × α, x_s × β): the same occupancy,
-      10 × 10 bins, with the angles over ±``angle_extent``. A sphere ties the features
+      10 × 10 bins (x_s × α: ``bins_x_alpha``, 20 × 20), with the angles over
+      ±``angle_extent``. A sphere ties the features
       together — the ends of the laser line see it only at grazing angles unless the path
       puts the sphere's crown under every part of the line — so every feature can span its
       whole range while whole combinations are never seen: a plate seen head-on at the line's
@@ -33,6 +34,13 @@ Checks and thresholds (:class:`CoverageConfig`, all adjustable)
       extrapolate there. Fewer than ``min_occupied`` occupied bins of a pair → *warn*, with
       the empty region named. (The error model applies its stated out-of-support policy to
       points in those holes; this check tells before calibrating that there will be some.)
+      Why x_s × α is binned finer: a path puts the crown under the line at a few places
+      (6.5 mm apart on 5 × 5 arcs, 4.3 mm on 7 × 5, 2.9 mm on 10 × 5); between them the
+      sphere shows only |α| ≥ asin(gap / 2R), and a plate seen head-on needs α ≈ 0 at
+      every x_s. Measured with a real LJ-V7060 error table (docs/NO_HARM.md): 7 and 2 of 18
+      faces came out less flat than with the hand-eye alone after 5 × 5 and 7 × 5 paths,
+      none after 11 × 5; at 20 × 20 bins these paths occupy 45 / 70 / 94 % (10 × 5: 89 %),
+      at 10 × 10 bins 63 / 95 / 100 %, which did not tell 7 × 5 from 11 × 5.
     * points outside the binned ranges are counted (x_s outside the FOV is normal at the
       far end of the range, where the fan is wider) but do not fail anything.
 
@@ -86,6 +94,9 @@ class CoverageConfig:
     #: pairs of features whose joint occupancy is checked (angles over ±angle_extent)
     joint_pairs: tuple = (("x_s", "alpha"), ("d_sz", "alpha"), ("x_s", "beta"))
     bins_pairs: int = 10
+    #: bins per axis of the x_s × α pair: finer (0.75 mm × 0.07 rad), the gaps between the
+    #: sphere's crowns along the line are what a plate seen head-on falls into
+    bins_x_alpha: int = 20
 
     def to_dict(self) -> dict:
         return {f.name: ([list(x) if isinstance(x, tuple) else x for x in v]
@@ -214,8 +225,8 @@ class CoverageReport:
                        f"(need {100 * cfg.min_occupied:.0f} %)")
             if self.pairs:
                 out.append(f"{indent}joint (angles within ±{cfg.angle_extent:g} rad): " + ", ".join(
-                    f"{_LABEL[v.names[0]]} × {_LABEL[v.names[1]]} {100 * v.occupied:.0f} %"
-                    for v in self.pairs.values()))
+                    f"{_LABEL[v.names[0]]} × {_LABEL[v.names[1]]} {100 * v.occupied:.0f} % of "
+                    f"{v.counts.shape[0]}×{v.counts.shape[1]}" for v in self.pairs.values()))
         for r in self.reasons:
             out.append(f"{indent}- {r}")
         return "\n".join(out)
@@ -346,8 +357,12 @@ _REMEDY = {
 }
 
 
-def _edges(cfg: CoverageConfig, name: str) -> np.ndarray:
-    n = cfg.bins_pairs + 1
+def _pair_bins(cfg: CoverageConfig, a: str, b: str) -> int:
+    return int(cfg.bins_x_alpha if (a, b) == ("x_s", "alpha") else cfg.bins_pairs)
+
+
+def _edges(cfg: CoverageConfig, name: str, bins: int) -> np.ndarray:
+    n = int(bins) + 1
     if name == "x_s":
         return np.linspace(-cfg.fov_half_width, cfg.fov_half_width, n)
     if name == "d_sz":
@@ -360,7 +375,8 @@ def _joint_pairs(rep: CoverageReport, Xv: np.ndarray, cfg: CoverageConfig) -> li
     col = {n: i for i, n in enumerate(FEATURE_NAMES)}
     warn = []
     for a, b in cfg.joint_pairs:
-        ea, eb = _edges(cfg, a), _edges(cfg, b)
+        nb = _pair_bins(cfg, a, b)
+        ea, eb = _edges(cfg, a, nb), _edges(cfg, b, nb)
         H = np.histogram2d(Xv[:, col[a]], Xv[:, col[b]], bins=(ea, eb))[0]
         occ = H >= cfg.min_count
         po = PairOccupancy((a, b), H, ea, eb, float(occ.mean()))

@@ -11,11 +11,11 @@ Calibration (:func:`calibration_scenario`): the sphere scan of paper Fig. 7 on
 hand-eye. The defaults: 5 × 5 arcs over 26 mm, recording only while the laser plane is
 within 8.5 mm of the sphere centre, with 128 pixels, 200 Hz profiles, 500 Hz encoders,
 20 mm/s (≈ 247 k valid points, ≈ 10.5 MB of sqlite3). The bundled bag
-(:func:`bundled_scenarios`) drives ``BUNDLED_CALIBRATION_LAYERS`` = 7 × 5 arcs at
-``BUNDLED_CALIBRATION_SPEED`` = 40 mm/s, a profile every 0.2 mm (≈ 184 k valid points,
-≈ 7.3 MB, under the repository's 8 MiB per-file limit): seven offsets along the laser
-line put the sphere's crown under every part of it, which the joint coverage check
-(x_s × α) asks for (5 offsets leave 40 % of its bins empty). The paper's path is
+(:func:`bundled_scenarios`) drives ``BUNDLED_CALIBRATION_LAYERS`` = 10 × 5 arcs at
+``BUNDLED_CALIBRATION_SPEED`` = 60 mm/s, a profile every 0.3 mm (≈ 182 k valid points,
+≈ 7.0 MB, under the repository's 8 MiB per-file limit): ten offsets along the laser
+line put the sphere's crown under it every 2.9 mm, which the joint coverage check
+(x_s × α on 20 × 20 bins) asks for (7 offsets leave 33 % of its bins thin, 5 offsets 57 %). The paper's path is
 ``n_x=10, n_z=10, x_span=30, record_half_width=None``.
 
 Verification (:func:`verification_scenarios`): an "integrated artifact" plate on a
@@ -247,14 +247,16 @@ def verification_scenarios(seed: int = 0, *, hand_eye: HandEye | None = None,
     return out
 
 
-#: sweep speed (mm/s) of the bundled calibration scan: twice the default speed, a profile
-#: every 0.2 mm at 200 Hz (every offset and depth layer kept, the feature coverage
-#: unchanged, half the profiles of 20 mm/s)
-BUNDLED_CALIBRATION_SPEED = 40.0
+#: sweep speed (mm/s) of the bundled calibration scan: three times the default speed, a
+#: profile every 0.3 mm at 200 Hz (every offset and depth layer kept, the feature coverage
+#: unchanged, a third of the profiles of 20 mm/s: the bag stays under the 8 MiB file limit)
+BUNDLED_CALIBRATION_SPEED = 60.0
 
-#: (offsets along the laser line, depth layers) of the bundled calibration scan: 7 × 5
-#: (bags/calibration ≈ 7.3 MB of sqlite3, x_s × α 95 % occupied; 5 × 5 gave 60 %)
-BUNDLED_CALIBRATION_LAYERS: tuple[int, int] = (7, 5)
+#: (offsets along the laser line, depth layers) of the bundled calibration scan: 10 × 5,
+#: the offsets of ``iabc plan-path``'s default (the crown under the line every 2.9 mm;
+#: x_s × α 89 % of the coverage check's 20 × 20 bins, against 70 % for 7 × 5 and 45 % for
+#: 5 × 5, docs/NO_HARM.md; bags/calibration ≈ 7 MB of sqlite3)
+BUNDLED_CALIBRATION_LAYERS: tuple[int, int] = (10, 5)
 
 
 def bundled_scenarios(seed: int = 0, **kw: Any) -> list[Scenario]:

@@ -30,8 +30,8 @@ GUESS = nominal_hand_eye(TRUTH)  # translation to whole mm, angles to k·90°
 
 @pytest.fixture(scope="module")
 def plan():
-    # the bundled calibration bag's layering: 7 offsets along the line x 5 depth layers
-    return plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, SensorRange(), n_x=7, n_z=5)
+    # the bundled calibration bag's layering: 10 offsets along the line x 5 depth layers
+    return plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, SensorRange(), n_x=10, n_z=5)
 
 
 # ---------------------------------------------------------------------------------------
@@ -56,7 +56,7 @@ def test_waypoints_sample_the_arcs_within_the_chord_tolerance(plan):
     for s in traj.segments:
         if s.kind == "arc" and s.sweep >= 0:
             arcs[s.sweep].append(s)
-    assert len(arcs) == 35
+    assert len(arcs) == 50
     for k, segs in arcs.items():
         s = segs[0]
         idx = np.nonzero(wp.sweep == k)[0]
@@ -107,19 +107,20 @@ def test_default_path_puts_the_crown_under_the_whole_line(tmp_path, capsys):
     m = re.search(r"calibration path: (\d+) x (\d+) arcs, .*, ([\d.]+) s at the programmed feeds", text)
     assert m, text
     nx, nz, duration = int(m.group(1)), int(m.group(2)), float(m.group(3))
-    assert nx >= 7 and nz >= 5
+    assert nx >= 10 and nz >= 5
     wp = load_waypoints(tmp_path / "plan" / "calibration_path.csv")
     assert duration == pytest.approx(wp.duration, abs=0.05) and duration > 60.0
     occ = {k: int(v) for k, v in re.findall(r"(x_s × α|d_SZ × α|x_s × β) (\d+) %", text)}
-    assert occ["x_s × α"] >= 95 and min(occ.values()) >= 90, text
-    # geometry: the offsets put the crown under the line at most 1/3 of the line apart (7 x 5:
-    # 4.6 mm of 15; 5 x 5: 7.0 mm, x_s × α 60 %),
+    # x_s × α on its finer 20 x 20 grid, the other pairs on 10 x 10
+    assert occ["x_s × α"] >= 85 and min(occ.values()) >= 85, text
+    # geometry: the offsets put the crown under the line at most 1/5 of the line apart (10:
+    # 3.1 mm of 15; 7: 4.6 mm, x_s × α 70 % of 20 x 20; 5: 7.0 mm, 45 %),
     # and the depth layers step through the range at most 1/4 of it apart
     p = plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS).parameters
     fov = p["sensor"]["fov_width"]
     xo = np.linspace(-0.5 * p["x_span"], 0.5 * p["x_span"], p["n_x"])
     under = np.sort(np.concatenate([[-0.5 * fov], xo[np.abs(xo) <= 0.5 * fov], [0.5 * fov]]))
-    assert np.diff(under).max() <= fov / 3
+    assert np.diff(under).max() <= fov / 4.5
     z, d = p["crown_depths"], p["sensor"]["d_sz_range"]
     assert abs(z[1] - z[0]) / (p["n_z"] - 1) <= 0.25 * (d[1] - d[0])
 
@@ -216,7 +217,7 @@ def test_csv_and_yaml_round_trip(plan, tmp_path):
     doc = yaml.safe_load(files[1].read_text())
     assert doc["schema"] == planning.PATH_SCHEMA
     assert doc["parameters"]["sphere_radius_m"] == pytest.approx(R * 1e-3)
-    assert doc["summary"]["n_sweeps"] == 35
+    assert doc["summary"]["n_sweeps"] == 50
     assert files[0].read_text().splitlines()[0] == "x_m,y_m,z_m,feed_m_s,record,sweep"
     with pytest.raises(PlanningError, match="exists"):
         plan.write(tmp_path / "out")

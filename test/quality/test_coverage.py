@@ -38,9 +38,12 @@ def test_bundled_calibration_bag_passes(bundled):
     assert rep.verdict == "ok", rep.format()
     assert rep.reasons == [] and rep.ok
     assert rep.occupied_xd == 1.0 and rep.occupied_ab == 1.0
-    # the 7 × 5 path puts the sphere's crown under every part of the line (5 × 5: x_s × α 60 %)
+    # the 10 × 5 path puts the sphere's crown under the line every 2.9 mm: x_s × α on its
+    # finer grid (20 × 20) above the 80 % bar, the other pairs (10 × 10) above 90 %
     assert set(rep.pairs) == {"x_s×alpha", "d_sz×alpha", "x_s×beta"}
-    assert all(pair.occupied >= 0.9 for pair in rep.pairs.values()), rep.format()
+    assert rep.pairs["x_s×alpha"].counts.shape == (20, 20)
+    assert rep.pairs["x_s×alpha"].occupied >= 0.85, rep.format()
+    assert all(rep.pairs[k].occupied >= 0.9 for k in ("d_sz×alpha", "x_s×beta")), rep.format()
     assert rep.n_valid == bundled.n_points
     # the cold-start hand-eye is close to the truth (the default error field biases it by µm)
     assert np.max(np.abs(rep.hand_eye.translation - default_hand_eye().translation)) < 0.05
@@ -70,6 +73,31 @@ def test_single_sweep_is_flagged(bundled):
     assert rep1.verdict == "warn", rep1.format()
     assert rep1.occupied_xd < 0.8
     assert any("x_s × d_SZ" in r for r in rep1.reasons)
+
+
+def _x_alpha(layers, **kw):
+    sc = calibration_scenario(seed=20230, n_layers=layers, speed=60.0)
+    scan, enc, _ = sc.run()
+    pts = synchronise(scan, enc)
+    return check_coverage(pts.x_s, pts.z_s, pts.tool_position, sphere_radius=R,
+                          hand_eye=default_hand_eye(), **kw)
+
+
+def test_crowns_too_far_apart_along_the_line_warn():
+    """7 offsets along the line put the crown under it every 4.3 mm: the 10 × 10 grid of
+    the pair sees no gap (≥ 90 %), the x_s × α grid of 0.75 mm × 0.07 rad does (< 80 %:
+    a plate seen head-on between two crowns is at a state the sphere never showed). 10
+    offsets pass it. The remedy names more offsets along the line."""
+    coarse = _x_alpha((7, 5), bins_x_alpha=10)
+    assert coarse.pairs["x_s×alpha"].occupied >= 0.9
+    assert not any(r.startswith("x_s × α") for r in coarse.reasons), coarse.format()
+    rep = _x_alpha((7, 5))
+    assert rep.verdict == "warn" and rep.pairs["x_s×alpha"].occupied < 0.8, rep.format()
+    (why,) = [r for r in rep.reasons if r.startswith("x_s × α")]
+    assert "more offsets along the line" in why and "400 bins" in why, why
+    dense = _x_alpha((10, 5))
+    assert dense.pairs["x_s×alpha"].occupied >= 0.8, dense.format()
+    assert not any(r.startswith("x_s × α") for r in dense.reasons), dense.format()
 
 
 def test_one_depth_layer_warns_about_d_sz():
