@@ -16,14 +16,21 @@ def test_cli_plan_path(tmp_path, capsys):
     add_plan_arguments(ap)
     out = tmp_path / "plan"
     args = ap.parse_args(["--sphere-radius", "0.0099969", "--translation", "0.002", "-0.001", "-0.130",
-                          "--angles", "0", "0", "0", "--layers", "7", "5", "--out", str(out), "--check"])
+                          "--angles", "0", "0", "0", "--layers", "10", "5", "--out", str(out), "--check"])
     stages = []
     assert planning.cmd_plan_path(args, lambda s, f, m: stages.append(s)) == 0
     text = capsys.readouterr().out
     assert "verdict: OK" in text and "planning" in stages
     assert (out / "calibration_path.ngc").is_file()
     wp = load_waypoints(out / "calibration_path.csv")
-    assert wp.n_sweeps == 35
+    assert wp.n_sweeps == 50
+    # 7 offsets: the crowns 4.3 mm apart along the line, the check warns (exit 1) and says why
+    args7 = ap.parse_args(["--sphere-radius", "0.0099969", "--translation", "0.002", "-0.001", "-0.130",
+                           "--angles", "0", "0", "0", "--layers", "7", "5", "--out", str(tmp_path / "p7"),
+                           "--check"])
+    assert planning.cmd_plan_path(args7) == 1
+    text = capsys.readouterr().out
+    assert "verdict: WARN" in text and "x_s × α: only" in text and "more offsets" in text, text
     with pytest.raises(PlanningError, match="looks wrong"):
         planning.cmd_plan_path(ap.parse_args(["--sphere-radius", "9.9969", "--translation", "0", "0", "-0.13",
                                     "--out", str(tmp_path / "x")]))
