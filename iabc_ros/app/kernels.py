@@ -50,9 +50,7 @@ def _type_key(t):
 def collect_signatures() -> dict[jit.Kernel, list]:
     """Run the package's kernel warm-ups on Numba's JIT (this process ignores any built
     library) and return every kernel's compiled signatures."""
-    jit._LIBRARY = None                       # the JIT only, in this process
-    for k in jit.kernels():
-        k._aot = {}
+    jit.use_jit_only()                        # the JIT only, in this process
     for m in jit.KERNEL_MODULES:
         importlib.import_module(m)
     from ..compensation.compensate import warm_up_kernels
@@ -113,7 +111,7 @@ def build_library(force: bool = False, progress: Callable[[str], None] = lambda 
     path = jit.library_path()
     if path is None:
         raise RuntimeError("no cache directory: set HOME, XDG_CACHE_HOME or IABC_KERNEL_DIR")
-    if jit._manifest_path(path).exists() and not force:
+    if jit.manifest_path(path).exists() and not force:
         progress(f"up to date: {path}")
         return path
     t0 = time.perf_counter()
@@ -164,9 +162,7 @@ def build_library(force: bool = False, progress: Callable[[str], None] = lambda 
         _prune(path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        jit._LIBRARY = False                  # this process may load it from now on
-        for k in jit.kernels():
-            k._aot = None
+        jit.look_for_library()                # this process may load it from now on
     progress(f"built {path} in {time.perf_counter() - t0:.0f} s")
     return path
 
@@ -193,10 +189,10 @@ def library_status() -> dict:
     """What a process of this source would load: path, whether it is built, its kernels."""
     path = jit.library_path()
     out = {"key": jit.library_key(), "path": str(path) if path else None,
-           "built": bool(path and jit._manifest_path(path).exists()),
+           "built": bool(path and jit.manifest_path(path).exists()),
            "disabled": os.environ.get("IABC_NO_AOT", "") not in ("", "0") or not jit.AVAILABLE}
     if out["built"]:
-        meta = json.loads(jit._manifest_path(path).read_text())
+        meta = json.loads(jit.manifest_path(path).read_text())
         out["kernels"] = {k: len(v["exports"]) for k, v in meta["kernels"].items()}
         out["built_at"] = meta.get("built")
     return out

@@ -141,11 +141,33 @@ def library_path() -> Path | None:
     return None if d is None else d / library_name()
 
 
-def _manifest_path(lib: Path) -> Path:
+def manifest_path(lib: Path) -> Path:
+    """The manifest of the library directory ``lib`` (written last: the library is complete
+    when it exists)."""
     return lib / "manifest.json"
 
 
 _LIBRARY: Any = False      # False: not looked for yet; None: none usable
+
+
+def use_jit_only() -> None:
+    """This process ignores any built library from now on: every kernel call goes to
+    Numba's JIT (what ``iabc build-kernels`` needs while it collects the signatures)."""
+    global _LIBRARY
+    with _LOCK:
+        _LIBRARY = None
+        for k in _REGISTRY:
+            k._aot = {}
+
+
+def look_for_library() -> None:
+    """Forget what was found: the next kernel call looks for the library again (after a
+    build in this process)."""
+    global _LIBRARY
+    with _LOCK:
+        _LIBRARY = False
+        for k in _REGISTRY:
+            k._aot = None
 
 
 def _library() -> tuple[Path, dict] | None:
@@ -164,7 +186,7 @@ def _read_manifest():
         return None
     path = library_path()
     try:
-        manifest = json.loads(_manifest_path(path).read_text()) if path else None
+        manifest = json.loads(manifest_path(path).read_text()) if path else None
     except (OSError, ValueError):
         return None
     if not manifest or manifest.get("key") != library_key():
