@@ -92,6 +92,15 @@ def _print_calibration_summary(outcome, path: Path) -> None:
         print(f"  model support: {100 * sp['occupied_fraction']:.0f} % of the {'x'.join(map(str, sp['bins']))} "
               f"feature cells (x_s, d_SZ, alpha, beta) hold its data; outside it: policy "
               f"'{sp['policy']}'; {s.get('n_trimmed', 0)} training targets trimmed as outliers")
+    cov = s.get("coverage")
+    if cov:
+        occ = cov["occupied_fraction"]
+        print(f"  coverage of the sphere scan: {cov['verdict'].upper()} (joint x_s x alpha "
+              f"{100 * occ.get('x_s_alpha', float('nan')):.0f} %, d_SZ x alpha "
+              f"{100 * occ.get('d_sz_alpha', float('nan')):.0f} %, x_s x beta "
+              f"{100 * occ.get('x_s_beta', float('nan')):.0f} %)")
+        for r in cov["reasons"]:
+            print(f"    - {r}")
     if s.get("time_offset_estimated"):
         print(f"  time offset: {s['time_offset_s'] * 1e3:+.4f} ms +- {s['time_offset_std_s'] * 1e6:.2f} us "
               "(estimated; tool position at profile stamp + offset, stored in calibration.yaml)")

@@ -80,7 +80,8 @@ def run_demo(bags_dir: Path, out: Path, *, preset: str = "fast", seed: int = 0, 
     s = outcome.summary
     return {"calibration_dir": str(cal_path),
             "calibration": {"rmse_traditional_mm": s["rmse_traditional_m"] * M, "rmse_iabc_mm": s["rmse_final_m"] * M,
-                            "best_model": s["best_model"], "time_s": s["time_s"], "n_points": s["n_points"]},
+                            "best_model": s["best_model"], "time_s": s["time_s"], "n_points": s["n_points"],
+                            "coverage": s.get("coverage")},
             "verification": rows}
 
 

@@ -27,6 +27,26 @@ def short_calibration():
     return out, field
 
 
+def test_the_calibration_says_its_path_is_short(short_calibration, tmp_path, capsys):
+    """The calibration runs the coverage check on its own points: after 3 × 2 arcs the
+    verdict is WARN and the x_s × α reason names the remedy; both are in the summary, in
+    calibration.yaml and in what ``iabc calibrate`` prints."""
+    from iabc_ros.app.calibrate import save_outcome
+    from iabc_ros.calibration.calibfile import load_calibration
+    from iabc_ros.cli.calibrate import _print_calibration_summary
+
+    out, _ = short_calibration
+    cov = out.summary["coverage"]
+    assert cov["verdict"] == "warn" and cov["occupied_fraction"]["x_s_alpha"] < 0.5, cov
+    (why,) = [r for r in cov["reasons"] if r.startswith("x_s × α")]
+    assert "more offsets along the line" in why
+    d = save_outcome(out, tmp_path / "cal")
+    assert load_calibration(d).source.extra["coverage"] == cov
+    _print_calibration_summary(out, d)
+    text = capsys.readouterr().out
+    assert "coverage of the sphere scan: WARN" in text and why in text, text
+
+
 @pytest.mark.parametrize("tilt", [(0.0, 0.0), (0.0, 0.6), (0.6, 0.0)])
 def test_plates_are_not_made_worse_after_a_short_path(short_calibration, tilt):
     out, field = short_calibration
