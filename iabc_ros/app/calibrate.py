@@ -124,7 +124,6 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         )
     src = source or {}
     best = res.iterations[res.best_iteration]
-    coverage = _coverage(res, points, settings)
     table = None
     if res.error_model is not None and settings.tabulate:
         table = _tabulate(res, points, settings, progress)
@@ -151,7 +150,6 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                    "rmse_heldout": {"traditional_m": _si(res.rmse_heldout_traditional),
                                     "final_m": _si(res.rmse_heldout_final)},
                    "expected_uncertainty": _expected(res),
-                   "coverage": coverage,
                    "time_offset": {"estimated": bool(res.time_offset_estimated),
                                    "requested": bool(settings.estimate_time_offset),
                                    "initial_s": float(settings.time_offset_s),
@@ -186,27 +184,9 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "expected_uncertainty_m": _expected(res),
         "support": (None if cal.support is None else
                     {**cal.support.describe(), "policy": settings.support_policy}),
-        "coverage": coverage,
     }
     return CalibrationOutcome(cal, res, summary)
 
-
-def _coverage(res, points: CellPoints, settings: CalibrationSettings) -> dict | None:
-    """``iabc coverage``'s verdict on the calibration's own points, with the calibrated
-    hand-eye (what the error model was trained on: a WARN says which regions it has not
-    seen — the remedy is in each reason). None when the features cannot be computed."""
-    from ..quality.coverage import coverage_report
-
-    try:
-        fs = sphere_features_targets(points.x_s, points.z_s, points.tool_position, res.hand_eye,
-                                     radius=settings.sphere_radius_mm, z_l=settings.emitter_z_mm,
-                                     center=np.asarray(settings.sphere_center_mm, dtype=float))
-    except CalibrationError:
-        return None
-    rep = coverage_report(fs.X[fs.valid], n_points=points.n_points)
-    return {"verdict": rep.verdict, "reasons": list(rep.reasons),
-            "occupied_fraction": {k: round(float(v), 4) for k, v in
-                                  rep.to_dict()["occupied_fraction"].items()}}
 
 
 def _si(mm: float | None) -> float | None:

@@ -14,6 +14,7 @@ from ..app.calibrate import run_calibration, save_outcome
 from ..app.inputs import load_cell_points
 from ..app.settings import CalibrationSettings, input_kwargs, values_from_args
 from ..core.errors import IabcError
+from ..quality.coverage import attach_coverage
 from ..quality.report import write_report
 from ..quality.residuals import write_residuals_from_points
 
@@ -43,6 +44,7 @@ def calibrate_bags(bags, settings, *, input_kwargs: dict, out: Path, overwrite: 
     source = {"bags": [str(b) for b in bags], "profile_topic": input_kwargs["profile_topic"],
               "encoder_topic": input_kwargs["encoder_topic"], "axis_names": list(input_kwargs["axis_names"])}
     outcome = run_calibration(points, settings, progress=progress, source=source)
+    attach_coverage(outcome, points)        # the verdict on its own points, into the YAML
     path = save_outcome(outcome, out, overwrite=overwrite)
     if write_report:
         _write_report_files(path, points, outcome, progress)

@@ -72,6 +72,7 @@ __all__ = [
     "coverage_report",
     "check_coverage",
     "plot_coverage",
+    "attach_coverage",
 ]
 
 
@@ -477,3 +478,31 @@ def plot_coverage(rep: CoverageReport, ax_xd=None, ax_ab=None, fig=None):
         cb = fig.colorbar(m, ax=ax)
         cb.set_label("points per bin")
     return fig
+
+
+def attach_coverage(outcome, points, config: CoverageConfig | None = None) -> dict | None:
+    """The coverage check on a calibration's own points, with its calibrated hand-eye (what
+    the error model was trained on): {verdict, reasons, occupied_fraction}, also put into
+    ``outcome.summary['coverage']`` and the calibration's ``source.extra['coverage']`` (so
+    ``iabc calibrate`` prints it and calibration.yaml keeps it). None (and nothing added)
+    when the features cannot be computed.
+
+    Args:
+        outcome: an :class:`iabc_ros.app.calibrate.CalibrationOutcome`.
+        points: the :class:`~iabc_ros.core.types.CellPoints` it was calibrated on.
+    """
+    cal = outcome.calibration
+    try:
+        fs = sphere_features_targets(points.x_s, points.z_s, points.tool_position, cal.hand_eye,
+                                     radius=cal.sphere_radius, z_l=cal.emitter_z,
+                                     center=np.asarray(cal.sphere_center, dtype=float))
+    except CalibrationError:
+        return None
+    rep = coverage_report(fs.X[fs.valid], config, n_points=points.n_points)
+    out = {"verdict": rep.verdict, "reasons": list(rep.reasons),
+           "occupied_fraction": {k: round(float(v), 4) for k, v in
+                                 rep.to_dict()["occupied_fraction"].items()}}
+    outcome.summary["coverage"] = out
+    if cal.source is not None:
+        cal.source.extra["coverage"] = out
+    return out

@@ -22,9 +22,9 @@ def short_calibration():
     field = RealisticField()
     scen = calibration_scenario(0, (3, 2), error_field=field)
     scan, enc, _ = scen.run()
-    out = run_calibration(synchronise(scan, enc),
-                          CalibrationSettings(sphere_radius_mm=float(scen.scene[0].radius)))
-    return out, field
+    pts = synchronise(scan, enc)
+    out = run_calibration(pts, CalibrationSettings(sphere_radius_mm=float(scen.scene[0].radius)))
+    return out, field, pts
 
 
 def test_the_calibration_says_its_path_is_short(short_calibration, tmp_path, capsys):
@@ -34,9 +34,11 @@ def test_the_calibration_says_its_path_is_short(short_calibration, tmp_path, cap
     from iabc_ros.app.calibrate import save_outcome
     from iabc_ros.calibration.calibfile import load_calibration
     from iabc_ros.cli.calibrate import _print_calibration_summary
+    from iabc_ros.quality.coverage import attach_coverage
 
-    out, _ = short_calibration
-    cov = out.summary["coverage"]
+    out, _, pts = short_calibration
+    cov = attach_coverage(out, pts)
+    assert out.summary["coverage"] == cov
     assert cov["verdict"] == "warn" and cov["occupied_fraction"]["x_s_alpha"] < 0.5, cov
     (why,) = [r for r in cov["reasons"] if r.startswith("x_s × α")]
     assert "more offsets along the line" in why
@@ -49,7 +51,7 @@ def test_the_calibration_says_its_path_is_short(short_calibration, tmp_path, cap
 
 @pytest.mark.parametrize("tilt", [(0.0, 0.0), (0.0, 0.6), (0.6, 0.0)])
 def test_plates_are_not_made_worse_after_a_short_path(short_calibration, tilt):
-    out, field = short_calibration
+    out, field, _ = short_calibration
     cal = out.calibration
     assert cal.support is not None and out.summary["support"]["occupied_fraction"] < 0.6
     scen, truth = plate_scenario(*tilt, error_field=field)
@@ -75,7 +77,7 @@ def test_plates_are_not_made_worse_after_a_short_path(short_calibration, tilt):
 def test_the_profile_policy_is_what_keeps_the_untilted_plate(short_calibration):
     """Without the support check the same model moves the head-on plate (its ends are
     corrected with what the sphere showed at grazing angles); with it the plate stays."""
-    out, field = short_calibration
+    out, field, _ = short_calibration
     scen, truth = plate_scenario(0.0, 0.0, error_field=field)
     scan, enc, tr = scen.run()
     pts = synchronise(scan, enc)
@@ -96,7 +98,7 @@ def test_verify_json_and_compensate_report_the_points_outside(short_calibration,
     from iabc_ros.cli.parser import main
     from iabc_ros.sim.scenarios import write_simulation
 
-    out, field = short_calibration
+    out, field, _ = short_calibration
     cal_dir = save_calibration(tmp_path / "cal", out.calibration, leaderboard=out.result.leaderboard)
     scen, truth = plate_scenario(0.0, 0.0, error_field=field, name="plate")
     write_simulation(tmp_path / "bags", [scen])
