@@ -140,12 +140,12 @@ def size_ok(iabc_um: float, trad_um: float) -> bool:
 
 
 def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True,
-             layers: tuple[int, int] | None = None) -> dict:
+             layers: tuple[int, int] | None = None, lengthwise: tuple[int, int] = (0, 0)) -> dict:
     he = hand_eye_for(seed)
     field = field_for(field_name, seed)
     t0 = time.perf_counter()
     scan, enc, _ = calibration_scenario(seed=seed, n_layers=layers, hand_eye=he,
-                                        error_field=field).run()
+                                        error_field=field, lengthwise=lengthwise).run()
     pts = synchronise(scan, enc)
     settings = CalibrationSettings(sphere_radius_mm=9.9969, preset=preset, seed=seed)
     outcome = run_calibration(pts, settings)
@@ -179,7 +179,10 @@ def main() -> int:
                     help="skip the plates, tilted step gauges and the cylinder")
     ap.add_argument("--layers", type=int, nargs=2, metavar=("NX", "NZ"),
                     help="the calibration path: offsets along the line x depth layers "
-                         "(default 5 5; the bundled calibration bag has 7 5)")
+                         "(default 5 5; the bundled calibration bag has 10 5, iabc plan-path plans 10 10)")
+    ap.add_argument("--lengthwise", type=int, nargs=2, default=[0, 0], metavar=("NB", "NZ"),
+                    help="add straight sweeps along the laser line after the arcs: NB out-of-plane "
+                         "angles x NZ depths (default 0 0 = none; iabc plan-path plans 5 5)")
     ap.add_argument("--rotary", action="store_true",
                     help="also the workpiece on a rotary table per seed (bench/bench_rotary.py: "
                          "the sphere at three table angles and while turning, IABC and the "
@@ -189,7 +192,8 @@ def main() -> int:
     print(f"machine: {machine()}")
     results, ok = [], True
     for s in a.seeds:
-        r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None)
+        r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None,
+                     tuple(a.lengthwise))
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
         ok &= ratio <= 0.4

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -188,7 +188,6 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
     return CalibrationOutcome(cal, res, summary)
 
 
-
 def _si(mm: float | None) -> float | None:
     return None if mm is None else float(mm) * 1e-3
 
@@ -300,11 +299,15 @@ class CaptureJob:
 
 def calibrate_capture(profiles: ProfileStore, encoders: EncoderStore, params: Mapping[str, Any],
                       *, cancel: threading.Event, progress: Any = None,
-                      capture_bag: str | None = None) -> CaptureJob:
+                      capture_bag: str | None = None,
+                      before_save: Callable[[CalibrationOutcome, CellPoints], Any] | None = None,
+                      ) -> CaptureJob:
     """The calibration node's ``~/calibrate``: a frozen capture → IABC → a new directory
     ``<output_dir>/calibration_<UTC time>`` (and ``<output_dir>/latest`` pointing at it).
 
     ``params`` are the node's parameter values (SI, :data:`~iabc_ros.app.settings.OPTIONS`).
+    ``before_save(outcome, points)`` may add to the outcome's summary and source before it
+    is written (the node attaches the coverage check there, as ``iabc calibrate`` does).
     Never raises for bad data: the reason is in ``result["error"]`` (``state`` failed).
     """
     t0 = time.monotonic()
@@ -328,6 +331,11 @@ def calibrate_capture(profiles: ProfileStore, encoders: EncoderStore, params: Ma
                                   progress=progress, cancel=cancel, source=source)
         if cancel.is_set():
             raise Cancelled("cancelled")
+        if before_save is not None:
+            try:
+                before_save(outcome, points)
+            except Exception as exc:  # noqa: BLE001 - an extra check never loses the calibration
+                print(f"iabc: warning: {exc}", file=sys.stderr)
         out_root = Path(os.path.expanduser(params.get("output_dir") or "")) \
             if params.get("output_dir") else default_output_dir()
         path = Path(save_outcome(outcome, out_root / f"calibration_{utc_stamp()}"))

@@ -14,7 +14,7 @@ from ..app.calibrate import run_calibration, save_outcome
 from ..app.inputs import load_cell_points
 from ..app.settings import CalibrationSettings, input_kwargs, values_from_args
 from ..core.errors import IabcError
-from ..quality.coverage import attach_coverage
+from ..quality.coverage import attach_coverage, coverage_summary_line
 from ..quality.report import write_report
 from ..quality.residuals import write_residuals_from_points
 
@@ -96,11 +96,7 @@ def _print_calibration_summary(outcome, path: Path) -> None:
               f"'{sp['policy']}'; {s.get('n_trimmed', 0)} training targets trimmed as outliers")
     cov = s.get("coverage")
     if cov:
-        occ = cov["occupied_fraction"]
-        print(f"  coverage of the sphere scan: {cov['verdict'].upper()} (joint x_s x alpha "
-              f"{100 * occ.get('x_s_alpha', float('nan')):.0f} %, d_SZ x alpha "
-              f"{100 * occ.get('d_sz_alpha', float('nan')):.0f} %, x_s x beta "
-              f"{100 * occ.get('x_s_beta', float('nan')):.0f} %)")
+        print(f"  {coverage_summary_line(cov)}")
         for r in cov["reasons"]:
             print(f"    - {r}")
     if s.get("time_offset_estimated"):

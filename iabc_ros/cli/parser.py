@@ -106,6 +106,10 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                         help="profile stamp latency added to the exposure time, seconds")
     parser.add_argument("--unidirectional", action="store_true",
                         help="calibration sweeps all in the same direction")
+    parser.add_argument("--lengthwise", type=int, nargs=2, default=[0, 0], metavar=("NB", "NZ"),
+                        help="after the arcs, straight sweeps along the laser line at NB "
+                             "out-of-plane angles x NZ depths, as iabc plan-path plans them "
+                             "(default 0 0: none, the bundled bag's path)")
     parser.add_argument("--paper-path", action="store_true",
                         help="the paper's calibration path: 10 x 10 arcs over 30 mm, whole arcs "
                              "recorded (use with --pixels 800 --profile-rate 500 for the real sensor)")
@@ -183,8 +187,18 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     g.add_argument("--emitter-z", type=float, default=0.080, metavar="Z",
                    help="virtual emission point z_L in the sensor frame, m (default: %(default)s)")
     g = parser.add_argument_group("path (defaults derived from the sensor and the sphere)")
-    g.add_argument("--layers", type=int, nargs=2, default=[10, 10], metavar=("NX", "NZ"),
-                   help="offsets along the laser line x depth layers (default: 10 10, the paper's)")
+    g.add_argument("--layers", type=int, nargs=2, default=[5, 5], metavar=("NX", "NZ"),
+                   help="arcs: offsets along the laser line x depth layers (default: 5 5, with the "
+                        "sweeps along the line; the paper's path is 10 10 with --lengthwise 0 0)")
+    # = iabc_ros.plan.planning.DEFAULT_LENGTHWISE (not imported: --help stays light)
+    g.add_argument("--lengthwise", type=int, nargs=2, default=[5, 5],
+                   metavar=("NB", "NZ"),
+                   help="then straight sweeps along the laser line: NB out-of-plane angles x NZ "
+                        "depths, the sphere's crown passing every pixel (default: 5 5; "
+                        "0 0 = the arcs alone). They show each pixel the sphere head-on, which "
+                        "the arcs show only where a crown passes")
+    g.add_argument("--lengthwise-beta", type=float, default=0.6, metavar="RAD",
+                   help="largest out-of-plane angle of the lengthwise sweeps (default: %(default)s)")
     g.add_argument("--x-span", type=float, default=None, metavar="M",
                    help="extent of the offsets along the laser line, m (default: fov + 2 r sin(max-angle))")
     g.add_argument("--y-span", type=float, default=None, metavar="M",

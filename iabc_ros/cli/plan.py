@@ -46,7 +46,8 @@ def plan_from_args(args: argparse.Namespace) -> CalibrationPlan:
         crown_depths=None if args.crown_depths is None else tuple(_mm(v) for v in args.crown_depths),
         max_angle=args.max_angle, speed=_mm(args.speed), transit_speed=_mm(args.transit_speed),
         unidirectional=args.unidirectional, record_half_width=_mm(args.record_half_width),
-        chord_tolerance=_mm(args.chord_tolerance))
+        chord_tolerance=_mm(args.chord_tolerance), lengthwise=tuple(args.lengthwise),
+        lengthwise_beta=args.lengthwise_beta)
 
 
 def cmd_plan_path(args: argparse.Namespace, progress: Callable[[str, float, str], None] | None = None) -> int:
@@ -58,7 +59,10 @@ def cmd_plan_path(args: argparse.Namespace, progress: Callable[[str, float, str]
                        trigger_off=args.trigger_off, approach_clearance=_mm(args.approach_clearance))
     wp = plan.waypoints
     p = plan.parameters
-    print(f"calibration path: {p['n_x']} x {p['n_z']} arcs, {len(wp)} waypoints, "
+    lw = p.get("lengthwise", (0, 0))
+    lw_text = (f" + {lw[0]} x {lw[1]} sweeps along the line (beta +-{p['lengthwise_beta']:.2f} rad)"
+               if min(lw) > 0 else "")
+    print(f"calibration path: {p['n_x']} x {p['n_z']} arcs{lw_text}, {len(wp)} waypoints, "
           f"{wp.length / 1000:.3f} m, {wp.duration:.1f} s at the programmed feeds")
     print(f"  volume {p['x_span']:.2f} x {p['y_span']:.2f} mm (along x across the laser line), "
           f"crown z_s {p['crown_depths'][0]:.2f} .. {p['crown_depths'][1]:.2f} mm, "

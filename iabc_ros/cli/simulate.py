@@ -61,7 +61,7 @@ def _scenarios_from_args(args: argparse.Namespace) -> list[Scenario]:
             extra = {"x_span": 30.0, "record_half_width": None}
             layers = 10 if layers is None else layers
         out.append(calibration_scenario(args.seed, layers, unidirectional=args.unidirectional,
-                                        **extra, **common))
+                                        lengthwise=tuple(args.lengthwise), **extra, **common))
     vn = ver_names if "verification" in wanted else [w for w in wanted if w in ver_names]
     if vn:
         out.extend(verification_scenarios(args.seed, names=vn, **common))

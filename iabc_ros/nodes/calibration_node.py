@@ -76,6 +76,7 @@ from ..io.bag import write_cell_bag
 from ..io.cdr import decode_joint_state_cdr, decode_pointcloud2
 from ..io.cloud import parse_profile
 from ..live.capture import CaptureBuffer, open_spool, sync_counts
+from ..quality.coverage import attach_coverage, coverage_summary_line
 from .common import (
     changed_parameters,
     check_subscriptions,
@@ -651,7 +652,8 @@ class CalibrationNode(Node):
     def _run_job(self, profiles: Any, encoders: Any, params: dict, cancel: threading.Event,
                  capture_bag: str | None) -> None:
         job = calibrate_capture(profiles, encoders, params, cancel=cancel,
-                                progress=self._on_progress, capture_bag=capture_bag)
+                                progress=self._on_progress, capture_bag=capture_bag,
+                                before_save=attach_coverage)
         state, result = job.state, job.result
         self._job_finished(state, result, retire=True)
         if self._closing:
@@ -659,6 +661,10 @@ class CalibrationNode(Node):
         log = self.get_logger()
         if state == "done":
             log.info(f"calibration done in {result['duration_s']:.1f} s: {result['output_dir']}")
+            cov = result["summary"].get("coverage")
+            if cov:
+                (log.info if cov["verdict"] == "ok" else log.warning)(
+                    "; ".join([coverage_summary_line(cov), *cov["reasons"]]))
             self._publish_hand_eye(Path(result["output_dir"]), params)
         else:
             log.warning(f"calibration {state}: {result.get('error')}")

@@ -1,5 +1,6 @@
-"""Motion paths of the measuring cell: the time-parameterised tool path and the two scan
-patterns built from it (the calibration arcs of paper Fig. 7, straight serpentine sweeps).
+"""Motion paths of the measuring cell: the time-parameterised tool path and the scan
+patterns built from it (the calibration arcs of paper Fig. 7, the calibration's straight
+sweeps along the laser line, straight serpentine verification sweeps).
 
 The planner (:mod:`iabc_ros.plan.planning`) exports these paths for the cell controller and
 the simulator (:mod:`iabc_ros.sim`) drives its sensor along them. Lengths are mm, angles
@@ -34,8 +35,11 @@ same direction, returning lifted in between). The defaults: 5 × 5 arcs over 26 
 recording only while the laser plane is within 8.5 mm of the sphere centre; the bundled
 bag takes 10 × 5 of them (``BUNDLED_CALIBRATION_LAYERS`` in :mod:`iabc_ros.sim.scenarios`:
 with 5 or 7 offsets the crowns pass under the laser line 6.5 / 4.3 mm apart, and the
-coverage check's x_s × α occupancy is 45 / 70 % of its 20 × 20 bins); the paper's path is ``n_x=10, n_z=10, x_span=30,
-record_half_width=None``.
+coverage check's x_s × α occupancy is 45 / 70 % of its 20 × 20 bins); the paper's path is
+``n_x=10, n_z=10, x_span=30, record_half_width=None``. ``lengthwise=(n_beta, n_depth)``
+then adds straight sweeps along the laser line (:func:`lengthwise_sweeps`; ``iabc
+plan-path`` plans 5 × 5 of them after 5 × 5 arcs): each pixel sees the sphere at every
+in-plane angle α, head-on included, which the arcs show it only where a crown passes.
 
 Verification scans use :func:`straight_sweeps`: serpentine straight sweeps through given
 target points.
@@ -60,6 +64,7 @@ __all__ = [
     "nominal_hand_eye",
     "laser_axes_in_workpiece",
     "calibration_path",
+    "lengthwise_sweeps",
     "straight_sweeps",
     "CALIBRATION_SPHERE_RADIUS",
 ]
@@ -265,7 +270,9 @@ def calibration_path(sphere_center: ArrayLike = (0.0, 0.0, 0.0),
                      crown_depths: tuple[float, float] = (7.0, -6.0), speed: float = 20.0,
                      transit_speed: float | None = None, unidirectional: bool = False,
                      record_half_width: float | None = 8.5, lift: float = 5.0,
-                     dwell_s: float = 0.1) -> Trajectory:
+                     dwell_s: float = 0.1, lengthwise: tuple[int, int] = (0, 0),
+                     lengthwise_beta: float = 0.6, lengthwise_reach: float = 8.5,
+                     lengthwise_depths: tuple[float, float] = (6.0, -6.0)) -> Trajectory:
     """Calibration path of paper Fig. 7 (see module docstring). Positions are planned for
     the sensor frame origin (range centre) using ``hand_eye_guess``; returns p_T(t).
 
@@ -274,9 +281,25 @@ def calibration_path(sphere_center: ArrayLike = (0.0, 0.0, 0.0),
 
     ``record_half_width`` (mm; None = the whole arc) triggers the sensor only while the
     laser plane is within that distance of the sphere centre across the line; the arc
-    is still driven end to end at the sweep speed."""
+    is still driven end to end at the sweep speed.
+
+    ``lengthwise = (n_beta, n_depth)`` adds, after the arcs, straight sweeps *along* the
+    laser line (:func:`lengthwise_sweeps`, serpentine also when ``unidirectional``): the
+    laser plane cuts the sphere at a fixed offset from its centre (the out-of-plane angle
+    β = −``lengthwise_beta`` … +``lengthwise_beta`` in n_beta steps) while the crown of
+    that cut travels the whole line (±``lengthwise_reach`` along it: half the LJ-V7060's
+    15 mm line and 1 mm), at n_depth crown depths z_s from ``lengthwise_depths[0]`` to
+    ``[1]`` (the range's centre ± 3/4 of its half; the arcs' +7 … −6 mm left 6 criteria of
+    84 unmet against 2 on a real sensor's error table: docs/NO_HARM.md). The arcs show the
+    sensor every β but, at a given pixel, a small α only where a crown passes (every
+    x_span / (n_x − 1) along the line); a lengthwise sweep shows every α at every pixel for
+    its β. (0, 0) = none, the paper's path."""
     if n_x < 1 or n_z < 1:
         raise SimulationError("calibration path needs n_x, n_z >= 1")
+    n_lb, n_lz = (int(v_) for v_ in lengthwise)
+    if min(n_lb, n_lz) < 0 or (min(n_lb, n_lz) == 0 and max(n_lb, n_lz) > 0):
+        raise SimulationError(f"lengthwise sweeps take NB NZ (both >= 1, or 0 0 for none), "
+                              f"got {n_lb} {n_lz}")
     he = hand_eye_guess if hand_eye_guess is not None else nominal_hand_eye(default_hand_eye())
     c = _vec3(sphere_center)
     u, v = laser_axes_in_workpiece(he)
@@ -314,14 +337,56 @@ def calibration_path(sphere_center: ArrayLike = (0.0, 0.0, 0.0),
             b.arc(center, _EZ, v, arc_radius, sg * th_rec, th1, record=False, speed=speed)
         else:
             b.arc(center, _EZ, v, arc_radius, th0, th1, record=True)
+    if n_lb > 0:
+        lengthwise_sweeps(b, c, sphere_radius, u, v, offs, n_beta=n_lb, n_depth=n_lz,
+                          beta_max=lengthwise_beta, crown_depths=lengthwise_depths,
+                          reach=lengthwise_reach, lift=lift)
     b.dwell(dwell_s)
     meta = {"kind": "calibration", "n_x": int(n_x), "n_z": int(n_z), "x_span_m": x_span * 1e-3,
             "y_span_m": y_span * 1e-3, "arc_radius_m": arc_radius * 1e-3,
             "crown_depths_m": [crown_depths[0] * 1e-3, crown_depths[1] * 1e-3],
             "record_half_width_m": (half if record_half_width is None else min(record_half_width, half)) * 1e-3,
             "speed_m_s": speed * 1e-3, "unidirectional": bool(unidirectional),
-            "sweep_direction": v.tolist(), "laser_line_direction": u.tolist()}
+            "sweep_direction": v.tolist(), "laser_line_direction": u.tolist(),
+            "lengthwise": [n_lb, n_lz], "lengthwise_beta_rad": float(lengthwise_beta),
+            "lengthwise_reach_m": float(lengthwise_reach) * 1e-3}
     return b.build("calibration", meta)
+
+
+def lengthwise_sweeps(b: PathBuilder, sphere_center: np.ndarray, sphere_radius: float,
+                      u: np.ndarray, v: np.ndarray, offs: np.ndarray, *, n_beta: int,
+                      n_depth: int, beta_max: float, crown_depths: tuple[float, float],
+                      reach: float, lift: float) -> PathBuilder:
+    """Append straight recording sweeps along the laser line ``u`` to ``b`` (mm).
+
+    Sweep (β, z_crown): the laser plane at ``R sin β`` across the line from the sphere
+    centre cuts a circle of radius ``R cos β``, whose every normal makes the out-of-plane
+    angle β with the plane; the sensor origin is held so that the circle's crown sits at
+    z_s = z_crown, and the sweep runs from +reach to −reach along u (serpentine), so the
+    crown passes every pixel and each pixel sees the circle at every in-plane angle α.
+    Between sweeps the tool lifts by ``lift``. ``offs`` = −t_guess (p_T = S origin + offs)."""
+    if n_beta < 1 or n_depth < 1:
+        raise SimulationError("lengthwise sweeps need n_beta, n_depth >= 1")
+    if not 0.0 <= beta_max < math.pi / 2:
+        raise SimulationError("lengthwise_beta must be in [0, pi/2)")
+    c = _vec3(sphere_center)
+    betas = np.linspace(-beta_max, beta_max, n_beta) if n_beta > 1 else np.zeros(1)
+    depths = (np.linspace(crown_depths[0], crown_depths[1], n_depth) if n_depth > 1
+              else np.array([0.5 * (crown_depths[0] + crown_depths[1])]))
+    k = 0
+    for z_crown in depths:
+        for beta in (betas if k % 2 == 0 else betas[::-1]):
+            across = sphere_radius * math.sin(beta)
+            up = sphere_radius * math.cos(beta) - z_crown
+            ends = (reach, -reach) if k % 2 == 0 else (-reach, reach)
+            p0, p1 = (c + t * u + across * v + up * _EZ + offs for t in ends)
+            b.line_to(b.p + lift * _EZ)
+            b.line_to(p0 + lift * _EZ)
+            b.line_to(p0)
+            b.line_to(p1, record=True)
+            k += 1
+    b.line_to(b.p + lift * _EZ)
+    return b
 
 
 def straight_sweeps(center_targets: Sequence[np.ndarray], direction: ArrayLike, length: float,

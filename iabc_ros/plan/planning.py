@@ -15,6 +15,7 @@ Steps (paper §3.3, Fig. 7)
        vertical plane through v, bulging upwards between its end points at ±y_span/2, so the
        sensor keeps a nearly constant distance from the crown while the normal sweeps β;
        serpentine order (or ``unidirectional``, lifted returns).
+    4. **Sweeps along the line** — ``lengthwise`` straight sweeps along u (below).
 
 The geometry is :func:`iabc_ros.plan.paths.calibration_path` — the very path the bundled
 calibration bag was simulated on; this module derives its parameters from the sensor's
@@ -32,7 +33,17 @@ Default parameters (derived; every one can be given explicitly)
       at the outermost offsets the pixels at the line's ends see the sphere at an in-plane
       angle α of ±max_angle (the paper's trusted range, 0.7 rad);
     * ``y_span`` = 2 r (paper 20 mm) and ``arc_radius`` = 1.25 r (paper 12.5 mm);
-    * ``n_x`` = ``n_z`` = 10 (paper), sweep speed 20 mm/s, transitions at twice that.
+    * ``n_x`` = ``n_z`` = 5 (the paper: 10 × 10), sweep speed 20 mm/s, transitions at twice
+      that;
+    * then ``lengthwise`` = 5 × 5 straight sweeps along the laser line (not in the paper):
+      the laser plane cuts the sphere at β = −0.6 … +0.6 rad and the cut's crown travels
+      the whole line (±(fov_width/2 + 1 mm)) at z_s from the range's top − L/8 to its
+      bottom + L/8. The arcs show a pixel the sphere head-on only where a crown passes
+      it; these show every pixel every α at five β. Measured on a real sensor's error
+      table (docs/NO_HARM.md, "Sweeps along the line"), 5 × 5 arcs with them (63 s at the
+      default feeds) left 2 of 84 criteria unmet over three seeds (10 of 168 over six),
+      the paper's 10 × 10 arcs (123 s) 7 of 84 (15 of 168), and 10 × 10 arcs with them 6 of
+      84 (more arcs thin the sweeps' share of the 250 k points the model is trained on).
 
 Exports (SI at the interface; library units mm inside)
     * waypoints: the polyline the tool position follows, arcs sampled by chords with a
@@ -88,11 +99,15 @@ __all__ = [
     "load_waypoints",
     "gcode_text",
     "PATH_SCHEMA",
+    "DEFAULT_LENGTHWISE",
 ]
 
 PATH_SCHEMA = "iabc_ros/calibration_path/1"
 #: Largest tilt of the sensor's viewing direction from −Z_W the planner accepts.
 MAX_VIEW_TILT_DEG = 30.0
+#: (out-of-plane angles, depths) of the straight sweeps along the laser line that follow
+#: the arcs by default (docs/NO_HARM.md, "Sweeps along the line").
+DEFAULT_LENGTHWISE = (5, 5)
 
 
 class PlanningError(IabcError):
@@ -222,14 +237,16 @@ def plan_calibration_path(sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
                           sphere_center: Sequence[float] = (0.0, 0.0, 0.0),
                           hand_eye_guess: HandEye | None = None,
                           sensor: SensorRange | None = None, *,
-                          n_x: int = 10, n_z: int = 10,
+                          n_x: int = 5, n_z: int = 5,
                           x_span: float | None = None, y_span: float | None = None,
                           arc_radius: float | None = None,
                           crown_depths: tuple[float, float] | None = None,
                           max_angle: float = 0.7, speed: float = 20.0,
                           transit_speed: float | None = None, unidirectional: bool = False,
                           record_half_width: float | None = None, lift: float = 5.0,
-                          chord_tolerance: float = 0.005) -> CalibrationPlan:
+                          chord_tolerance: float = 0.005,
+                          lengthwise: tuple[int, int] = DEFAULT_LENGTHWISE,
+                          lengthwise_beta: float = 0.6) -> CalibrationPlan:
     """Plan the calibration path of paper Fig. 7 (see the module docstring).
 
     Args:
@@ -249,6 +266,12 @@ def plan_calibration_path(sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
         record_half_width: trigger the sensor only while the laser plane is within this
             distance (mm) of the sphere centre; None = the whole arc.
         chord_tolerance: largest sagitta of the chords replacing the arcs, mm.
+        lengthwise: (n_beta, n_depth) straight sweeps along the laser line after the arcs:
+            the laser plane cuts the sphere at n_beta out-of-plane angles from
+            −``lengthwise_beta`` to +``lengthwise_beta`` (rad), and the cut's crown travels
+            to 1 mm past each end of the line, at n_depth depths from L/8 below the range's
+            top to L/8 above its bottom (:func:`iabc_ros.plan.paths.lengthwise_sweeps`);
+            (0, 0) = the arcs alone.
     Returns:
         :class:`CalibrationPlan`.
     Raises:
@@ -297,10 +320,20 @@ def plan_calibration_path(sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
                             f"(2 x arc_radius = {2 * arc_radius:g} mm)")
     if record_half_width is not None and not record_half_width > 0:
         raise PlanningError("record_half_width must be positive (or None for whole arcs)")
+    lengthwise = (int(lengthwise[0]), int(lengthwise[1]))
+    if min(lengthwise) < 0 or (min(lengthwise) == 0 and max(lengthwise) > 0):
+        raise PlanningError(f"lengthwise sweeps need both counts >= 1, or 0 0 for none; got "
+                            f"{lengthwise[0]} {lengthwise[1]}")
+    if not 0.0 <= lengthwise_beta <= 1.2:
+        raise PlanningError(f"the lengthwise sweeps' out-of-plane angle must be within 0 .. 1.2 "
+                            f"rad; got {lengthwise_beta:g}")
     traj = calibration_path(c, r, he, n_x=int(n_x), n_z=int(n_z), x_span=x_span, y_span=y_span,
                             arc_radius=arc_radius, crown_depths=crown_depths, speed=float(speed),
                             transit_speed=transit_speed, unidirectional=unidirectional,
-                            record_half_width=record_half_width, lift=lift)
+                            record_half_width=record_half_width, lift=lift,
+                            lengthwise=lengthwise, lengthwise_beta=float(lengthwise_beta),
+                            lengthwise_reach=0.5 * sensor.fov_width + 1.0,
+                            lengthwise_depths=(zhi - L / 8.0, zlo + L / 8.0))
     wp = trajectory_to_waypoints(traj, chord_tolerance=chord_tolerance)
     u, v = laser_axes_in_workpiece(he)
     params = {
@@ -315,6 +348,7 @@ def plan_calibration_path(sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
         "unidirectional": bool(unidirectional), "record_half_width": record_half_width,
         "lift": float(lift), "chord_tolerance": float(chord_tolerance),
         "laser_line_direction": u.tolist(), "sweep_direction": v.tolist(),
+        "lengthwise": list(lengthwise), "lengthwise_beta": float(lengthwise_beta),
     }
     return CalibrationPlan(traj, wp, params)
 
@@ -419,6 +453,8 @@ def _yaml_doc(plan: CalibrationPlan) -> dict:
             "transit_speed_m_s": m(p["transit_speed"]), "unidirectional": p["unidirectional"],
             "record_half_width_m": m(p["record_half_width"]), "lift_m": m(p["lift"]),
             "chord_tolerance_m": m(p["chord_tolerance"]),
+            "lengthwise": list(p.get("lengthwise", (0, 0))),
+            "lengthwise_beta_rad": float(p.get("lengthwise_beta", 0.0)),
             "laser_line_direction": [float(v) for v in p["laser_line_direction"]],
             "sweep_direction": [float(v) for v in p["sweep_direction"]],
         },
@@ -493,6 +529,9 @@ def gcode_text(plan: CalibrationPlan, trigger_on: str | None = None, trigger_off
         + " ".join(f"{v:.4f}" for v in he["angles"]) + " rad)",
         f"({p['n_x']} x {p['n_z']} arcs r {p['arc_radius']:.3f} mm over {p['x_span']:.3f} x "
         f"{p['y_span']:.3f} mm, crown z_s {p['crown_depths'][0]:.3f} .. {p['crown_depths'][1]:.3f} mm)",
+        *([f"(then {p['lengthwise'][0]} x {p['lengthwise'][1]} straight sweeps along the laser line, "
+           f"out-of-plane angle +-{p['lengthwise_beta']:.2f} rad)"] if min(p.get("lengthwise", (0, 0))) > 0
+          else []),
         f"(arcs as G1 chords, sagitta <= {p['chord_tolerance'] * 1000:.1f} um; "
         f"{len(wp)} waypoints, {wp.length:.1f} mm, {wp.duration:.1f} s at programmed feeds)",
         "G21 G90 G94 G17",

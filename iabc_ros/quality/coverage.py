@@ -73,8 +73,8 @@ __all__ = [
     "check_coverage",
     "plot_coverage",
     "attach_coverage",
+    "coverage_summary_line",
 ]
-
 
 
 @dataclass
@@ -225,9 +225,8 @@ class CoverageReport:
                        f"{100 * self.occupied_ab:.0f} % of {cfg.bins_ab[0]}×{cfg.bins_ab[1]} "
                        f"(need {100 * cfg.min_occupied:.0f} %)")
             if self.pairs:
-                out.append(f"{indent}joint (angles within ±{cfg.angle_extent:g} rad): " + ", ".join(
-                    f"{_LABEL[v.names[0]]} × {_LABEL[v.names[1]]} {100 * v.occupied:.0f} % of "
-                    f"{v.counts.shape[0]}×{v.counts.shape[1]}" for v in self.pairs.values()))
+                out.append(f"{indent}joint (angles within ±{cfg.angle_extent:g} rad): " + _pairs_text(
+                    (v.names, v.occupied, v.counts.shape) for v in self.pairs.values()))
         for r in self.reasons:
             out.append(f"{indent}- {r}")
         return "\n".join(out)
@@ -351,9 +350,18 @@ def coverage_report(X: np.ndarray, config: CoverageConfig | None = None, *, n_po
 
 _LABEL = dict(zip(FEATURE_NAMES, FEATURE_LABELS))
 _UNIT = dict(zip(FEATURE_NAMES, FEATURE_UNITS))
+
+
+def _pairs_text(pairs) -> str:
+    """'x_s × α 89 % of 20×20, …' of ((name_a, name_b), occupied fraction, bins or None)."""
+    return ", ".join(f"{_LABEL[a]} × {_LABEL[b]} {100 * occ:.0f} %"
+                     + (f" of {shape[0]}×{shape[1]}" if shape else "") for (a, b), occ, shape in pairs)
+
+
 _REMEDY = {
-    "x_s": "put the sphere's crown under every part of the laser line: more offsets along the "
-           "line (iabc plan-path --layers NX NZ with a larger NX)",
+    "x_s": "put the sphere's crown under every part of the laser line: sweeps along the line "
+           "(iabc plan-path --lengthwise NB NZ, on by default) or more offsets along the line "
+           "(--layers NX NZ with a larger NX)",
     "d_sz": "add depth layers, so that every incidence angle is seen at every depth",
 }
 
@@ -506,3 +514,12 @@ def attach_coverage(outcome, points, config: CoverageConfig | None = None) -> di
     if cal.source is not None:
         cal.source.extra["coverage"] = out
     return out
+
+
+def coverage_summary_line(cov: dict) -> str:
+    """One line of what :func:`attach_coverage` found: 'coverage of the sphere scan: OK (joint
+    x_s × α 89 %, …)' (the reasons are ``cov['reasons']``)."""
+    occ = cov.get("occupied_fraction", {})
+    pairs = [((a, b), occ[f"{a}_{b}"], None) for a, b in CoverageConfig.joint_pairs if f"{a}_{b}" in occ]
+    return (f"coverage of the sphere scan: {str(cov.get('verdict', '?')).upper()}"
+            + (f" (joint {_pairs_text(pairs)})" if pairs else ""))

@@ -114,6 +114,7 @@ def calibration_scenario(seed: int = 0, n_layers: int | tuple[int, int] | None =
                          n_pixels: int = 128, profile_rate_hz: float = 200.0,
                          encoder_rate_hz: float = 500.0, speed: float = 20.0,
                          unidirectional: bool = False, storage: str = "sqlite3",
+                         lengthwise: tuple[int, int] = (0, 0),
                          **config_overrides: Any) -> Scenario:
     """The calibration sphere scan (paper Fig. 7) with the bundled-bag defaults.
 
@@ -131,6 +132,8 @@ def calibration_scenario(seed: int = 0, n_layers: int | tuple[int, int] | None =
             (128 px over the 800-px fan's field of view, 200 Hz, 500 Hz, 20 mm/s); the real
             sensor is ``n_pixels=800`` with kHz rates (``SimConfig`` defaults: 800 px,
             500 Hz profiles, 1 kHz encoders).
+        lengthwise: (n_beta, n_depth) straight sweeps along the laser line after the arcs
+            (:func:`iabc_ros.plan.paths.calibration_path`); (0, 0) = none (the bundled bag).
         config_overrides: any other :class:`SimConfig` field (noise_mm, stamp_latency_s, ...).
     """
     if n_layers is None:
@@ -146,9 +149,12 @@ def calibration_scenario(seed: int = 0, n_layers: int | tuple[int, int] | None =
     sphere = Sphere(sphere_center, sphere_radius, "calibration_sphere")
     path = calibration_path(sphere.center, sphere.radius, nominal_hand_eye(he), n_x=nx, n_z=nz,
                             x_span=x_span, speed=speed, unidirectional=unidirectional,
-                            record_half_width=record_half_width)
+                            record_half_width=record_half_width, lengthwise=lengthwise)
+    extra = (f" + {lengthwise[0]}x{lengthwise[1]} lengthwise sweeps"
+             if min(lengthwise) > 0 else "")
     return Scenario("calibration", [sphere], path, cfg, storage,
-                    f"calibration sphere r={sphere_radius} mm at the workpiece origin, {nx}x{nz} arc sweeps")
+                    f"calibration sphere r={sphere_radius} mm at the workpiece origin, {nx}x{nz} arc "
+                    f"sweeps{extra}")
 
 
 def _turntable(pos: int) -> tuple[np.ndarray, np.ndarray]:

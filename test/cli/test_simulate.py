@@ -35,6 +35,11 @@ def test_cli_hook(tmp_path, capsys):
                                             "--hand-eye", "0.001", "0", "-0.13", "0", "0", "1.5708"]))
     assert sc[0].path.n_sweeps == 12 and len(sc) == 7
     np.testing.assert_allclose(sc[0].config.hand_eye.translation, [1.0, 0.0, -130.0])
+    sc = _scenarios_from_args(p.parse_args([str(tmp_path / "z"), "--scenarios", "calibration",
+                                            "--layers", "3", "4", "--lengthwise", "2", "3"]))
+    assert sc[0].path.n_sweeps == 12 + 6 and sc[0].path.meta["lengthwise"] == [2, 3]
+    with pytest.raises(SimulationError, match="lengthwise"):
+        _scenarios_from_args(p.parse_args([str(tmp_path / "z"), "--lengthwise", "2", "0"]))
     bad = p.parse_args([str(tmp_path / "x"), "--noise", "0.002"])  # millimetres by mistake
     with pytest.raises(SimulationError):
         run_simulate(bad)

@@ -101,6 +101,12 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
     assert (out / "latest").resolve().name == res["output_dir"].split("/")[-1]
     summ = res["summary"]
     assert summ["rmse_final_m"] <= summ["rmse_traditional_m"]
+    # the joint coverage check on the calibrated points, as `iabc calibrate` runs it: in the
+    # result, the calibration.yaml and the node's log (this test's short scan puts the
+    # sphere's crown at a fifth of the line's x_s × alpha cells: it warns, with the remedy)
+    cov = summ["coverage"]
+    assert cov["verdict"] == "warn" and cov["occupied_fraction"]["x_s_alpha"] < 0.8, cov
+    assert any(r.startswith("x_s × α") for r in cov["reasons"]), cov
     st = status.wait(lambda s: s["sphere_fit"] is not None and s["state"] == "done",
                      timeout=60, what="showing the sphere fit")
     assert st["state"] == "done" and st["output_dir"] == res["output_dir"]
@@ -109,6 +115,7 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
     cal_live = load_calibration(res["output_dir"], load_model=False)
     assert {k: cal_live.frames[k] for k in ("tool", "sensor", "tf_hand_eye")} == \
         {"tool": "tool0", "sensor": "lj", "tf_hand_eye": "traditional"}
+    assert cal_live.source.extra["coverage"] == cov
     he = echo_once("/iabc_calibration/hand_eye", timeout=30)
     assert (he["header"]["frame_id"], he["child_frame_id"]) == ("tool0", "lj")
     tr, q = he["transform"]["translation"], he["transform"]["rotation"]
@@ -127,6 +134,7 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
     np.testing.assert_allclose(enc_s.position, enc_ref.position, rtol=0, atol=1e-9)
 
     assert node.sigint() == 0, node.output
+    assert "coverage of the sphere scan: WARN (joint x_s × α" in node.output, node.output
 
     # `iabc calibrate` on the saved capture (its implementation, in this process, without
     # the HTML report that the command adds): the same numbers
@@ -140,6 +148,7 @@ def test_capture_calibrate_save_equals_cli(bags, procs, tmp_path, tmp_path_facto
         assert np.max(np.abs(a.translation - b.translation)) < 1e-3  # 1 µm
         assert np.max(np.abs(a.angles - b.angles)) < 1e-5  # 10 µrad
     assert abs(live.rmse_final - off.rmse_final) < 1e-4
+    assert off.source.extra["coverage"]["verdict"] == cov["verdict"]  # the CLI's own check
     print(f"\nnode calibration {t_job:.1f} s, CLI {t_cli:.1f} s; hand-eye difference "
           f"{np.max(np.abs(live.hand_eye.translation - off.hand_eye.translation)) * 1e3:.3g} µm, "
           f"{np.max(np.abs(live.hand_eye.angles - off.hand_eye.angles)) * 1e6:.3g} µrad")

@@ -30,19 +30,22 @@ GUESS = nominal_hand_eye(TRUTH)  # translation to whole mm, angles to k·90°
 
 @pytest.fixture(scope="module")
 def plan():
-    # the bundled calibration bag's layering: 10 offsets along the line x 5 depth layers
-    return plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, SensorRange(), n_x=10, n_z=5)
+    # the bundled calibration bag's path: 10 offsets along the line x 5 depth layers, arcs only
+    return plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, SensorRange(), n_x=10, n_z=5,
+                                 lengthwise=(0, 0))
 
 
 # ---------------------------------------------------------------------------------------
 def test_defaults_follow_the_sensor_and_the_sphere():
     p = plan_calibration_path(R, (1.0, 2.0, 3.0), GUESS)
     q = p.parameters
-    assert (q["n_x"], q["n_z"]) == (10, 10)  # the paper's discretisation
+    assert (q["n_x"], q["n_z"]) == (5, 5)  # the paper's 10 x 10 is --layers 10 10
     assert q["crown_depths"] == pytest.approx([7.0, -6.0])  # ±8 mm range: top − 1, bottom + 2
     assert q["x_span"] == pytest.approx(15.0 + 2 * R * math.sin(0.7))
     assert q["y_span"] == pytest.approx(2 * R) and q["arc_radius"] == pytest.approx(1.25 * R)
-    assert p.waypoints.n_sweeps == 100 and p.trajectory.n_sweeps == 100
+    # 25 arcs, then 5 x 5 sweeps along the line
+    assert q["lengthwise"] == [5, 5] and q["lengthwise_beta"] == pytest.approx(0.6)
+    assert p.waypoints.n_sweeps == 50 and p.trajectory.n_sweeps == 50
     # another sensor: the crown depths follow its measuring range
     q2 = plan_calibration_path(R, sensor=SensorRange(30.0, (100.0, 140.0), 120.0), n_x=2, n_z=2).parameters
     assert q2["crown_depths"] == pytest.approx([20.0 - 2.5, -20.0 + 5.0])
@@ -94,9 +97,10 @@ def test_planned_path_through_the_simulator_passes_coverage_and_kernel1(plan):
 
 
 def test_default_path_puts_the_crown_under_the_whole_line(tmp_path, capsys):
-    """``iabc plan-path`` with its defaults (10 x 10, the paper's): the crown passes under every
-    part of the laser line at every depth — the simulated scan's joint coverage x_s × α is
-    (nearly) full, not only its spans — and the command says how long the path takes."""
+    """``iabc plan-path`` with its defaults (5 x 5 arcs, then 5 x 5 sweeps along the line):
+    the crown passes under every part of the laser line at every depth — the simulated
+    scan's joint coverage x_s × α is (nearly) full, not only its spans — and the command
+    says how long the path takes."""
     ap = argparse.ArgumentParser()
     add_plan_arguments(ap)
     args = ap.parse_args(["--sphere-radius", "0.0099969", "--translation", "0.002", "-0.001",
@@ -104,19 +108,21 @@ def test_default_path_puts_the_crown_under_the_whole_line(tmp_path, capsys):
     assert cmd_plan_path(args) == 0
     text = capsys.readouterr().out
     assert "verdict: OK" in text, text
-    m = re.search(r"calibration path: (\d+) x (\d+) arcs, .*, ([\d.]+) s at the programmed feeds", text)
+    m = re.search(r"calibration path: (\d+) x (\d+) arcs \+ (\d+) x (\d+) sweeps along the line "
+                  r"[^,]*, .*, ([\d.]+) s at the programmed feeds", text)
     assert m, text
-    nx, nz, duration = int(m.group(1)), int(m.group(2)), float(m.group(3))
-    assert nx >= 10 and nz >= 5
+    nx, nz, nb, nl, duration = (*(int(m.group(i)) for i in range(1, 5)), float(m.group(5)))
+    assert (nx, nz, nb, nl) == (5, 5, 5, 5)
     wp = load_waypoints(tmp_path / "plan" / "calibration_path.csv")
     assert duration == pytest.approx(wp.duration, abs=0.05) and duration > 60.0
     occ = {k: int(v) for k, v in re.findall(r"(x_s × α|d_SZ × α|x_s × β) (\d+) %", text)}
     # x_s × α on its finer 20 x 20 grid, the other pairs on 10 x 10
     assert occ["x_s × α"] >= 85 and min(occ.values()) >= 85, text
-    # geometry: the offsets put the crown under the line at most 1/5 of the line apart (10:
-    # 3.1 mm of 15; 7: 4.6 mm, x_s × α 70 % of 20 x 20; 5: 7.0 mm, 45 %),
-    # and the depth layers step through the range at most 1/4 of it apart
-    p = plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS).parameters
+    # geometry: the paper's 10 offsets put the crown under the line at most 1/5 of the line
+    # apart (3.1 mm of 15; 7: 4.6 mm, x_s × α 70 % of 20 x 20; 5: 7.0 mm, 45 %, which the
+    # default's sweeps along the line make up for), and the depth layers step through the
+    # range at most 1/4 of it apart
+    p = plan_calibration_path(R, (0.0, 0.0, 0.0), GUESS, n_x=10, n_z=10).parameters
     fov = p["sensor"]["fov_width"]
     xo = np.linspace(-0.5 * p["x_span"], 0.5 * p["x_span"], p["n_x"])
     under = np.sort(np.concatenate([[-0.5 * fov], xo[np.abs(xo) <= 0.5 * fov], [0.5 * fov]]))

@@ -95,6 +95,7 @@ def test_crowns_too_far_apart_along_the_line_warn():
     assert rep.verdict == "warn" and rep.pairs["x_s×alpha"].occupied < 0.8, rep.format()
     (why,) = [r for r in rep.reasons if r.startswith("x_s × α")]
     assert "more offsets along the line" in why and "400 bins" in why, why
+    assert "--lengthwise" in why, why
     dense = _x_alpha((10, 5))
     assert dense.pairs["x_s×alpha"].occupied >= 0.8, dense.format()
     assert not any(r.startswith("x_s × α") for r in dense.reasons), dense.format()
