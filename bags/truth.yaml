@@ -25,7 +25,8 @@ bags: [calibration, big_sphere_pos1, pin_gauge_pos1, step_gauge_pos1, big_sphere
   step_gauge_pos2, plate_flat, plate_tilt_y, plate_tilt_x]
 scenarios:
 - scenario: calibration
-  description: calibration sphere r=9.9969 mm at the workpiece origin, 10x5 arc sweeps
+  description: calibration sphere r=9.9969 mm at the workpiece origin, 5x5 arc sweeps + 5x5 lengthwise
+    sweeps
   seed: 20230
   hand_eye:
     frame: tool_T_lds (P_tool = t + Rx(a) Ry(b) Rz(c) P_lds)
@@ -73,11 +74,11 @@ scenarios:
     nominal: {radius_m: 0.0099969}
   path:
     name: calibration
-    duration_s: 20.7103170417003
+    duration_s: 21.0112955635516
     n_sweeps: 50
-    n_segments: 201
+    n_segments: 202
     kind: calibration
-    n_x: 10
+    n_x: 5
     n_z: 5
     x_span_m: 0.026
     y_span_m: 0.02
@@ -88,17 +89,20 @@ scenarios:
     unidirectional: false
     sweep_direction: [0.0, 1.0, 0.0]
     laser_line_direction: [1.0, 0.0, 0.0]
-  counts: {profiles: 3115, rays: 398720, hits: 228277, in_range: 206590, dropped_incidence: 24132, spikes: 13,
-    spikes_out_of_range: 0, points: 182344}
+    lengthwise: [5, 5]
+    lengthwise_beta_rad: 0.6
+    lengthwise_reach_m: 0.0085
+  counts: {profiles: 2976, rays: 380928, hits: 247352, in_range: 227069, dropped_incidence: 20080, spikes: 16,
+    spikes_out_of_range: 0, points: 206893}
   start_ns: 1700000000199640125
   feature_ranges:
-    x_s_m: [-0.00824617951000997, 0.00824745705442864]
-    dsz_m: [0.0728072324685219, 0.08799996313237]
-    alpha_rad: [-1.2978777268924, 1.30098088190989]
-    beta_rad: [-1.2938196011557, 1.2824651605763]
+    x_s_m: [-0.00824816011632118, 0.00824826791364112]
+    dsz_m: [0.072789914233848, 0.087999795083031]
+    alpha_rad: [-1.29968560393869, 1.29460241837862]
+    beta_rad: [-1.29480512221422, 1.27672663416769]
   bag: calibration
   storage: sqlite3
-  bag_bytes: 6988885
+  bag_bytes: 6743125
 - scenario: big_sphere_pos1
   description: big sphere r=12.7075 mm, turntable position 1
   seed: 2023001

@@ -179,7 +179,8 @@ def main() -> int:
                     help="skip the plates, tilted step gauges and the cylinder")
     ap.add_argument("--layers", type=int, nargs=2, metavar=("NX", "NZ"),
                     help="the calibration path: offsets along the line x depth layers "
-                         "(default 5 5; the bundled calibration bag has 10 5, iabc plan-path plans 10 10)")
+                         "(default 5 5; iabc plan-path and the bundled calibration bag have 5 5 and then 5 x 5 "
+                         "sweeps along the line, --lengthwise 5 5)")
     ap.add_argument("--lengthwise", type=int, nargs=2, default=[0, 0], metavar=("NB", "NZ"),
                     help="add straight sweeps along the laser line after the arcs: NB out-of-plane "
                          "angles x NZ depths (default 0 0 = none; iabc plan-path plans 5 5)")

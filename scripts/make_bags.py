@@ -4,7 +4,7 @@
     .venv/bin/python scripts/make_bags.py            # writes bags/ (replacing what is there)
     .venv/bin/python scripts/make_bags.py --out DIR  # somewhere else
 
-Writes bags/calibration (sqlite3, 10 × 5 arcs), six verification bags and three flat plates
+Writes bags/calibration (sqlite3, 5 × 5 arcs + 5 × 5 sweeps along the laser line), six verification bags and three flat plates
 (mcap) and bags/truth.yaml via ``iabc_ros.sim.scenarios.write_simulation(...)`` of
 ``bundled_scenarios(SEED)`` and ``iabc_ros.sim.freeform.bundled_plate_scenarios(SEED)``,
 then the demo manifest bags/demo.yaml (the plates' true planes copied from the

@@ -32,14 +32,15 @@ from ``crown_depths[0]`` to ``crown_depths[1]`` (default +7.0 … -6.0 mm): the 
 30 mm Z extent includes heights where the sphere is outside the 16 mm measuring range,
 which give no points. Serpentine order, or ``unidirectional=True`` (every sweep in the
 same direction, returning lifted in between). The defaults: 5 × 5 arcs over 26 mm,
-recording only while the laser plane is within 8.5 mm of the sphere centre; the bundled
-bag takes 10 × 5 of them (``BUNDLED_CALIBRATION_LAYERS`` in :mod:`iabc_ros.sim.scenarios`:
-with 5 or 7 offsets the crowns pass under the laser line 6.5 / 4.3 mm apart, and the
-coverage check's x_s × α occupancy is 45 / 70 % of its 20 × 20 bins); the paper's path is
-``n_x=10, n_z=10, x_span=30, record_half_width=None``. ``lengthwise=(n_beta, n_depth)``
-then adds straight sweeps along the laser line (:func:`lengthwise_sweeps`; ``iabc
-plan-path`` plans 5 × 5 of them after 5 × 5 arcs): each pixel sees the sphere at every
-in-plane angle α, head-on included, which the arcs show it only where a crown passes.
+recording only while the laser plane is within 8.5 mm of the sphere centre (with 5, 7
+or 10 offsets the crowns pass under the laser line 6.5 / 4.3 / 2.9 mm apart, and the
+coverage check's x_s × α occupancy is 45 / 70 / 89 % of its 20 × 20 bins); the paper's
+path is ``n_x=10, n_z=10, x_span=30, record_half_width=None``. ``lengthwise=(n_beta,
+n_depth)`` then adds straight sweeps along the laser line (:func:`lengthwise_sweeps`;
+``iabc plan-path`` and the bundled bag, ``BUNDLED_CALIBRATION_LENGTHWISE`` in
+:mod:`iabc_ros.sim.scenarios`, have 5 × 5 of them after 5 × 5 arcs): each pixel sees the
+sphere at every in-plane angle α, head-on included, which the arcs show it only where a
+crown passes.
 
 Verification scans use :func:`straight_sweeps`: serpentine straight sweeps through given
 target points.
@@ -276,7 +277,8 @@ def calibration_path(sphere_center: ArrayLike = (0.0, 0.0, 0.0),
     """Calibration path of paper Fig. 7 (see module docstring). Positions are planned for
     the sensor frame origin (range centre) using ``hand_eye_guess``; returns p_T(t).
 
-    The defaults: 5 × 5 arcs over 26 mm × 20 mm, radius 12.5 mm (the bundled bag: 10 × 5);
+    The defaults: 5 × 5 arcs over 26 mm × 20 mm, radius 12.5 mm (the bundled bag adds
+    ``lengthwise=(5, 5)``);
     the paper's path is ``n_x=10, n_z=10, x_span=30, record_half_width=None``.
 
     ``record_half_width`` (mm; None = the whole arc) triggers the sensor only while the

@@ -11,11 +11,13 @@ Calibration (:func:`calibration_scenario`): the sphere scan of paper Fig. 7 on
 hand-eye. The defaults: 5 × 5 arcs over 26 mm, recording only while the laser plane is
 within 8.5 mm of the sphere centre, with 128 pixels, 200 Hz profiles, 500 Hz encoders,
 20 mm/s (≈ 247 k valid points, ≈ 10.5 MB of sqlite3). The bundled bag
-(:func:`bundled_scenarios`) drives ``BUNDLED_CALIBRATION_LAYERS`` = 10 × 5 arcs at
-``BUNDLED_CALIBRATION_SPEED`` = 60 mm/s, a profile every 0.3 mm (≈ 182 k valid points,
-≈ 7.0 MB, under the repository's 8 MiB per-file limit): ten offsets along the laser
-line put the sphere's crown under it every 2.9 mm, which the joint coverage check
-(x_s × α on 20 × 20 bins) asks for (7 offsets leave 33 % of its bins thin, 5 offsets 57 %). The paper's path is
+(:func:`bundled_scenarios`) drives ``iabc plan-path``'s default path:
+``BUNDLED_CALIBRATION_LAYERS`` = 5 × 5 arcs, then ``BUNDLED_CALIBRATION_LENGTHWISE`` =
+5 × 5 sweeps along the laser line, at ``BUNDLED_CALIBRATION_SPEED`` = 60 mm/s, a profile
+every 0.3 mm (≈ 207 k valid points, ≈ 6.7 MB, under the repository's 8 MiB per-file
+limit). The sweeps along the line show every pixel head-on, which the joint coverage
+check (x_s × α on 20 × 20 bins) asks for; 5 × 5 arcs alone leave 55 % of its bins thin
+(docs/NO_HARM.md). The paper's path is
 ``n_x=10, n_z=10, x_span=30, record_half_width=None``.
 
 Verification (:func:`verification_scenarios`): an "integrated artifact" plate on a
@@ -80,6 +82,7 @@ __all__ = [
     "artifacts_from_truth",
     "BUNDLED_CALIBRATION_SPEED",
     "BUNDLED_CALIBRATION_LAYERS",
+    "BUNDLED_CALIBRATION_LENGTHWISE",
 ]
 
 
@@ -258,11 +261,14 @@ def verification_scenarios(seed: int = 0, *, hand_eye: HandEye | None = None,
 #: unchanged, a third of the profiles of 20 mm/s: the bag stays under the 8 MiB file limit)
 BUNDLED_CALIBRATION_SPEED = 60.0
 
-#: (offsets along the laser line, depth layers) of the bundled calibration scan: 10 × 5,
-#: the offsets of ``iabc plan-path``'s default (the crown under the line every 2.9 mm;
-#: x_s × α 89 % of the coverage check's 20 × 20 bins, against 70 % for 7 × 5 and 45 % for
-#: 5 × 5, docs/NO_HARM.md; bags/calibration ≈ 7 MB of sqlite3)
-BUNDLED_CALIBRATION_LAYERS: tuple[int, int] = (10, 5)
+#: (offsets along the laser line, depth layers) of the bundled calibration scan's arcs:
+#: 5 × 5, as ``iabc plan-path`` plans them by default (docs/NO_HARM.md)
+BUNDLED_CALIBRATION_LAYERS: tuple[int, int] = (5, 5)
+
+#: (out-of-plane angles, depths) of the bundled calibration scan's sweeps along the laser
+#: line after the arcs: 5 × 5, ``iabc plan-path``'s default (each sweep's crown passes every
+#: pixel, so the line is seen head-on at every x_s; bags/calibration ≈ 6.7 MB of sqlite3)
+BUNDLED_CALIBRATION_LENGTHWISE: tuple[int, int] = (5, 5)
 
 
 def bundled_scenarios(seed: int = 0, **kw: Any) -> list[Scenario]:
@@ -270,10 +276,11 @@ def bundled_scenarios(seed: int = 0, **kw: Any) -> list[Scenario]:
     adds the free-form plates, :func:`iabc_ros.sim.freeform.bundled_plate_scenarios`).
 
     The calibration scan is :func:`calibration_scenario` with ``BUNDLED_CALIBRATION_LAYERS``
-    at ``BUNDLED_CALIBRATION_SPEED`` (unless ``kw`` sets ``speed``, which then applies to
+    arcs and ``BUNDLED_CALIBRATION_LENGTHWISE`` sweeps along the line at ``BUNDLED_CALIBRATION_SPEED`` (unless ``kw`` sets ``speed``, which then applies to
     every scan); the verification scans sweep at the default 20 mm/s.
     """
     cal = calibration_scenario(seed, **{"n_layers": BUNDLED_CALIBRATION_LAYERS,
+                                        "lengthwise": BUNDLED_CALIBRATION_LENGTHWISE,
                                         "speed": BUNDLED_CALIBRATION_SPEED, **kw})
     return [cal] + verification_scenarios(seed, **kw)
 

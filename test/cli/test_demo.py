@@ -35,7 +35,7 @@ def demo_table(tmp_path_factory):
 def test_calibration_sphere_rmse_at_most_040_of_traditional(demo_table):
     c = demo_table["calibration"]
     assert c["rmse_iabc_mm"] <= 0.4 * c["rmse_traditional_mm"], c
-    # the bundled path (10 x 5) passes the coverage check the calibration runs on its points
+    # the bundled path (5 x 5 arcs + 5 x 5 sweeps along the line) passes the coverage check the calibration runs on its points
     assert c["coverage"]["verdict"] == "ok" and c["coverage"]["reasons"] == [], c["coverage"]
 
 

@@ -212,7 +212,7 @@ BUNDLED = ROOT / "bags" / "calibration"
 
 @pytest.mark.skipif(not (BUNDLED / "metadata.yaml").exists(), reason="bags/ not generated")
 def test_bundled_calibration_bag_capture(procs, tmp_path):
-    """The bundled sphere scan (3115 profiles, 182 k points, 10 k encoder samples) played
+    """The bundled sphere scan (2976 profiles, 207 k points, 10 k encoder samples) played
     as fast as the node takes it: the capture holds exactly the bag's data (saved and
     read back), and synchronises like the offline path."""
     from iabc_ros.io.bag import read_cell_bag

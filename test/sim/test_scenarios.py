@@ -287,8 +287,8 @@ def test_verification_scenarios_are_named_and_see_their_artifact(verif_clean):
 
 
 def test_bundled_scenarios_layering_and_plates():
-    """What scripts/make_bags.py writes: the calibration scan on 10 × 5 arcs (the crown under
-    the line every 2.9 mm), six verification scans, three flat plates (untilted, 0.6 rad
+    """What scripts/make_bags.py writes: the calibration scan on 5 × 5 arcs and 5 × 5 sweeps
+    along the laser line (``iabc plan-path``'s default path), six verification scans, three flat plates (untilted, 0.6 rad
     about the sensor's Y and X axes), all with distinct seeds."""
     from iabc_ros.sim.freeform import BUNDLED_PLATES, bundled_plate_scenarios
     from iabc_ros.sim.scenarios import bundled_scenarios
@@ -298,7 +298,8 @@ def test_bundled_scenarios_layering_and_plates():
     names = [s.name for s in scen]
     assert names[0] == "calibration" and len(set(names)) == len(names) == 10
     cal = scen[0]
-    assert (cal.path.meta["n_x"], cal.path.meta["n_z"]) == (10, 5) and cal.path.n_sweeps == 50
+    assert (cal.path.meta["n_x"], cal.path.meta["n_z"]) == (5, 5)
+    assert tuple(cal.path.meta["lengthwise"]) == (5, 5) and cal.path.n_sweeps == 25 + 25
     assert cal.storage == "sqlite3"
     assert {s.storage for s in scen[1:]} == {"mcap"}
     assert len({s.config.seed for s in scen}) == len(scen)
