@@ -150,6 +150,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
                    "rmse_heldout": {"traditional_m": _si(res.rmse_heldout_traditional),
                                     "final_m": _si(res.rmse_heldout_final)},
                    "expected_uncertainty": _expected(res),
+                   "region_holdout": _region(res),
                    "time_offset": {"estimated": bool(res.time_offset_estimated),
                                    "requested": bool(settings.estimate_time_offset),
                                    "initial_s": float(settings.time_offset_s),
@@ -182,10 +183,19 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "rmse_heldout_traditional_m": _si(res.rmse_heldout_traditional),
         "rmse_heldout_final_m": _si(res.rmse_heldout_final),
         "expected_uncertainty_m": _expected(res),
+        "region_holdout": _region(res),
         "support": (None if cal.support is None else
                     {**cal.support.describe(), "policy": settings.support_policy}),
     }
     return CalibrationOutcome(cal, res, summary)
+
+
+def _region(res) -> dict:
+    """Kernel 2's region holdout: its rule ('decide' / 'veto', '' when off) and the scan's
+    x_s × α occupancy the rule was chosen from (None when the rule was set)."""
+    occ = getattr(res, "x_alpha_occupancy", None)
+    return {"rule": getattr(res, "region_rule", ""),
+            "x_alpha_occupancy": None if occ is None else float(occ)}
 
 
 def _si(mm: float | None) -> float | None:

@@ -129,10 +129,44 @@ def region_groups(X: np.ndarray, n_regions: int = 3) -> np.ndarray:
     return np.searchsorted(q, v).astype(np.int64)
 
 
+#: the region holdout's rules (:func:`region_winner`)
+REGION_RULES = ("decide", "veto")
+
+
+def region_winner(rows: list[dict], rule: str = "decide", tolerance: float = 0.35,
+                  veto: float = 0.2) -> dict | None:
+    """The winner among leaderboard ``rows`` (best CV first, each with ``mean_rmse`` and
+    ``region_rmse``) under the region holdout's ``rule``; None when no row qualifies.
+
+    Only rows whose CV score is within ``tolerance`` of the best one's and whose region
+    score is finite can win. ``'decide'``: the lowest region score wins. ``'veto'``: rows
+    whose region score is more than ``veto`` above the lowest are out, and the best CV score
+    among the others wins: the region holdout catches a model that extrapolates badly
+    along the line, and no longer decides between models it scores alike (docs/NO_HARM.md,
+    "The region holdout's rule").
+    """
+    if rule not in REGION_RULES:
+        raise ValueError(f"region rule must be one of {REGION_RULES}, got {rule!r}")
+    rows = [r for r in rows if math.isfinite(r["mean_rmse"])]
+    if not rows:
+        return None
+    best_cv = min(r["mean_rmse"] for r in rows)
+    ok = [r for r in rows if r["mean_rmse"] <= (1.0 + tolerance) * best_cv
+          and math.isfinite(r.get("region_rmse", math.inf))]
+    if not ok:
+        return None
+    best_region = min(r["region_rmse"] for r in ok)
+    if rule == "decide":
+        return min(ok, key=lambda r: r["region_rmse"])
+    return min((r for r in ok if r["region_rmse"] <= (1.0 + veto) * best_region),
+               key=lambda r: r["mean_rmse"])
+
+
 def _region_choice(leaderboard: list[dict], cands, X, Y, scorer, cv_folds: int, seed: int,
-                   top: int, tolerance: float, threads, check_cancel) -> None:
+                   top: int, tolerance: float, threads, check_cancel, rule: str = "decide",
+                   veto: float = 0.2) -> None:
     """Score the best ``top`` rows on the region holdout (``region_rmse``, mm) and move the
-    winner under :func:`run_automl`'s rule to the front (in place)."""
+    winner under ``rule`` (:func:`region_winner`) to the front (in place)."""
     rows = [r for r in leaderboard if math.isfinite(r["mean_rmse"])][:max(top, 0)]
     # only those that can win (within the tolerance of the CV's best) are scored
     rows = [r for r in rows if r["mean_rmse"] <= (1.0 + tolerance) * rows[0]["mean_rmse"]] if rows else []
@@ -160,16 +194,15 @@ def _region_choice(leaderboard: list[dict], cands, X, Y, scorer, cv_folds: int, 
                 scores.append(math.inf)
         row["region_rmse"] = float(np.mean(scores)) if all(map(math.isfinite, scores)) else math.inf
         row["region_fold_rmse"] = scores
-    best_cv = rows[0]["mean_rmse"]
-    ok = [r for r in rows if r["mean_rmse"] <= (1.0 + tolerance) * best_cv
-          and math.isfinite(r["region_rmse"])]
-    if not ok:
+    win = region_winner(rows, rule, tolerance, veto)
+    if win is None:
         return
-    win = min(ok, key=lambda r: r["region_rmse"])
     if win is not leaderboard[0]:
         win["region_choice"] = True
+        how = "chosen by the region holdout" if rule == "decide" else (
+            "the CV's best the region holdout did not veto")
         win["note"] = ((win["note"] + "; ") if win.get("note") else "") + (
-            f"chosen by the region holdout ({win['region_rmse'] * 1e3:.2f} um against "
+            f"{how} ({win['region_rmse'] * 1e3:.2f} um against "
             f"{leaderboard[0]['region_rmse'] * 1e3:.2f} um for the CV's best)")
         leaderboard.remove(win)
         leaderboard.insert(0, win)
@@ -216,6 +249,8 @@ class AutoMLResult:
     finalists: list = field(default_factory=list)
     #: seconds of the region holdout (0 when off)
     region_time_s: float = 0.0
+    #: the region holdout's rule (:func:`region_winner`; '' when off)
+    region_rule: str = ""
 
     @property
     def best(self) -> dict:
@@ -330,7 +365,8 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
                halving_min_points: "int | None" = None,
                halving_final: "int | None" = None,
                halving_final_cv: "bool | None" = None, region_top: int = 0,
-               region_tolerance: float = 0.35) -> AutoMLResult:
+               region_tolerance: float = 0.35, region_rule: str = "decide",
+               region_veto: float = 0.2) -> AutoMLResult:
     """Run the Kernel-2 competition and refit the winner on all data.
 
     Args:
@@ -389,6 +425,11 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
             that only looks good on the sphere because it uses one feature as a stand-in
             for another fails there. 0 (the default of this function) = off, the CV alone
             decides; IABC turns it on (``iabc.IabcConfig.region_top``, 3).
+        region_rule, region_veto: ``'decide'`` (above) or ``'veto'``: among those within
+            the tolerance, candidates whose region score is more than ``region_veto`` (20 %)
+            above the lowest are out and the best CV score of the others wins
+            (:func:`region_winner`). IABC chooses the rule from the scan's x_s × α coverage
+            (``iabc.IabcConfig.region_rule``).
     Returns:
         AutoMLResult (``search``, ``rounds``: per round points, candidates, seconds).
         With halving the leaderboard holds every candidate: the finalists first (scored on
@@ -398,6 +439,8 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         Cancelled, CalibrationError (too few points, every candidate failed), ValueError.
     """
     t_start = time.perf_counter()
+    if region_rule not in REGION_RULES:
+        raise ValueError(f"region_rule must be one of {REGION_RULES}, got {region_rule!r}")
     X, Y = _check_inputs(X, Y)
     cands = get_preset(preset)
     n = X.shape[0]
@@ -591,7 +634,8 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
         check_cancel()
         t_reg = time.perf_counter()
         _region_choice(leaderboard, cands, X, Y, scorer, cv_folds, seed, int(region_top),
-                       float(region_tolerance), threads, check_cancel)
+                       float(region_tolerance), threads, check_cancel, region_rule,
+                       float(region_veto))
         region_s = time.perf_counter() - t_reg
         if leaderboard[0].get("region_choice") and leaderboard[0]["name"] not in finalist_names[:1]:
             # what later IABC iterations carry: the winner first
@@ -633,7 +677,8 @@ def run_automl(X, Y, scorer: Callable[[np.ndarray, np.ndarray], float], *,
     return AutoMLResult(best_estimator=best_est, best_name=best_name, leaderboard=leaderboard,
                         total_time_s=time.perf_counter() - t_start, n_points=n,
                         cv_folds=cv_folds, seed=seed, warnings=dict(all_warn), search=search,
-                        rounds=rounds, finalists=finalist_names, region_time_s=region_s)
+                        rounds=rounds, finalists=finalist_names, region_time_s=region_s,
+                        region_rule=region_rule if region_top else "")
 
 
 def _fit_counting_warnings(est, X, Y, threads) -> tuple[Exception | None, Counter]:

@@ -63,7 +63,7 @@ from .features import feature_ranges, sphere_features_targets
 from .fitting import fit_sphere
 from .kernel1 import Kernel1Result, solve_hand_eye
 from .robust import trim_targets
-from .support import FeatureSupport
+from .support import PAIR_MIN_COUNT, PAIR_MIN_OCCUPIED, FeatureSupport, x_alpha_occupancy
 
 __all__ = ["IabcConfig", "IterationRecord", "IabcResult", "run_iabc", "make_sphere_scorer"]
 
@@ -119,8 +119,18 @@ class IabcConfig:
             spikes, multiple reflections, dust); None = keep all. Counted per iteration.
         region_top: Kernel 2's region holdout (``automl.run_automl``): the best this many
             candidates of the CV are also scored on thirds of x_s they were not trained on,
-            and among those within 35 % of the best CV score the lowest region score wins;
-            0 = the CV alone.
+            and among those within 35 % of the best CV score the lowest region score wins
+            (``region_rule`` 'decide') or the best CV score of those it does not veto
+            ('veto'); 0 = the CV alone.
+        region_rule: 'auto' (default), 'decide' or 'veto' (``automl.region_winner``).
+            'auto' reads the scan's joint x_s × α coverage (the bins of ``iabc coverage``,
+            :func:`iabc_ros.calibration.support.x_alpha_occupancy`, on Kernel 2's first
+            features): below ``region_cover`` (80 %, the check's bar) the path has left
+            parts of the line unseen at some in-plane angles and compensation will
+            extrapolate there, so the region holdout, which scores exactly that, decides;
+            at or above it the region holdout only vetoes (docs/NO_HARM.md, "The region
+            holdout's rule").
+        region_cover: the x_s × α occupancy at which 'auto' turns to 'veto'.
         holdout_fraction: this fraction of the CV groups (profile blocks; points with
             random folds) is never trained on: the stop rule compares the sphere RMSE of these
             held-out points between iterations, and it is reported beside the RMSE of all
@@ -159,6 +169,8 @@ class IabcConfig:
     cv_block_profiles: int = 50
     trim_sigma: float | None = 6.0
     region_top: int = 3
+    region_rule: str = "auto"
+    region_cover: float = PAIR_MIN_OCCUPIED
     holdout_fraction: float = 0.15
     fit_threads: int | None = 1
     support_bins: int = 12
@@ -235,6 +247,8 @@ class IabcResult:
         support: the best model's feature support (None without model).
         rmse_heldout_traditional, rmse_heldout_final: sphere RMSE (mm) of the held-out points
             (``IabcConfig.holdout_fraction``) at iteration 0 and at the best (None when off).
+        region_rule: the region holdout's rule Kernel 2 ran with ('' when off);
+            x_alpha_occupancy: the scan's x_s × α occupancy 'auto' read (None otherwise).
     """
 
     hand_eye: HandEye
@@ -261,6 +275,8 @@ class IabcResult:
     rmse_heldout_traditional: float | None = None
     rmse_heldout_final: float | None = None
     cv_groups: str = "blocks"
+    region_rule: str = ""
+    x_alpha_occupancy: float | None = None
 
     @property
     def traditional_hand_eye(self) -> HandEye:
@@ -367,6 +383,9 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
     if p.ndim != 2 or p.shape != (n_in, 3) or z_s.shape[0] != n_in:
         raise CalibrationError("IABC: x_s, z_s and tool_position (N, 3) disagree in shape")
     _check_cancel(cancel)
+    if cfg.region_rule not in ("auto", "decide", "veto"):
+        raise CalibrationError(
+            f"IABC: region_rule must be 'auto', 'decide' or 'veto', got {cfg.region_rule!r}")
     report("subsample", 0.0, f"{n_in} points")
     groups = _cv_groups(cfg, n_in, profile_index)
     idx = None
@@ -378,6 +397,11 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
     held = _holdout(cfg, n, groups)   # (n,) bool: never trained on (None = off)
     takes_groups = _accepts(automl, "groups")
     region_kw = {"region_top": int(cfg.region_top)} if cfg.region_top and _accepts(automl, "region_top") else {}
+    # a Kernel-2 callable without ``region_rule`` runs its own rule
+    pass_rule = bool(region_kw) and _accepts(automl, "region_rule")
+    if pass_rule and cfg.region_rule != "auto":
+        region_kw["region_rule"] = cfg.region_rule
+    x_alpha_occ = None
     k1_opts = dict(radius=cfg.radius, center=cfg.center, residual=cfg.residual, loss=cfg.loss,
                    method=cfg.method, seed=cfg.seed)
 
@@ -450,6 +474,8 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
             valid, n_trimmed = valid[tr.keep], tr.n_trimmed
             times["trim_s"] = time.perf_counter() - t0 - times["features_s"]
         Xv, Yv = fs.X[valid], fs.Y[valid]
+        if pass_rule and "region_rule" not in region_kw:
+            region_kw["region_rule"], x_alpha_occ = _region_rule(cfg, fs.X[fs.valid], n, n_in)
         scorer = make_sphere_scorer(x_s[valid], z_s[valid], p[valid], he_prev, cfg.radius)
         group_kw = {"groups": groups[valid]} if groups is not None and takes_groups else {}
 
@@ -555,7 +581,19 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
         time_offset_s=float(best["dt"]), time_offset_std_s=_dt_std(best["k1"]),
         time_offset_estimated=dt_solver is not None, time_offset_warning=dt_warning,
         support=best.get("support"), rmse_heldout_traditional=held0, cv_groups=cfg.cv_groups,
-        rmse_heldout_final=best["held"])
+        rmse_heldout_final=best["held"],
+        region_rule=region_kw.get("region_rule", "decide" if region_kw else ""),
+        x_alpha_occupancy=x_alpha_occ)
+
+
+def _region_rule(cfg: IabcConfig, X: np.ndarray, n_used: int, n_in: int) -> tuple[str, float]:
+    """('decide' | 'veto', the x_s × α occupancy) for ``region_rule='auto'``, from the
+    features ``X`` of the ``n_used`` points Kernel 2 draws from the scan's ``n_in``: a bin's
+    count bar is scaled by that fraction, so the occupancy is the coverage check's on the
+    whole scan."""
+    min_count = max(1, int(round(PAIR_MIN_COUNT * n_used / max(n_in, 1))))
+    occ = x_alpha_occupancy(X, min_count)
+    return ("veto" if occ >= float(cfg.region_cover) else "decide"), occ
 
 
 def _later_candidates_mode(cfg: IabcConfig) -> str:

@@ -59,7 +59,9 @@ from ..core.jit import AVAILABLE as _JIT
 from ..core.jit import JIT_OPTIONS, njit
 
 __all__ = ["SUPPORT_BOX", "SUPPORT_POLICIES", "DEFAULT_SUPPORT_POLICY", "PROFILE_MIN_FRACTION",
-           "FeatureSupport", "profile_vote", "support_keep", "support_stats", "SupportStats"]
+           "FeatureSupport", "profile_vote", "support_keep", "support_stats", "SupportStats",
+           "pair_occupancy", "x_alpha_occupancy", "X_ALPHA_BINS", "X_ALPHA_HALF_WIDTH",
+           "X_ALPHA_ANGLE_EXTENT", "PAIR_MIN_COUNT", "PAIR_MIN_OCCUPIED"]
 
 #: fixed box (min, max) of x_s, d_SZ (mm), α, β (rad): the LJ-V7060's features, widened to
 #: the fan at the far end of the range (x_s ±8.25 mm, d_SZ 72..88 mm)
@@ -68,6 +70,38 @@ SUPPORT_POLICIES = ("profile", "point", "none")
 DEFAULT_SUPPORT_POLICY = "profile"
 #: a profile keeps the model when at least this fraction of its points is supported
 PROFILE_MIN_FRACTION = 0.5
+
+
+#: the joint x_s × α occupancy that ``iabc coverage`` checks (:mod:`iabc_ros.quality.coverage`)
+#: and that Kernel 2's region rule reads (:mod:`iabc_ros.calibration.iabc`): bins per axis
+#: (0.75 mm × 0.07 rad), x_s within ±7.5 mm, α within ±0.7 rad, a bin occupied with at least
+#: ``PAIR_MIN_COUNT`` points, the pair covered with ``PAIR_MIN_OCCUPIED`` of its bins occupied
+X_ALPHA_BINS = 20
+X_ALPHA_HALF_WIDTH = 7.5
+X_ALPHA_ANGLE_EXTENT = 0.7
+PAIR_MIN_COUNT = 20
+PAIR_MIN_OCCUPIED = 0.8
+
+
+def pair_occupancy(u: np.ndarray, v: np.ndarray, edges_u: np.ndarray, edges_v: np.ndarray,
+                   min_count: int) -> tuple[np.ndarray, float]:
+    """Joint occupancy of two features: ((len(edges_u) − 1, len(edges_v) − 1) counts, the
+    fraction of bins holding at least ``min_count`` points). Points outside the edges are
+    not counted."""
+    H = np.histogram2d(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64),
+                       bins=(edges_u, edges_v))[0]
+    return H, float((H >= min_count).mean())
+
+
+def x_alpha_occupancy(X: np.ndarray, min_count: int = PAIR_MIN_COUNT) -> float:
+    """Fraction of the x_s × α bins (``X_ALPHA_*``) that features ``X`` (N, 4: x_s mm, d_SZ
+    mm, α, β rad) occupy: where on the laser line the sphere was seen at which in-plane
+    angle. Arcs across the line show α ≈ 0 only where the sphere's crown passes (5 × 5 arcs:
+    ~45 %); sweeps along the line show it at every pixel (~90 %)."""
+    X = np.asarray(X, dtype=np.float64)
+    eu = np.linspace(-X_ALPHA_HALF_WIDTH, X_ALPHA_HALF_WIDTH, X_ALPHA_BINS + 1)
+    ev = np.linspace(-X_ALPHA_ANGLE_EXTENT, X_ALPHA_ANGLE_EXTENT, X_ALPHA_BINS + 1)
+    return pair_occupancy(X[:, 0], X[:, 2], eu, ev, min_count)[1]
 
 
 @dataclass

@@ -89,6 +89,13 @@ def _print_calibration_summary(outcome, path: Path) -> None:
               f"spread over the CV folds ({e['folds']}) +-{e['spread_m'] * 1e6:.2f} um)"
               + (f"; {e['region_rmse_m'] * 1e6:.2f} um where the line's thirds are extrapolated"
                  if e.get("region_rmse_m") else ""))
+    rh = s.get("region_holdout") or {}
+    if rh.get("rule"):
+        occ = rh.get("x_alpha_occupancy")
+        why = (f" (x_s x alpha {100 * occ:.0f} % of the coverage bins: "
+               + ("the region holdout decides among the CV's best" if rh["rule"] == "decide"
+                  else "it only vetoes models that extrapolate badly") + ")") if occ is not None else ""
+        print(f"  model choice: region holdout '{rh['rule']}'{why}")
     if s.get("support"):
         sp = s["support"]
         print(f"  model support: {100 * sp['occupied_fraction']:.0f} % of the {'x'.join(map(str, sp['bins']))} "

@@ -62,6 +62,8 @@ import numpy as np
 from ..calibration.features import (FEATURE_LABELS, FEATURE_NAMES, FEATURE_UNITS,
                                     sphere_features_targets)
 from ..calibration.kernel1 import solve_hand_eye
+from ..calibration.support import (PAIR_MIN_COUNT, PAIR_MIN_OCCUPIED, X_ALPHA_ANGLE_EXTENT,
+                                   X_ALPHA_BINS, X_ALPHA_HALF_WIDTH, pair_occupancy)
 from ..core.errors import CalibrationError
 from ..core.types import HandEye
 
@@ -81,15 +83,15 @@ __all__ = [
 class CoverageConfig:
     """Bins and thresholds of the coverage check (library units: mm, rad)."""
 
-    fov_half_width: float = 7.5
+    fov_half_width: float = X_ALPHA_HALF_WIDTH
     d_sz_range: tuple[float, float] = (72.0, 88.0)
     angle_range: float = 1.0
     bins_xd: tuple[int, int] = (10, 10)
     bins_ab: tuple[int, int] = (10, 10)
-    min_count: int = 20
-    min_occupied: float = 0.8
+    min_count: int = PAIR_MIN_COUNT
+    min_occupied: float = PAIR_MIN_OCCUPIED
     min_span_fraction: float = 0.8
-    angle_extent: float = 0.7
+    angle_extent: float = X_ALPHA_ANGLE_EXTENT
     min_points: int = 1000
     quantile: float = 0.005
     #: pairs of features whose joint occupancy is checked (angles over ±angle_extent)
@@ -97,7 +99,7 @@ class CoverageConfig:
     bins_pairs: int = 10
     #: bins per axis of the x_s × α pair: finer (0.75 mm × 0.07 rad), the gaps between the
     #: sphere's crowns along the line are what a plate seen head-on falls into
-    bins_x_alpha: int = 20
+    bins_x_alpha: int = X_ALPHA_BINS
 
     def to_dict(self) -> dict:
         return {f.name: ([list(x) if isinstance(x, tuple) else x for x in v]
@@ -386,9 +388,9 @@ def _joint_pairs(rep: CoverageReport, Xv: np.ndarray, cfg: CoverageConfig) -> li
     for a, b in cfg.joint_pairs:
         nb = _pair_bins(cfg, a, b)
         ea, eb = _edges(cfg, a, nb), _edges(cfg, b, nb)
-        H = np.histogram2d(Xv[:, col[a]], Xv[:, col[b]], bins=(ea, eb))[0]
+        H, frac = pair_occupancy(Xv[:, col[a]], Xv[:, col[b]], ea, eb, cfg.min_count)
         occ = H >= cfg.min_count
-        po = PairOccupancy((a, b), H, ea, eb, float(occ.mean()))
+        po = PairOccupancy((a, b), H, ea, eb, frac)
         rep.pairs[po.key] = po
         if po.occupied >= cfg.min_occupied:
             continue

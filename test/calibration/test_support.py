@@ -168,6 +168,10 @@ def test_a_stand_in_feature_model_wins_random_folds_but_loses_the_region_holdout
     # the CV score of the stand-in is the better one: only the region holdout sees it
     assert rows["poly_x"]["mean_rmse"] < rows["trees_alpha"]["mean_rmse"]
     assert "region holdout" in held.leaderboard[0]["note"]
+    # the rule after a path that covers the line: the region holdout only vetoes, and the
+    # stand-in is vetoed (its region score is more than twice the other's)
+    veto = run_automl(X, Y, scorer, preset=cands, cv_folds=3, region_top=2, region_rule="veto")
+    assert veto.best_name == "trees_alpha" and veto.region_rule == "veto"
 
 
 def test_region_groups_are_thirds_of_x_s():
