@@ -383,9 +383,11 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
     if p.ndim != 2 or p.shape != (n_in, 3) or z_s.shape[0] != n_in:
         raise CalibrationError("IABC: x_s, z_s and tool_position (N, 3) disagree in shape")
     _check_cancel(cancel)
-    if cfg.region_rule not in ("auto", "decide", "veto"):
+    from .automl import REGION_RULES
+
+    if cfg.region_rule not in ("auto", *REGION_RULES):
         raise CalibrationError(
-            f"IABC: region_rule must be 'auto', 'decide' or 'veto', got {cfg.region_rule!r}")
+            f"IABC: region_rule must be one of {('auto', *REGION_RULES)}, got {cfg.region_rule!r}")
     report("subsample", 0.0, f"{n_in} points")
     groups = _cv_groups(cfg, n_in, profile_index)
     idx = None

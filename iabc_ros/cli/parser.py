@@ -109,7 +109,7 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     parser.add_argument("--lengthwise", type=int, nargs=2, default=[0, 0], metavar=("NB", "NZ"),
                         help="after the arcs, straight sweeps along the laser line at NB "
                              "out-of-plane angles x NZ depths, as iabc plan-path plans them "
-                             "(default 0 0: none, the bundled bag's path)")
+                             "(default 0 0: none; the bundled bag and iabc plan-path have 5 5)")
     parser.add_argument("--paper-path", action="store_true",
                         help="the paper's calibration path: 10 x 10 arcs over 30 mm, whole arcs "
                              "recorded (use with --pixels 800 --profile-rate 500 for the real sensor)")

@@ -66,6 +66,7 @@ __all__ = [
     "laser_axes_in_workpiece",
     "calibration_path",
     "lengthwise_sweeps",
+    "lengthwise_counts",
     "straight_sweeps",
     "CALIBRATION_SPHERE_RADIUS",
 ]
@@ -264,6 +265,15 @@ def laser_axes_in_workpiece(hand_eye: HandEye) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
+def lengthwise_counts(lengthwise: tuple[int, int], error: type[Exception] = SimulationError
+                      ) -> tuple[int, int]:
+    """(n_beta, n_depth) of ``lengthwise`` as ints; ``error`` unless both are >= 1 or both 0."""
+    n_b, n_z = (int(v) for v in lengthwise)
+    if min(n_b, n_z) < 0 or (min(n_b, n_z) == 0 and max(n_b, n_z) > 0):
+        raise error(f"lengthwise sweeps need both counts >= 1, or 0 0 for none; got {n_b} {n_z}")
+    return n_b, n_z
+
+
 def calibration_path(sphere_center: ArrayLike = (0.0, 0.0, 0.0),
                      sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
                      hand_eye_guess: HandEye | None = None, *, n_x: int = 5, n_z: int = 5,
@@ -298,10 +308,7 @@ def calibration_path(sphere_center: ArrayLike = (0.0, 0.0, 0.0),
     its β. (0, 0) = none, the paper's path."""
     if n_x < 1 or n_z < 1:
         raise SimulationError("calibration path needs n_x, n_z >= 1")
-    n_lb, n_lz = (int(v_) for v_ in lengthwise)
-    if min(n_lb, n_lz) < 0 or (min(n_lb, n_lz) == 0 and max(n_lb, n_lz) > 0):
-        raise SimulationError(f"lengthwise sweeps take NB NZ (both >= 1, or 0 0 for none), "
-                              f"got {n_lb} {n_lz}")
+    n_lb, n_lz = lengthwise_counts(lengthwise)
     he = hand_eye_guess if hand_eye_guess is not None else nominal_hand_eye(default_hand_eye())
     c = _vec3(sphere_center)
     u, v = laser_axes_in_workpiece(he)

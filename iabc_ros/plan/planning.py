@@ -83,7 +83,7 @@ from ..core.errors import IabcError
 from ..core.fsutil import atomic_write_text
 from ..core.types import HandEye
 from .paths import (CALIBRATION_SPHERE_RADIUS, PathBuilder, Trajectory, calibration_path,
-                    laser_axes_in_workpiece)
+                    laser_axes_in_workpiece, lengthwise_counts)
 
 __all__ = [
     "PlanningError",
@@ -320,10 +320,7 @@ def plan_calibration_path(sphere_radius: float = CALIBRATION_SPHERE_RADIUS,
                             f"(2 x arc_radius = {2 * arc_radius:g} mm)")
     if record_half_width is not None and not record_half_width > 0:
         raise PlanningError("record_half_width must be positive (or None for whole arcs)")
-    lengthwise = (int(lengthwise[0]), int(lengthwise[1]))
-    if min(lengthwise) < 0 or (min(lengthwise) == 0 and max(lengthwise) > 0):
-        raise PlanningError(f"lengthwise sweeps need both counts >= 1, or 0 0 for none; got "
-                            f"{lengthwise[0]} {lengthwise[1]}")
+    lengthwise = lengthwise_counts(lengthwise, PlanningError)
     if not 0.0 <= lengthwise_beta <= 1.2:
         raise PlanningError(f"the lengthwise sweeps' out-of-plane angle must be within 0 .. 1.2 "
                             f"rad; got {lengthwise_beta:g}")

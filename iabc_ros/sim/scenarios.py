@@ -136,7 +136,8 @@ def calibration_scenario(seed: int = 0, n_layers: int | tuple[int, int] | None =
             sensor is ``n_pixels=800`` with kHz rates (``SimConfig`` defaults: 800 px,
             500 Hz profiles, 1 kHz encoders).
         lengthwise: (n_beta, n_depth) straight sweeps along the laser line after the arcs
-            (:func:`iabc_ros.plan.paths.calibration_path`); (0, 0) = none (the bundled bag).
+            (:func:`iabc_ros.plan.paths.calibration_path`); (0, 0) = none (the bundled bag
+            has ``BUNDLED_CALIBRATION_LENGTHWISE``).
         config_overrides: any other :class:`SimConfig` field (noise_mm, stamp_latency_s, ...).
     """
     if n_layers is None:
