@@ -140,14 +140,16 @@ def size_ok(iabc_um: float, trad_um: float) -> bool:
 
 
 def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True,
-             layers: tuple[int, int] | None = None, lengthwise: tuple[int, int] = (0, 0)) -> dict:
+             layers: tuple[int, int] | None = None, lengthwise: tuple[int, int] = (0, 0),
+             unseen_fill: str = "line") -> dict:
     he = hand_eye_for(seed)
     field = field_for(field_name, seed)
     t0 = time.perf_counter()
     scan, enc, _ = calibration_scenario(seed=seed, n_layers=layers, hand_eye=he,
                                         error_field=field, lengthwise=lengthwise).run()
     pts = synchronise(scan, enc)
-    settings = CalibrationSettings(sphere_radius_mm=9.9969, preset=preset, seed=seed)
+    settings = CalibrationSettings(sphere_radius_mm=9.9969, preset=preset, seed=seed,
+                                   unseen_fill=unseen_fill)
     outcome = run_calibration(pts, settings)
     cal = outcome.calibration
     t_cal = time.perf_counter() - t0
@@ -166,6 +168,7 @@ def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool
     return {"seed": seed, "hand_eye_c": float(he.angles[2]),
             "rmse_trad_um": cal.rmse_traditional * 1e3, "rmse_iabc_um": cal.rmse_final * 1e3,
             "model": outcome.summary["best_model"], "calibration_s": t_cal, "rows": rows,
+            "unseen_fill": outcome.summary.get("unseen_fill"),
             "freeform": freeform_rows(cal, seed, he, field) if freeform else []}
 
 
@@ -184,6 +187,9 @@ def main() -> int:
     ap.add_argument("--lengthwise", type=int, nargs=2, default=[0, 0], metavar=("NB", "NZ"),
                     help="add straight sweeps along the laser line after the arcs: NB out-of-plane "
                          "angles x NZ depths (default 0 0 = none; iabc plan-path plans 5 5)")
+    ap.add_argument("--unseen-fill", choices=("line", "model"), default="line",
+                    help="the table near normal incidence where the scan did not show that "
+                         "part of the line (iabc calibrate --unseen-fill; default line)")
     ap.add_argument("--rotary", action="store_true",
                     help="also the workpiece on a rotary table per seed (bench/bench_rotary.py: "
                          "the sphere at three table angles and while turning, IABC and the "
@@ -194,12 +200,16 @@ def main() -> int:
     results, ok = [], True
     for s in a.seeds:
         r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None,
-                     tuple(a.lengthwise))
+                     tuple(a.lengthwise), a.unseen_fill)
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
         ok &= ratio <= 0.4
         print(f"\nseed {s} (hand-eye c = {r['hand_eye_c']:.3f} rad, model {r['model']}, "
               f"calibration {r['calibration_s']:.0f} s)")
+        uf = r.get("unseen_fill") or {}
+        if uf.get("fill") == "line":
+            print(f"  table: {uf['cells']} of {uf['of']} (x_s, alpha) cells near normal incidence "
+                  f"interpolated along the line")
         print(f"  calibration sphere RMSE  trad {r['rmse_trad_um']:7.2f} um  IABC {r['rmse_iabc_um']:6.2f} um"
               f"  ratio {ratio:.3f}")
         for row in r["rows"]:

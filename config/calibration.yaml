@@ -95,6 +95,11 @@ iabc_calibration:
     # |alpha|, |beta| beyond this (rad) get the policy too (the paper trusts the model up to
     # 0.7); 0 = no limit [0 <= a <= pi]
     max_angle: 0.0
+    # the table near normal incidence (|alpha| <= 0.2 rad) where the scan did not show that
+    # part of the laser line at that angle: line = interpolated along the line between the
+    # places it showed (no structure the sphere never showed there), model = the model's own
+    # values [line | model]
+    unseen_fill: "line"
     # tabulate the error model on a 4-D grid after calibrating (the fast compensation path)
     tabulate: true
     # TF frame of the workpiece: frame_id of the compensated clouds (and of the calibration

@@ -24,7 +24,8 @@ from ..calibration import calibfile
 from ..calibration.automl import run_automl
 from ..calibration.features import FEATURE_NAMES, sphere_features_targets
 from ..calibration.iabc import IabcConfig, run_iabc
-from ..calibration.modeltable import DEFAULT_SHAPE, tabulate_model, tabulation_error
+from ..calibration.modeltable import (DEFAULT_SHAPE, UNSEEN_MIN_COUNT, fill_unseen_along_line,
+                                      tabulate_model, tabulation_error)
 from ..calibration.timeoffset import PointMotion
 from ..core.errors import CalibrationError, Cancelled, IabcError
 from ..core.geometry import matrix_to_quaternion_xyzw
@@ -186,6 +187,7 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
         "region_holdout": _region(res),
         "support": (None if cal.support is None else
                     {**cal.support.describe(), "policy": settings.support_policy}),
+        "unseen_fill": None if table is None else dict(table.info.get("unseen_fill") or {}),
     }
     return CalibrationOutcome(cal, res, summary)
 
@@ -228,6 +230,15 @@ def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=N
     t0 = time.perf_counter()
     table = tabulate_model(res.error_model, np.asarray(res.feature_ranges, dtype=float),
                            tuple(settings.table_shape or DEFAULT_SHAPE))
+    Xt = getattr(res, "train_features", None)
+    if settings.unseen_fill == "line" and Xt is not None and len(Xt):
+        # the bar is the whole scan's: scaled to the share of it Kernel 2 drew from
+        share = res.n_points_used / max(res.n_points_in, 1)
+        table, fill = fill_unseen_along_line(table, Xt[:, 0], Xt[:, 2],
+                                             min_count=max(1.0, UNSEEN_MIN_COUNT * share))
+        table.info["unseen_fill"] = {"fill": "line", **fill}
+    else:
+        table.info["unseen_fill"] = {"fill": "model", "cells": 0}
     t_build = time.perf_counter() - t0
     he_train = res.iterations[max(res.best_iteration - 1, 0)].hand_eye
     n = points.n_points

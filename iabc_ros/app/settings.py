@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..calibration.modeltable import DEFAULT_UNSEEN_FILL, UNSEEN_ALPHA_MAX, UNSEEN_FILLS
 from ..core.errors import CalibrationError, IabcError
 from ..core.sync import DEFAULT_MAX_ENCODER_GAP_S
 from ..io.joints import AxisError, check_axis_names
@@ -332,6 +333,12 @@ OPTIONS: tuple[Option, ...] = (
            "|alpha|, |beta| beyond this (rad) get the policy too (the paper trusts the model "
            "up to 0.7); 0 = no limit", "--max-angle", ("calibrate",), (CAL,), check=_angle,
            constraints="0 <= a <= pi", metavar="RAD"),
+    Option("unseen_fill", DEFAULT_UNSEEN_FILL,
+           f"the table near normal incidence (|alpha| <= {UNSEEN_ALPHA_MAX:g} rad) where the scan did not show "
+           "that part of the laser line at that angle: line = interpolated along the line "
+           "between the places it showed (no structure the sphere never showed there), "
+           "model = the model's own values", "--unseen-fill", ("calibrate",), (CAL,),
+           choices=UNSEEN_FILLS, constraints=" | ".join(UNSEEN_FILLS)),
     Option("tabulate", True,
            "tabulate the error model on a 4-D grid after calibrating (the fast compensation "
            "path)", "--tabulate", ("calibrate",), (CAL,)),
@@ -651,6 +658,9 @@ class CalibrationSettings:
     #: tabulate the error model on a 4-D grid after calibration (the fast compensation
     #: path, :mod:`iabc_ros.calibration.modeltable`)
     tabulate: bool = _d("tabulate")
+    #: the table at unseen (x_s, α) cells near normal incidence ('line' / 'model',
+    #: :func:`iabc_ros.calibration.modeltable.fill_unseen_along_line`)
+    unseen_fill: str = _d("unseen_fill")
     #: the table's grid; None = :data:`iabc_ros.calibration.modeltable.DEFAULT_SHAPE`
     table_shape: tuple | None = None
     #: TF frame names recorded in calibration.yaml (base, tool, sensor, workpiece)
@@ -679,6 +689,7 @@ class CalibrationSettings:
             cv_groups=str(v["cv_groups"]), trim_sigma=float(v["trim_sigma"]) or None,
             support_policy=str(v["support_policy"]) or "profile",
             min_improvement=float(v["min_improvement"]), tabulate=bool(v["tabulate"]),
+            unseen_fill=str(v["unseen_fill"]),
             frames={k: str(v[n]) for k, n in _FRAMES})
 
     def validate(self) -> None:
@@ -708,6 +719,8 @@ class CalibrationSettings:
             raise CalibrationError(f"emitter_z {self.emitter_z_mm / 1000:g} m is implausible (metres expected)")
         if self.policy not in POLICIES:
             raise CalibrationError(f"unknown policy {self.policy!r}: use {', '.join(POLICIES)}")
+        if self.unseen_fill not in UNSEEN_FILLS:
+            raise CalibrationError(f"unknown unseen_fill {self.unseen_fill!r}: use {', '.join(UNSEEN_FILLS)}")
 
 
 @dataclass

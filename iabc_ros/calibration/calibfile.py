@@ -380,6 +380,8 @@ def _table_yaml(table: Any, sha: str) -> dict:
         "shape": [int(v) for v in table.shape],
         "targets": ["dz_s"] if table.ray else list(TARGET_NAMES),
         "interpolation": "multilinear, float32, clamped to the trained ranges",
+        # cells near normal incidence the scan did not show: interpolated along the line
+        "unseen_fill": dict(table.info["unseen_fill"]) if table.info.get("unseen_fill") else None,
         # SI in the file: the in-memory *_mm keys are written as *_m, in metres
         "error_vs_model": {(k[:-3] + "_m" if k.endswith("_mm") else k):
                            (float(v) / 1000.0 if k.endswith("_mm") else v)

@@ -249,6 +249,9 @@ class IabcResult:
             (``IabcConfig.holdout_fraction``) at iteration 0 and at the best (None when off).
         region_rule: the region holdout's rule Kernel 2 ran with ('' when off);
             x_alpha_occupancy: the scan's x_s × α occupancy 'auto' read (None otherwise).
+        train_features: (M, 4) the best model's Kernel-2 training features (x_s, d_SZ, α,
+            β; mm, rad), drawn from ``n_points_used`` of the scan's ``n_points_in`` points
+            (None without model).
     """
 
     hand_eye: HandEye
@@ -277,6 +280,7 @@ class IabcResult:
     cv_groups: str = "blocks"
     region_rule: str = ""
     x_alpha_occupancy: float | None = None
+    train_features: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def traditional_hand_eye(self) -> HandEye:
@@ -564,7 +568,8 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
             best.update(k=k, rmse=rmse, held=rmse_h, he=k1.hand_eye, k1=k1, model=model,
                         ranges=feature_ranges(Xv), leaderboard=lb, name=name, dt=dt_k,
                         support=FeatureSupport.from_features(
-                            Xv, cfg.support_bins, cfg.support_min_count, cfg.support_dilate))
+                            Xv, cfg.support_bins, cfg.support_min_count, cfg.support_dilate),
+                        features=Xv)
             he_prev = k1.hand_eye
             dt_prev, p = dt_k, p_k
         else:
@@ -585,7 +590,7 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
         support=best.get("support"), rmse_heldout_traditional=held0, cv_groups=cfg.cv_groups,
         rmse_heldout_final=best["held"],
         region_rule=region_kw.get("region_rule", "decide" if region_kw else ""),
-        x_alpha_occupancy=x_alpha_occ)
+        x_alpha_occupancy=x_alpha_occ, train_features=best.get("features"))
 
 
 def _region_rule(cfg: IabcConfig, X: np.ndarray, n_used: int, n_in: int) -> tuple[str, float]:

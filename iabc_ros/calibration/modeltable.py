@@ -35,13 +35,24 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ModelTable", "tabulate_model", "tabulation_error", "DEFAULT_SHAPE", "TABLE_SCHEMA",
-           "TableError"]
+__all__ = ["ModelTable", "tabulate_model", "tabulation_error", "fill_unseen_along_line",
+           "DEFAULT_SHAPE", "TABLE_SCHEMA", "TableError", "UNSEEN_FILLS", "DEFAULT_UNSEEN_FILL",
+           "UNSEEN_ALPHA_MAX", "UNSEEN_MIN_COUNT"]
 
 #: grid points per feature (x_s, d_SZ, α, β); chosen by measurement (docs/PERFORMANCE.md)
 DEFAULT_SHAPE = (64, 32, 24, 24)
 TABLE_SCHEMA = 1
 _CHUNK = 32768
+#: what the table holds at (x_s, α) cells near normal incidence that the calibration did not
+#: show (:func:`fill_unseen_along_line`): 'line' = interpolated along the laser line between
+#: the cells it showed, 'model' = the model's own value; chosen by measurement (docs/NO_HARM.md)
+UNSEEN_FILLS = ("line", "model")
+DEFAULT_UNSEEN_FILL = "line"
+#: |α| (rad) up to which unseen cells are filled: near normal incidence, where arcs across
+#: the line show each α at a few places only and a real sensor's field is least smooth
+UNSEEN_ALPHA_MAX = 0.2
+#: a table cell (x_s, α) is seen with at least this many of the scan's points
+UNSEEN_MIN_COUNT = 10
 
 
 class TableError(ValueError):
@@ -266,3 +277,68 @@ def tabulation_error(table: ModelTable, model: Any, X: np.ndarray) -> dict:
             "p99_mm": float(np.percentile(e, 99)) if e.size else 0.0,
             "rms_dx_mm": float(np.sqrt(np.mean(d[:, 0] ** 2))) if e.size else 0.0,
             "rms_dz_mm": float(np.sqrt(np.mean(d[:, 1] ** 2))) if e.size else 0.0}
+
+
+def fill_unseen_along_line(table: ModelTable, x_s: np.ndarray, alpha: np.ndarray, *,
+                           min_count: float = UNSEEN_MIN_COUNT,
+                           alpha_max: float = UNSEEN_ALPHA_MAX) -> tuple[ModelTable, dict]:
+    """The table with its values at unseen (x_s, α) cells interpolated along the laser line.
+
+    A cell is a table node's neighbourhood in x_s and α (half a grid step each way, every
+    d_SZ and β); it is *seen* when at least ``min_count`` calibration points fall in it.
+    For each α node with |α| ≤ ``alpha_max`` and at least two seen cells, the values of
+    the cells not seen are replaced by the linear interpolation along x_s of the seen
+    cells' values (per d_SZ, β and target), and beyond the outermost seen cell by its
+    value (the nearest correction the scan showed). A sphere scanned by arcs across the
+    line shows α ≈ 0 only where its crown passes (a few places along the line); between
+    them a model learnt at other angles carries structure the sphere never showed there,
+    which on a real sensor's field makes plates seen head-on less flat (docs/NO_HARM.md).
+    Where the scan covers the line (sweeps along it) only a few cells at its ends change.
+
+    Args:
+        table: the tabulated model (not modified).
+        x_s, alpha: (N,) the calibration points' features (mm, rad).
+        min_count: points per cell for it to count as seen (scale it with a subsample).
+        alpha_max: |α| bound of the filled α nodes, rad.
+
+    Returns:
+        (table, info): a new :class:`ModelTable`; info ``{"cells": filled (x_s, α) cells,
+        "of": cells with |α| ≤ alpha_max, "alpha_max", "min_count"}``.
+    """
+    x_s = np.asarray(x_s, dtype=np.float64).reshape(-1)
+    alpha = np.asarray(alpha, dtype=np.float64).reshape(-1)
+    if x_s.shape != alpha.shape:
+        raise TableError(f"fill_unseen_along_line: x_s {x_s.shape} and alpha {alpha.shape} differ")
+    n0, _, n2, _ = table.shape
+    ok = np.isfinite(x_s) & np.isfinite(alpha)
+    i0 = np.rint((x_s[ok] - table.lo[0]) * table.scale[0]).astype(np.int64)
+    i2 = np.rint((alpha[ok] - table.lo[2]) * table.scale[2]).astype(np.int64)
+    inside = (i0 >= 0) & (i0 < n0) & (i2 >= 0) & (i2 < n2)
+    counts = np.zeros((n0, n2), dtype=np.int64)
+    np.add.at(counts, (i0[inside], i2[inside]), 1)
+    seen = counts >= float(min_count)
+    alpha_nodes = np.linspace(table.lo[2], table.hi[2], n2)
+    values = table.values.copy()
+    filled = 0
+    near = np.flatnonzero(np.abs(alpha_nodes) <= float(alpha_max))
+    for ia in near:
+        good = np.flatnonzero(seen[:, ia])
+        if good.size < 2:
+            continue
+        bad = np.flatnonzero(~seen[:, ia])
+        if bad.size == 0:
+            continue
+        # each unseen node as a blend of its two seen neighbours along x_s; beyond the
+        # outermost seen node, that node's value
+        right = np.clip(np.searchsorted(good, bad), 1, good.size - 1)
+        g_lo, g_hi = good[right - 1], good[right]
+        w = np.clip((bad - g_lo) / (g_hi - g_lo), 0.0, 1.0)
+        sl = values[:, :, ia]                      # (n0, n1, n3, T) view
+        sl[bad] = ((1.0 - w)[:, None, None, None] * sl[g_lo]
+                   + w[:, None, None, None] * sl[g_hi]).astype(np.float32)
+        filled += int(bad.size)
+    info = {"cells": filled, "of": int(near.size * n0), "alpha_max": float(alpha_max),
+            "min_count": float(min_count)}
+    out = ModelTable(table.lo, table.hi, values, ray=table.ray, x_col=table.x_col,
+                     d_col=table.d_col, info=dict(table.info))
+    return out, info

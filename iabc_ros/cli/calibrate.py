@@ -101,6 +101,13 @@ def _print_calibration_summary(outcome, path: Path) -> None:
         print(f"  model support: {100 * sp['occupied_fraction']:.0f} % of the {'x'.join(map(str, sp['bins']))} "
               f"feature cells (x_s, d_SZ, alpha, beta) hold its data; outside it: policy "
               f"'{sp['policy']}'; {s.get('n_trimmed', 0)} training targets trimmed as outliers")
+    uf = s.get("unseen_fill")
+    if uf and uf.get("fill") == "line" and uf.get("of"):
+        head = f"  table near normal incidence (|alpha| <= {uf['alpha_max']:g} rad): "
+        print(head + (f"{uf['cells']} of {uf['of']} (x_s, alpha) cells between the places the "
+                      f"scan showed are interpolated along the line (sweeps along the line "
+                      f"show them: iabc plan-path)" if uf["cells"] else
+                      f"the scan showed all {uf['of']} (x_s, alpha) cells between its ends"))
     cov = s.get("coverage")
     if cov:
         print(f"  {coverage_summary_line(cov)}")

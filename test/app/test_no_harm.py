@@ -47,6 +47,14 @@ def test_the_calibration_says_its_path_is_short(short_calibration, tmp_path, cap
     _print_calibration_summary(out, d)
     text = capsys.readouterr().out
     assert "coverage of the sphere scan: WARN" in text and why in text, text
+    # arcs show α ≈ 0 only where the crown passed: the table interpolates the cells between
+    # along the line, and says how many (summary, calibration.yaml, the printed summary)
+    uf = out.summary["unseen_fill"]
+    assert uf["fill"] == "line" and 0 < uf["cells"] < uf["of"], uf
+    import yaml
+    doc = yaml.safe_load((d / "calibration.yaml").read_text())
+    assert doc["error_model"]["table"]["unseen_fill"] == uf
+    assert f"{uf['cells']} of {uf['of']} (x_s, alpha) cells" in text, text
 
 
 @pytest.mark.parametrize("tilt", [(0.0, 0.0), (0.0, 0.6), (0.6, 0.0)])
