@@ -104,10 +104,14 @@ def _print_calibration_summary(outcome, path: Path) -> None:
     uf = s.get("unseen_fill")
     if uf and uf.get("fill") == "line" and uf.get("of"):
         head = f"  table near normal incidence (|alpha| <= {uf['alpha_max']:g} rad): "
-        print(head + (f"{uf['cells']} of {uf['of']} (x_s, alpha) cells between the places the "
-                      f"scan showed are interpolated along the line (sweeps along the line "
-                      f"show them: iabc plan-path)" if uf["cells"] else
-                      f"the scan showed all {uf['of']} (x_s, alpha) cells between its ends"))
+        if not uf["cells"]:
+            print(head + f"the scan showed all {uf['of']} (x_s, alpha) cells")
+        else:
+            # more than a quarter unseen: arcs alone, the crown under a few places of the line
+            hint = (" (sweeps along the line show them: iabc plan-path)"
+                    if uf["cells"] > uf["of"] / 4 else "")
+            print(head + f"{uf['cells']} of {uf['of']} (x_s, alpha) cells the scan did not show "
+                         f"take their values along the line from the cells it showed{hint}")
     cov = s.get("coverage")
     if cov:
         print(f"  {coverage_summary_line(cov)}")
