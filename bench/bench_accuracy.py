@@ -43,6 +43,7 @@ from iabc_ros.sim.freeform import evaluate_freeform, freeform_scenarios  # noqa:
 from iabc_ros.app.settings import CalibrationSettings
 from iabc_ros.app.compensate import compensate_cell_points
 from iabc_ros.app.calibrate import run_calibration
+from iabc_ros.calibration.modeltable import DEFAULT_UNSEEN_FILL, UNSEEN_FILLS  # noqa: E402
 from iabc_ros.core.sync import synchronise
 from iabc_ros.sim import calibration_scenario, default_hand_eye, verification_scenarios  # noqa: E402
 from iabc_ros.core.types import HandEye  # noqa: E402
@@ -141,7 +142,7 @@ def size_ok(iabc_um: float, trad_um: float) -> bool:
 
 def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True,
              layers: tuple[int, int] | None = None, lengthwise: tuple[int, int] = (0, 0),
-             unseen_fill: str = "line") -> dict:
+             unseen_fill: str = DEFAULT_UNSEEN_FILL) -> dict:
     he = hand_eye_for(seed)
     field = field_for(field_name, seed)
     t0 = time.perf_counter()
@@ -187,9 +188,10 @@ def main() -> int:
     ap.add_argument("--lengthwise", type=int, nargs=2, default=[0, 0], metavar=("NB", "NZ"),
                     help="add straight sweeps along the laser line after the arcs: NB out-of-plane "
                          "angles x NZ depths (default 0 0 = none; iabc plan-path plans 5 5)")
-    ap.add_argument("--unseen-fill", choices=("line", "model"), default="line",
+    ap.add_argument("--unseen-fill", choices=UNSEEN_FILLS, default=DEFAULT_UNSEEN_FILL,
                     help="the table near normal incidence where the scan did not show that "
-                         "part of the line (iabc calibrate --unseen-fill; default line)")
+                         "part of the line (iabc calibrate --unseen-fill; default "
+                         f"{DEFAULT_UNSEEN_FILL})")
     ap.add_argument("--rotary", action="store_true",
                     help="also the workpiece on a rotary table per seed (bench/bench_rotary.py: "
                          "the sphere at three table angles and while turning, IABC and the "

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from .support import pair_occupancy
+
 __all__ = ["ModelTable", "tabulate_model", "tabulation_error", "fill_unseen_along_line",
            "DEFAULT_SHAPE", "TABLE_SCHEMA", "TableError", "UNSEEN_FILLS", "DEFAULT_UNSEEN_FILL",
            "UNSEEN_ALPHA_MAX", "UNSEEN_MIN_COUNT"]
@@ -279,6 +281,13 @@ def tabulation_error(table: ModelTable, model: Any, X: np.ndarray) -> dict:
             "rms_dz_mm": float(np.sqrt(np.mean(d[:, 1] ** 2))) if e.size else 0.0}
 
 
+def _node_edges(table: ModelTable, axis: int) -> np.ndarray:
+    """(n + 1,) edges half a grid step either side of the table's nodes along ``axis``."""
+    n = table.shape[axis]
+    step = 1.0 / table.scale[axis]
+    return table.lo[axis] + (np.arange(n + 1) - 0.5) * step
+
+
 def fill_unseen_along_line(table: ModelTable, x_s: np.ndarray, alpha: np.ndarray, *,
                            min_count: float = UNSEEN_MIN_COUNT,
                            alpha_max: float = UNSEEN_ALPHA_MAX) -> tuple[ModelTable, dict]:
@@ -311,11 +320,9 @@ def fill_unseen_along_line(table: ModelTable, x_s: np.ndarray, alpha: np.ndarray
         raise TableError(f"fill_unseen_along_line: x_s {x_s.shape} and alpha {alpha.shape} differ")
     n0, _, n2, _ = table.shape
     ok = np.isfinite(x_s) & np.isfinite(alpha)
-    i0 = np.rint((x_s[ok] - table.lo[0]) * table.scale[0]).astype(np.int64)
-    i2 = np.rint((alpha[ok] - table.lo[2]) * table.scale[2]).astype(np.int64)
-    inside = (i0 >= 0) & (i0 < n0) & (i2 >= 0) & (i2 < n2)
-    counts = np.zeros((n0, n2), dtype=np.int64)
-    np.add.at(counts, (i0[inside], i2[inside]), 1)
+    # a node's cell: half a grid step either side of it, in x_s and α
+    counts, _ = pair_occupancy(x_s[ok], alpha[ok], _node_edges(table, 0), _node_edges(table, 2),
+                               int(np.ceil(min_count)))
     seen = counts >= float(min_count)
     alpha_nodes = np.linspace(table.lo[2], table.hi[2], n2)
     values = table.values.copy()
