@@ -98,3 +98,23 @@ def test_a_scan_that_shows_the_whole_line_changes_nothing():
 def test_mismatched_features_are_refused():
     with pytest.raises(TableError, match="differ"):
         fill_unseen_along_line(_table(), np.zeros(3), np.zeros(4))
+
+
+@pytest.mark.parametrize("shift, seen", [(0.45, True), (0.55, False), (-0.45, True), (-0.55, False)])
+def test_a_cell_is_half_a_grid_step_either_side_of_its_node(shift, seen):
+    tab = _table()
+    x_nodes, a_nodes = _nodes()[0], _nodes()[2]
+    step = x_nodes[1] - x_nodes[0]
+    ia = int(np.argmin(np.abs(a_nodes)))
+    j = 19                      # x_s = 1.5 mm: the invented structure differs from its neighbours'
+    # every node of the α ≈ 0 line shown on the node itself, except node j: its points
+    # sit ``shift`` grid steps off it
+    others = np.delete(x_nodes, j)
+    xs = np.concatenate([np.repeat(others, 20), np.full(20, x_nodes[j] + shift * step)])
+    al = np.full(xs.size, a_nodes[ia])
+    out, info = fill_unseen_along_line(tab, xs, al, min_count=20)
+    change = float(np.abs(out.values[j, :, ia] - tab.values[j, :, ia]).max())
+    assert (change == 0.0) if seen else (change > 1e-3)
+    # the neighbour the points moved into was already seen: only node j can be filled
+    assert np.array_equal(np.delete(out.values[:, :, ia], j, axis=0),
+                          np.delete(tab.values[:, :, ia], j, axis=0))
