@@ -194,7 +194,8 @@ def run_calibration(points: CellPoints, settings: CalibrationSettings, *, progre
 
 def _region(res) -> dict:
     """Kernel 2's region holdout: its rule ('decide' / 'veto', '' when off) and the scan's
-    x_s × α occupancy the rule was chosen from (None when the rule was set)."""
+    x_s × α occupancy on Kernel 2's first features (what ``region_rule='auto'`` chooses
+    the rule from; None when the region holdout is off)."""
     occ = getattr(res, "x_alpha_occupancy", None)
     return {"rule": getattr(res, "region_rule", ""),
             "x_alpha_occupancy": None if occ is None else float(occ)}

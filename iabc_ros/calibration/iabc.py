@@ -122,14 +122,17 @@ class IabcConfig:
             and among those within 35 % of the best CV score the lowest region score wins
             (``region_rule`` 'decide') or the best CV score of those it does not veto
             ('veto'); 0 = the CV alone.
-        region_rule: 'auto' (default), 'decide' or 'veto' (``automl.region_winner``).
-            'auto' reads the scan's joint x_s × α coverage (the bins of ``iabc coverage``,
+        region_rule: 'veto' (default), 'decide' or 'auto' (``automl.region_winner``).
+            'veto': the region holdout rules out the candidates that extrapolate badly
+            along the line and the CV decides among the others, on every path. 'auto' (the
+            default until 2026-12-21) lets the region holdout decide where the scan's joint
+            x_s × α coverage (the bins of ``iabc coverage``,
             :func:`iabc_ros.calibration.support.x_alpha_occupancy`, on Kernel 2's first
-            features): below ``region_cover`` (80 %, the check's bar) the path has left
-            parts of the line unseen at some in-plane angles and compensation will
-            extrapolate there, so the region holdout, which scores exactly that, decides;
-            at or above it the region holdout only vetoes (docs/NO_HARM.md, "The region
-            holdout's rule").
+            features) is under ``region_cover`` (80 %, the check's bar) and only veto at or
+            above it. Since the table fills the unseen x_s × α cells near normal incidence
+            along the line (``calibration.modeltable.fill_unseen_along_line``), the model's
+            own extrapolation there is no longer used, and 'veto' left fewer criteria unmet
+            after short paths too (docs/NO_HARM.md, "The region holdout's rule").
         region_cover: the x_s × α occupancy at which 'auto' turns to 'veto'.
         holdout_fraction: this fraction of the CV groups (profile blocks; points with
             random folds) is never trained on: the stop rule compares the sphere RMSE of these
@@ -169,7 +172,7 @@ class IabcConfig:
     cv_block_profiles: int = 50
     trim_sigma: float | None = 6.0
     region_top: int = 3
-    region_rule: str = "auto"
+    region_rule: str = "veto"
     region_cover: float = PAIR_MIN_OCCUPIED
     holdout_fraction: float = 0.15
     fit_threads: int | None = 1
@@ -248,7 +251,8 @@ class IabcResult:
         rmse_heldout_traditional, rmse_heldout_final: sphere RMSE (mm) of the held-out points
             (``IabcConfig.holdout_fraction``) at iteration 0 and at the best (None when off).
         region_rule: the region holdout's rule Kernel 2 ran with ('' when off);
-            x_alpha_occupancy: the scan's x_s × α occupancy 'auto' read (None otherwise).
+            x_alpha_occupancy: the scan's x_s × α occupancy on Kernel 2's first features
+            (what 'auto' reads; None when the region holdout is off).
         train_features: (M, 4) the best model's Kernel-2 training features (x_s, d_SZ, α,
             β; mm, rad), drawn from ``n_points_used`` of the scan's ``n_points_in`` points
             (None without model).
@@ -480,8 +484,9 @@ def _run_iabc(x_s: np.ndarray, z_s: np.ndarray, tool_position: np.ndarray, confi
             valid, n_trimmed = valid[tr.keep], tr.n_trimmed
             times["trim_s"] = time.perf_counter() - t0 - times["features_s"]
         Xv, Yv = fs.X[valid], fs.Y[valid]
-        if pass_rule and "region_rule" not in region_kw:
-            region_kw["region_rule"], x_alpha_occ = _region_rule(cfg, fs.X[fs.valid], n, n_in)
+        if pass_rule and x_alpha_occ is None:
+            auto_rule, x_alpha_occ = _region_rule(cfg, fs.X[fs.valid], n, n_in)
+            region_kw.setdefault("region_rule", auto_rule)
         scorer = make_sphere_scorer(x_s[valid], z_s[valid], p[valid], he_prev, cfg.radius)
         group_kw = {"groups": groups[valid]} if groups is not None and takes_groups else {}
 

@@ -69,11 +69,11 @@ def _scan(lengthwise):
 
 
 @pytest.mark.parametrize("lengthwise, rule", [((0, 0), "decide"), ((5, 5), "veto")])
-def test_iabc_lets_the_region_holdout_decide_only_after_a_path_that_leaves_gaps(lengthwise, rule):
+def test_auto_lets_the_region_holdout_decide_only_after_a_path_that_leaves_gaps(lengthwise, rule):
     """5 × 5 arcs show α ≈ 0 only where the sphere's crown passes under the line: the x_s × α
-    occupancy is under the coverage check's 80 % and the region holdout decides. With sweeps
-    along the line it is over, and the region holdout only vetoes. The occupancy IABC reads
-    from the points Kernel 2 draws is the coverage check's on the whole scan."""
+    occupancy is under the coverage check's 80 % and 'auto' lets the region holdout decide.
+    With sweeps along the line it is over, and the region holdout only vetoes. The occupancy
+    IABC reads from the points Kernel 2 draws is the coverage check's on the whole scan."""
     from test_automl import _nine_candidates
 
     pts = _scan(lengthwise)
@@ -81,18 +81,24 @@ def test_iabc_lets_the_region_holdout_decide_only_after_a_path_that_leaves_gaps(
                          hand_eye=default_hand_eye())
     rec = _Recorder()
     cfg = IabcConfig(radius=CALIBRATION_SPHERE_RADIUS, max_iterations=1, max_points=40_000,
-                     preset=_nine_candidates(), search="exhaustive", region_top=2)
+                     preset=_nine_candidates(), search="exhaustive", region_top=2, region_rule="auto")
     res = run_iabc(pts.x_s, pts.z_s, pts.tool_position, cfg, automl=rec,
                    profile_index=pts.scan.profile_index())
     assert rec.rules == [rule] and res.region_rule == rule
     assert res.x_alpha_occupancy == pytest.approx(cov.pairs["x_s×alpha"].occupied, abs=0.05)
     assert (res.x_alpha_occupancy >= 0.8) == (rule == "veto")
-    # the rule set by hand is passed as it is, and nothing is read
-    rec = _Recorder()
-    res = run_iabc(pts.x_s, pts.z_s, pts.tool_position,
-                   IabcConfig(**{**cfg.__dict__, "region_rule": "decide"}), automl=rec,
-                   profile_index=pts.scan.profile_index())
-    assert rec.rules == ["decide"] and res.x_alpha_occupancy is None
+    # the default and a rule set by hand are passed as they are; the occupancy is still reported
+    for given, expect in ((None, "veto"), ("decide", "decide")):
+        rec = _Recorder()
+        kw = {**cfg.__dict__}
+        if given is None:
+            kw.pop("region_rule")
+        else:
+            kw["region_rule"] = given
+        res2 = run_iabc(pts.x_s, pts.z_s, pts.tool_position, IabcConfig(**kw), automl=rec,
+                        profile_index=pts.scan.profile_index())
+        assert rec.rules == [expect] and res2.region_rule == expect
+        assert res2.x_alpha_occupancy == pytest.approx(res.x_alpha_occupancy)
 
 
 def test_x_alpha_occupancy_counts_bins_of_the_line_and_the_in_plane_angle():
