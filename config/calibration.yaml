@@ -97,9 +97,10 @@ iabc_calibration:
     max_angle: 0.0
     # the table near normal incidence (|alpha| <= 0.2 rad) where the scan did not show that
     # part of the laser line at that angle: line = interpolated along the line between the
-    # places it showed (no structure the sphere never showed there), model = the model's own
-    # values [line | model]
-    unseen_fill: "line"
+    # places it showed (no structure the sphere never showed there), layers = that, and the
+    # table between the scan's depth layers interpolated along d_SZ, model = the model's own
+    # values [line | layers | model]
+    unseen_fill: "layers"
     # tabulate the error model on a 4-D grid after calibrating (the fast compensation path)
     tabulate: true
     # TF frame of the workpiece: frame_id of the compensated clouds (and of the calibration

@@ -24,7 +24,8 @@ from ..calibration import calibfile
 from ..calibration.automl import run_automl
 from ..calibration.features import FEATURE_NAMES, sphere_features_targets
 from ..calibration.iabc import IabcConfig, run_iabc
-from ..calibration.modeltable import (DEFAULT_SHAPE, UNSEEN_MIN_COUNT, fill_unseen_along_line,
+from ..calibration.modeltable import (DEFAULT_SHAPE, UNSEEN_MIN_COUNT, fill_between_layers,
+                                      fill_unseen_along_line,
                                       tabulate_model, tabulation_error)
 from ..calibration.timeoffset import PointMotion
 from ..core.errors import CalibrationError, Cancelled, IabcError
@@ -232,12 +233,15 @@ def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=N
     table = tabulate_model(res.error_model, np.asarray(res.feature_ranges, dtype=float),
                            tuple(settings.table_shape or DEFAULT_SHAPE))
     Xt = getattr(res, "train_features", None)
-    if settings.unseen_fill == "line" and Xt is not None and len(Xt):
+    if settings.unseen_fill in ("line", "layers") and Xt is not None and len(Xt):
         # the bar is the whole scan's: scaled to the share of it Kernel 2 drew from
         share = res.n_points_used / max(res.n_points_in, 1)
-        table, fill = fill_unseen_along_line(table, Xt[:, 0], Xt[:, 2],
-                                             min_count=max(1.0, UNSEEN_MIN_COUNT * share))
+        bar = max(1.0, UNSEEN_MIN_COUNT * share)
+        table, fill = fill_unseen_along_line(table, Xt[:, 0], Xt[:, 2], min_count=bar)
         table.info["unseen_fill"] = {"fill": "line", **fill}
+        if settings.unseen_fill == "layers":
+            table, between = fill_between_layers(table, Xt, min_count=bar)
+            table.info["unseen_fill"] = {"fill": "layers", **fill, "between_layers": between}
     else:
         table.info["unseen_fill"] = {"fill": "model", "cells": 0}
     t_build = time.perf_counter() - t0

@@ -337,7 +337,8 @@ OPTIONS: tuple[Option, ...] = (
            f"the table near normal incidence (|alpha| <= {UNSEEN_ALPHA_MAX:g} rad) where the scan did not show "
            "that part of the laser line at that angle: line = interpolated along the line "
            "between the places it showed (no structure the sphere never showed there), "
-           "model = the model's own values", "--unseen-fill", ("calibrate",), (CAL,),
+           "layers = that, and the table between the scan's depth layers interpolated along "
+           "d_SZ, model = the model's own values", "--unseen-fill", ("calibrate",), (CAL,),
            choices=UNSEEN_FILLS, constraints=" | ".join(UNSEEN_FILLS)),
     Option("tabulate", True,
            "tabulate the error model on a 4-D grid after calibrating (the fast compensation "
@@ -658,7 +659,7 @@ class CalibrationSettings:
     #: tabulate the error model on a 4-D grid after calibration (the fast compensation
     #: path, :mod:`iabc_ros.calibration.modeltable`)
     tabulate: bool = _d("tabulate")
-    #: the table at unseen (x_s, α) cells near normal incidence ('line' / 'model',
+    #: the table at unseen (x_s, α) cells near normal incidence ('line' / 'layers' / 'model',
     #: :func:`iabc_ros.calibration.modeltable.fill_unseen_along_line`)
     unseen_fill: str = _d("unseen_fill")
     #: the table's grid; None = :data:`iabc_ros.calibration.modeltable.DEFAULT_SHAPE`

@@ -38,6 +38,7 @@ import numpy as np
 from .support import pair_occupancy
 
 __all__ = ["ModelTable", "tabulate_model", "tabulation_error", "fill_unseen_along_line",
+           "fill_between_layers", "LAYER_BOX", "LAYER_MAX_GAP_MM",
            "DEFAULT_SHAPE", "TABLE_SCHEMA", "TableError", "UNSEEN_FILLS", "DEFAULT_UNSEEN_FILL",
            "UNSEEN_ALPHA_MAX", "UNSEEN_MIN_COUNT"]
 
@@ -47,14 +48,22 @@ TABLE_SCHEMA = 1
 _CHUNK = 32768
 #: what the table holds at (x_s, α) cells near normal incidence that the calibration did not
 #: show (:func:`fill_unseen_along_line`): 'line' = interpolated along the laser line between
-#: the cells it showed, 'model' = the model's own value; chosen by measurement (docs/NO_HARM.md)
-UNSEEN_FILLS = ("line", "model")
-DEFAULT_UNSEEN_FILL = "line"
+#: the cells it showed, 'layers' = that, then the nodes between the path's depth layers
+#: interpolated along d_SZ (:func:`fill_between_layers`), 'model' = the model's own value;
+#: chosen by measurement (docs/NO_HARM.md)
+UNSEEN_FILLS = ("line", "layers", "model")
+DEFAULT_UNSEEN_FILL = "layers"
 #: |α| (rad) up to which unseen cells are filled: near normal incidence, where arcs across
 #: the line show each α at a few places only and a real sensor's field is least smooth
 UNSEEN_ALPHA_MAX = 0.2
 #: a table cell (x_s, α) is seen with at least this many of the scan's points
 UNSEEN_MIN_COUNT = 10
+#: :func:`fill_between_layers`: a node has data with points within this many nodes in
+#: (x_s, α, β) (a box centred on it, one node along d_SZ) ...
+LAYER_BOX = (3, 3, 3)
+#: ... and nodes between two such nodes of a d_SZ column are interpolated over gaps up to
+#: this long (the path's depth layers are ~3 mm apart)
+LAYER_MAX_GAP_MM = 4.0
 
 
 class TableError(ValueError):
@@ -346,6 +355,78 @@ def fill_unseen_along_line(table: ModelTable, x_s: np.ndarray, alpha: np.ndarray
         filled += int(bad.size)
     info = {"cells": filled, "of": int(near.size * n0), "alpha_max": float(alpha_max),
             "min_count": float(min_count)}
+    out = ModelTable(table.lo, table.hi, values, ray=table.ray, x_col=table.x_col,
+                     d_col=table.d_col, info=dict(table.info))
+    return out, info
+
+
+def fill_between_layers(table: ModelTable, X: np.ndarray, *, min_count: float = UNSEEN_MIN_COUNT,
+                        box: tuple[int, int, int] = LAYER_BOX,
+                        max_gap_mm: float = LAYER_MAX_GAP_MM,
+                        alpha_max: float | None = UNSEEN_ALPHA_MAX) -> tuple[ModelTable, dict]:
+    """The table with its nodes between the calibration's depth layers interpolated along d_SZ.
+
+    A path scans the sphere at a few depths; a surface between them (a face at d_SZ 85 mm
+    between crowns at 83 and 86 mm) sees the model where it had no data at that (x_s, α, β),
+    and boosted trees are a step there, at a depth set by the split. A node *has data* when
+    at least ``min_count`` calibration points fall within ``box`` nodes around it in
+    (x_s, α, β), at its own d_SZ node (half a grid step). In each d_SZ column (x_s, α, β
+    fixed) the nodes without data that lie between two nodes with data at most
+    ``max_gap_mm`` apart take the linear interpolation of those two along d_SZ (per target);
+    nodes beyond the outermost ones with data, and longer gaps, keep the model's values.
+    Only the columns near normal incidence (|α| ≤ ``alpha_max``) are filled, as in
+    :func:`fill_unseen_along_line`: at larger angles the trees' values between the layers
+    held better on a real sensor's table (docs/NO_HARM.md).
+
+    Args:
+        table: the tabulated model (not modified).
+        X: (N, 4) the calibration points' features (x_s, d_SZ, α, β; mm, mm, rad, rad).
+        min_count: points per box for a node to have data (scale it with a subsample).
+        box: (bx, ba, bb) box size in nodes along x_s, α, β (odd).
+        max_gap_mm: the longest d_SZ gap interpolated, mm.
+        alpha_max: |α| bound of the filled columns, rad (None = every α).
+
+    Returns:
+        (table, info): a new :class:`ModelTable`; info ``{"nodes": interpolated nodes,
+        "of": all nodes, "min_count", "max_gap_m"}`` (SI, as calibration.yaml keeps it).
+    """
+    from scipy.ndimage import uniform_filter
+
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 4:
+        raise TableError(f"fill_between_layers: features must be (N, 4), got {X.shape}")
+    n = table.shape
+    X = X[np.all(np.isfinite(X), axis=1)]
+    # the node of each point: half a grid step either side, the grid's edge nodes take the rest
+    idx = tuple(np.clip(np.rint((X[:, d] - table.lo[d]) * table.scale[d]).astype(np.int64), 0, n[d] - 1)
+                for d in range(4))
+    counts = np.zeros(n, dtype=np.float64)
+    np.add.at(counts, idx, 1.0)
+    size = (int(box[0]), 1, int(box[1]), int(box[2]))
+    counts = uniform_filter(counts, size, mode="constant") * float(np.prod(size))
+    has = counts >= float(min_count) - 1e-9             # (n0, n1, n2, n3)
+    j = np.arange(n[1]).reshape(1, -1, 1, 1)
+    # per d_SZ column, the nearest node with data below and above each node (-1 / n1: none)
+    below = np.maximum.accumulate(np.where(has, j, -1), axis=1)
+    above = np.flip(np.minimum.accumulate(np.flip(np.where(has, j, n[1]), axis=1), axis=1), axis=1)
+    step_mm = 1.0 / float(table.scale[1])
+    gap = (above - below) * step_mm
+    fill = (~has) & (below >= 0) & (above < n[1]) & (gap <= float(max_gap_mm) + 1e-9)
+    if alpha_max is not None:
+        alpha_nodes = np.linspace(table.lo[2], table.hi[2], n[2])
+        fill &= (np.abs(alpha_nodes) <= float(alpha_max)).reshape(1, 1, -1, 1)
+    values = table.values.copy()
+    if fill.any():
+        lo_i = np.where(fill, below, 0)[..., None]
+        hi_i = np.where(fill, above, 0)[..., None]
+        v_lo = np.take_along_axis(table.values, lo_i, axis=1)
+        v_hi = np.take_along_axis(table.values, hi_i, axis=1)
+        w = ((j - below) / np.maximum(above - below, 1))[..., None]
+        blend = ((1.0 - w) * v_lo + w * v_hi).astype(np.float32)
+        values = np.where(fill[..., None], blend, values).astype(np.float32)
+    info = {"nodes": int(fill.sum()), "of": int(fill.size), "min_count": float(min_count),
+            "max_gap_m": float(max_gap_mm) * 1e-3,
+            "alpha_max": None if alpha_max is None else float(alpha_max)}
     out = ModelTable(table.lo, table.hi, values, ray=table.ray, x_col=table.x_col,
                      d_col=table.d_col, info=dict(table.info))
     return out, info

@@ -102,7 +102,7 @@ def _print_calibration_summary(outcome, path: Path) -> None:
               f"feature cells (x_s, d_SZ, alpha, beta) hold its data; outside it: policy "
               f"'{sp['policy']}'; {s.get('n_trimmed', 0)} training targets trimmed as outliers")
     uf = s.get("unseen_fill")
-    if uf and uf.get("fill") == "line" and uf.get("of"):
+    if uf and uf.get("fill") in ("line", "layers") and uf.get("of"):
         head = f"  table near normal incidence (|alpha| <= {uf['alpha_max']:g} rad): "
         if not uf["cells"]:
             print(head + f"the scan showed all {uf['of']} (x_s, alpha) cells")
@@ -112,6 +112,10 @@ def _print_calibration_summary(outcome, path: Path) -> None:
                     if uf["cells"] > uf["of"] / 4 else "")
             print(head + f"{uf['cells']} of {uf['of']} (x_s, alpha) cells the scan did not show "
                          f"take their values along the line from the cells it showed{hint}")
+        bl = uf.get("between_layers")
+        if bl:
+            print(f"  table between the scan's depth layers: {bl['nodes']} of {bl['of']} nodes "
+                  f"interpolated along d_SZ (gaps up to {bl['max_gap_m'] * 1e3:g} mm)")
     cov = s.get("coverage")
     if cov:
         print(f"  {coverage_summary_line(cov)}")

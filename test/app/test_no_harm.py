@@ -50,11 +50,15 @@ def test_the_calibration_says_its_path_is_short(short_calibration, tmp_path, cap
     # arcs show α ≈ 0 only where the crown passed: the table interpolates the cells between
     # along the line, and says how many (summary, calibration.yaml, the printed summary)
     uf = out.summary["unseen_fill"]
-    assert uf["fill"] == "line" and 0 < uf["cells"] < uf["of"], uf
+    assert uf["fill"] == "layers" and 0 < uf["cells"] < uf["of"], uf
+    # and the nodes between the depth layers along d_SZ (this path has two, 4+ mm apart)
+    bl = uf["between_layers"]
+    assert 0 <= bl["nodes"] < bl["of"] and bl["alpha_max"] == pytest.approx(0.2), bl
     import yaml
     doc = yaml.safe_load((d / "calibration.yaml").read_text())
     assert doc["error_model"]["table"]["unseen_fill"] == uf
     assert f"{uf['cells']} of {uf['of']} (x_s, alpha) cells" in text, text
+    assert f"table between the scan's depth layers: {bl['nodes']} of {bl['of']} nodes" in text, text
 
 
 @pytest.mark.parametrize("tilt", [(0.0, 0.0), (0.0, 0.6), (0.6, 0.0)])
