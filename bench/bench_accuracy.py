@@ -209,9 +209,13 @@ def main() -> int:
         print(f"\nseed {s} (hand-eye c = {r['hand_eye_c']:.3f} rad, model {r['model']}, "
               f"calibration {r['calibration_s']:.0f} s)")
         uf = r.get("unseen_fill") or {}
-        if uf.get("fill") == "line":
+        if uf.get("fill") in ("line", "layers"):
             print(f"  table: {uf['cells']} of {uf['of']} (x_s, alpha) cells near normal incidence "
                   f"interpolated along the line")
+        if uf.get("between_layers"):
+            bl = uf["between_layers"]
+            print(f"  table: {bl['nodes']} of {bl['of']} nodes between the depth layers "
+                  f"interpolated along d_SZ")
         print(f"  calibration sphere RMSE  trad {r['rmse_trad_um']:7.2f} um  IABC {r['rmse_iabc_um']:6.2f} um"
               f"  ratio {ratio:.3f}")
         for row in r["rows"]:
