@@ -290,6 +290,11 @@ def tabulation_error(table: ModelTable, model: Any, X: np.ndarray) -> dict:
             "rms_dz_mm": float(np.sqrt(np.mean(d[:, 1] ** 2))) if e.size else 0.0}
 
 
+def _nodes(table: ModelTable, axis: int) -> np.ndarray:
+    """(n,) the table's node coordinates along ``axis``."""
+    return np.linspace(table.lo[axis], table.hi[axis], table.shape[axis])
+
+
 def _node_edges(table: ModelTable, axis: int) -> np.ndarray:
     """(n + 1,) edges half a grid step either side of the table's nodes along ``axis``."""
     n = table.shape[axis]
@@ -333,7 +338,7 @@ def fill_unseen_along_line(table: ModelTable, x_s: np.ndarray, alpha: np.ndarray
     counts, _ = pair_occupancy(x_s[ok], alpha[ok], _node_edges(table, 0), _node_edges(table, 2),
                                int(np.ceil(min_count)))
     seen = counts >= float(min_count)
-    alpha_nodes = np.linspace(table.lo[2], table.hi[2], n2)
+    alpha_nodes = _nodes(table, 2)
     values = table.values.copy()
     filled = 0
     near = np.flatnonzero(np.abs(alpha_nodes) <= float(alpha_max))
@@ -413,7 +418,7 @@ def fill_between_layers(table: ModelTable, X: np.ndarray, *, min_count: float = 
     gap = (above - below) * step_mm
     fill = (~has) & (below >= 0) & (above < n[1]) & (gap <= float(max_gap_mm) + 1e-9)
     if alpha_max is not None:
-        alpha_nodes = np.linspace(table.lo[2], table.hi[2], n[2])
+        alpha_nodes = _nodes(table, 2)
         fill &= (np.abs(alpha_nodes) <= float(alpha_max)).reshape(1, 1, -1, 1)
     values = table.values.copy()
     if fill.any():

@@ -286,7 +286,13 @@ def add_ros_subcommands(sub: Any) -> None:
                         "std_srvs/srv/SetBool")
     p.add_argument("--data", type=_parse_bool, default=None, metavar="true|false",
                    help="SetBool request data")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="give up after S seconds, waiting for the service included "
+                        "(default 10)")
+    p.add_argument("--settle", type=float, default=0.5, metavar="S",
+                   help="wait S seconds after the service is found before calling, so that "
+                        "the server has discovered this caller and its response is not "
+                        "dropped (default 0.5; 0 calls at once)")
     p.set_defaults(func=_handler("iabc_ros.nodes.tools", "cmd_call"))
 
     p = sub.add_parser("echo", help="print the messages of a topic (rclpy)",

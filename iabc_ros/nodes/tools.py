@@ -303,6 +303,13 @@ def cmd_call(args: argparse.Namespace, progress: Any = None) -> int:
                                       "message": f"service not available within "
                                                  f"{args.timeout:g} s"}))
                     return EXIT_TIMEOUT
+            # The server sees this client's reply reader a moment after the client sees the
+            # server (DDS discovery runs both ways); rmw_fastrtps waits only 100 ms for it and
+            # then drops the response ("failed to send response (timeout)" in the server's
+            # log), so a request sent at once can go unanswered on a loaded machine.
+            if args.settle > 0:
+                _spin_until(node, lambda: False, min(args.settle, max(t_end - time.monotonic(),
+                                                                      0.0)), ros.stop)
             req = srv_cls.Request()
             if full.endswith("SetBool"):
                 if args.data is None:
@@ -313,7 +320,9 @@ def cmd_call(args: argparse.Namespace, progress: Any = None) -> int:
             ok = _spin_until(node, fut.done, max(t_end - time.monotonic(), 0.1), ros.stop)
             if not ok or fut.result() is None:
                 print(json.dumps({"service": args.service, "success": False,
-                                  "message": f"no response within {args.timeout:g} s"}))
+                                  "message": f"no response within {args.timeout:g} s (if the "
+                                             "server's log says 'failed to send response', "
+                                             "call again with a longer --settle)"}))
                 return EXIT_TIMEOUT
             res = fut.result()
             print(json.dumps({"service": args.service, "success": bool(res.success),

@@ -508,6 +508,7 @@ def _setparam_main(argv: list[str]) -> int:
             print(json.dumps({"successful": False, "reason": "no parameter service"}))
             node.destroy_node()
             return 3
+        time.sleep(0.5)  # the server must discover the reply reader too (iabc call --settle)
         req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
         fut = cli.call_async(req)
         ex = SingleThreadedExecutor()
@@ -543,6 +544,7 @@ def _getparams_main(argv: list[str]) -> int:
             print(json.dumps({"error": "no parameter service"}))
             node.destroy_node()
             return 3
+        time.sleep(0.5)  # the server must discover the reply reader too (iabc call --settle)
         fut = cli.call_async(GetParameters.Request(names=names))
         ex = SingleThreadedExecutor()
         ex.add_node(node)
