@@ -209,7 +209,7 @@ def main() -> int:
         print(f"\nseed {s} (hand-eye c = {r['hand_eye_c']:.3f} rad, model {r['model']}, "
               f"calibration {r['calibration_s']:.0f} s)")
         uf = r.get("unseen_fill") or {}
-        if uf.get("fill") in ("line", "layers"):
+        if uf.get("of"):  # the line fill ran ('line' and 'layers')
             print(f"  table: {uf['cells']} of {uf['of']} (x_s, alpha) cells near normal incidence "
                   f"interpolated along the line")
         if uf.get("between_layers"):

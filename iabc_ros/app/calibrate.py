@@ -238,10 +238,11 @@ def _tabulate(res, points: CellPoints, settings: CalibrationSettings, progress=N
         share = res.n_points_used / max(res.n_points_in, 1)
         bar = max(1.0, UNSEEN_MIN_COUNT * share)
         table, fill = fill_unseen_along_line(table, Xt[:, 0], Xt[:, 2], min_count=bar)
-        table.info["unseen_fill"] = {"fill": "line", **fill}
+        info = {"fill": "line", **fill}
         if settings.unseen_fill == "layers":
             table, between = fill_between_layers(table, Xt, min_count=bar)
-            table.info["unseen_fill"] = {"fill": "layers", **fill, "between_layers": between}
+            info = {"fill": "layers", **fill, "between_layers": between}
+        table.info["unseen_fill"] = info
     else:
         table.info["unseen_fill"] = {"fill": "model", "cells": 0}
     t_build = time.perf_counter() - t0

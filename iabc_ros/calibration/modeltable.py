@@ -393,7 +393,8 @@ def fill_between_layers(table: ModelTable, X: np.ndarray, *, min_count: float = 
 
     Returns:
         (table, info): a new :class:`ModelTable`; info ``{"nodes": interpolated nodes,
-        "of": all nodes, "min_count", "max_gap_m"}`` (SI, as calibration.yaml keeps it).
+        "of": all nodes, "min_count", "max_gap_m", "alpha_max"}`` (SI, as calibration.yaml
+        keeps it).
     """
     from scipy.ndimage import uniform_filter
 

@@ -102,7 +102,7 @@ def _print_calibration_summary(outcome, path: Path) -> None:
               f"feature cells (x_s, d_SZ, alpha, beta) hold its data; outside it: policy "
               f"'{sp['policy']}'; {s.get('n_trimmed', 0)} training targets trimmed as outliers")
     uf = s.get("unseen_fill")
-    if uf and uf.get("fill") in ("line", "layers") and uf.get("of"):
+    if uf and uf.get("of"):  # the line fill ran ('line' and 'layers')
         head = f"  table near normal incidence (|alpha| <= {uf['alpha_max']:g} rad): "
         if not uf["cells"]:
             print(head + f"the scan showed all {uf['of']} (x_s, alpha) cells")
