@@ -90,14 +90,15 @@ def field_for(name: str, seed: int):
     return DefaultField(seed=seed)
 
 
-def freeform_rows(cal, seed: int, he: HandEye, field) -> list[dict]:
+def freeform_rows(cal, seed: int, he: HandEye, field, passes: int = 1) -> list[dict]:
     """Per free-form face: form RMSE and offset (µm), hand-eye alone and IABC; sizes."""
     rows = []
     for scen, truth in freeform_scenarios(seed=seed, hand_eye=he, error_field=field):
         vscan, venc, tr = scen.run()
         vpts = synchronise(vscan, venc)
         p_true = tr["per_point"]["p_w_true"]
-        ev = {m: evaluate_freeform(compensate_cell_points(vpts, cal, traditional=(m == "traditional")),
+        ev = {m: evaluate_freeform(compensate_cell_points(vpts, cal, traditional=(m == "traditional"),
+                                                          passes=passes),
                                    p_true, truth) for m in ("traditional", "iabc")}
         for face in ev["traditional"]["faces"]:
             t, i = ev["traditional"]["faces"][face], ev["iabc"]["faces"].get(face)
@@ -142,7 +143,7 @@ def size_ok(iabc_um: float, trad_um: float) -> bool:
 
 def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool = True,
              layers: tuple[int, int] | None = None, lengthwise: tuple[int, int] = (0, 0),
-             unseen_fill: str = DEFAULT_UNSEEN_FILL) -> dict:
+             unseen_fill: str = DEFAULT_UNSEEN_FILL, passes: int = 1) -> dict:
     he = hand_eye_for(seed)
     field = field_for(field_name, seed)
     t0 = time.perf_counter()
@@ -161,7 +162,7 @@ def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool
         spec = NOMINAL[scen.name.rsplit("_pos", 1)[0]]
         res = {}
         for m in ("traditional", "iabc"):
-            P = compensate_cell_points(vpts, cal, traditional=(m == "traditional"))
+            P = compensate_cell_points(vpts, cal, traditional=(m == "traditional"), passes=passes)
             res[m] = verify_points(P[np.all(np.isfinite(P), axis=1)], spec)
         rows.append({"name": scen.name, "trad_dev_um": res["traditional"].deviation_mm * 1e3,
                      "iabc_dev_um": res["iabc"].deviation_mm * 1e3,
@@ -170,7 +171,7 @@ def run_seed(seed: int, preset: str, field_name: str = "default", freeform: bool
             "rmse_trad_um": cal.rmse_traditional * 1e3, "rmse_iabc_um": cal.rmse_final * 1e3,
             "model": outcome.summary["best_model"], "calibration_s": t_cal, "rows": rows,
             "unseen_fill": outcome.summary.get("unseen_fill"),
-            "freeform": freeform_rows(cal, seed, he, field) if freeform else []}
+            "freeform": freeform_rows(cal, seed, he, field, passes) if freeform else []}
 
 
 def main() -> int:
@@ -196,13 +197,16 @@ def main() -> int:
                     help="also the workpiece on a rotary table per seed (bench/bench_rotary.py: "
                          "the sphere at three table angles and while turning, IABC and the "
                          "traditional hand-eye each with the same axis fit)")
+    ap.add_argument("--passes", type=int, default=1, metavar="N",
+                    help="compensation passes (1 = Algorithm 2: normals of the ideal-model points; "
+                         "2 = the normals estimated again on the compensated points)")
     ap.add_argument("--json")
     a = ap.parse_args()
     print(f"machine: {machine()}")
     results, ok = [], True
     for s in a.seeds:
         r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None,
-                     tuple(a.lengthwise), a.unseen_fill)
+                     tuple(a.lengthwise), a.unseen_fill, a.passes)
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
         ok &= ratio <= 0.4

@@ -49,7 +49,8 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
                            exact_model: bool = False, threads: int = 1,
                            normal_options: dict | None = None, support_policy: str | None = None,
                            stats: SupportStats | None = None,
-                           count_profiles: tuple[int, int] | None = None) -> np.ndarray:
+                           count_profiles: tuple[int, int] | None = None,
+                           passes: int = 1) -> np.ndarray:
     """Algorithm 2 on synchronised points: (N, 3) workpiece-frame points in mm (NaN = dropped).
 
     ``traditional`` uses the iteration-0 hand-eye and no error model (the baseline);
@@ -64,7 +65,9 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     calibration's, :mod:`iabc_ros.calibration.support`); ``stats``: a
     :class:`~iabc_ros.calibration.support.SupportStats` the counts of this call are added to
     (only of the profiles ``count_profiles`` [a, b) of ``points`` when given: a window's own
-    profiles, not its context).
+    profiles, not its context). ``passes``: 1 = Algorithm 2 (normals of the ideal-model
+    points); 2 estimates the normals again on the points the first pass compensated
+    (:func:`~iabc_ros.compensation.compensate.compensate_points`).
     """
     he = calibration.hand_eye_for(traditional)
     model, ranges, policy, max_angle = model_choice(calibration, traditional, use_error_model,
@@ -86,7 +89,7 @@ def compensate_cell_points(points: CellPoints, calibration, *, traditional: bool
     res = compensate_points(points.x_s, points.z_s, points.tool_position, pi,
                             points.scan.pixel, he, model, z_l=calibration.emitter_z,
                             feature_ranges=ranges, policy=policy, max_angle=max_angle,
-                            threads=threads, **kw)
+                            threads=threads, passes=passes, **kw)
     if stats is not None and res.support is not None:
         stats.add(res.support)
     return res.P_W

@@ -126,3 +126,21 @@ def test_verify_json_and_compensate_report_the_points_outside(short_calibration,
                  "--json", str(tmp_path / "w.json")]) == 0
     sup = json.loads((tmp_path / "w.json").read_text())["results"]["iabc"]["support"]
     assert sup["policy"] == "none" and sup["uncorrected"] == 0
+
+
+def test_a_second_pass_reaches_the_compensation(short_calibration):
+    """``passes=2`` (``bench_accuracy.py --passes``) predicts again with the normals of the
+    points the first pass compensated: the points move, by a few µm at most (a plate's
+    normals change by the field's slope, ~mrad). The support check is off: after this short
+    path it would give most of the plate the hand-eye-only points either way."""
+    out, field, _ = short_calibration
+    scen, _ = plate_scenario(0.0, 0.3, error_field=field)
+    scan, enc, _ = scen.run()
+    pts = synchronise(scan, enc)
+    one = compensate_cell_points(pts, out.calibration, support_policy="none")
+    two = compensate_cell_points(pts, out.calibration, support_policy="none", passes=2)
+    ok = np.all(np.isfinite(one), axis=1) & np.all(np.isfinite(two), axis=1)
+    assert ok.sum() > 1000
+    moved = np.linalg.norm(two[ok] - one[ok], axis=1) * 1e3  # µm
+    assert np.count_nonzero(moved > 1e-3) > 0.1 * ok.sum(), np.percentile(moved, [50, 90])
+    assert np.percentile(moved, 99) < 5.0, np.percentile(moved, [50, 99])
