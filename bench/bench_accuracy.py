@@ -10,7 +10,9 @@ Calibrate on the sphere scan, then compensate the six held-out verification scan
 Pass criteria (printed): sphere RMSE IABC <= 0.4 x traditional; every |deviation| IABC <=
 0.3 x traditional or within 1.5 µm (``SIZE_FLOOR_UM``: where the traditional deviation is
 itself at the noise of the fits, a ratio says nothing). Figures in the README come from this
-script; the machine is printed.
+script; the machine is printed. Each seed ends with its count of criteria unmet (28 per seed
+with the free-form scenes), and the run with the counts per seed (``unmet`` per seed in
+``--json``).
 
 Free-form scenes (``--freeform``, on by default): flat plates tilted 0 / ±0.3 / ±0.6 rad about
 the sensor's Y and X axes and 5 mm nearer / farther, tilted step gauges, a 40 mm cylinder
@@ -204,12 +206,15 @@ def main() -> int:
     a = ap.parse_args()
     print(f"machine: {machine()}")
     results, ok = [], True
+    unmet_per_seed: list[tuple[int, int, int]] = []  # (seed, unmet, judged)
     for s in a.seeds:
         r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None,
                      tuple(a.lengthwise), a.unseen_fill, a.passes)
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
         ok &= ratio <= 0.4
+        unmet = [] if ratio <= 0.4 else ["calibration sphere RMSE"]
+        judged = 1
         print(f"\nseed {s} (hand-eye c = {r['hand_eye_c']:.3f} rad, model {r['model']}, "
               f"calibration {r['calibration_s']:.0f} s)")
         uf = r.get("unseen_fill") or {}
@@ -226,12 +231,17 @@ def main() -> int:
             rd = abs(row["iabc_dev_um"]) / abs(row["trad_dev_um"])
             good = size_ok(row["iabc_dev_um"], row["trad_dev_um"])
             ok &= good
+            judged += 1
+            unmet += [] if good else [row["name"]]
             print(f"  {row['name']:<16} deviation trad {row['trad_dev_um']:+8.2f} um  IABC {row['iabc_dev_um']:+7.2f} um"
                   f"  |ratio| {rd:.3f}   RMSE {row['trad_rmse_um']:6.2f} -> {row['iabc_rmse_um']:5.2f} um"
                   + ("" if good else "   FAIL"))
         for row in r["freeform"]:
             good = freeform_ok(row)
             ok &= good
+            if row.get("judged", True):
+                judged += 1
+                unmet += [] if good else [row["name"]]
             if "trad_form_um" in row:
                 print(f"  {row['name']:<26} form {row['trad_form_um']:6.2f} -> {row['iabc_form_um']:6.2f} um"
                       f"  offset {row['trad_off_um']:+7.2f} -> {row['iabc_off_um']:+7.2f} um"
@@ -240,6 +250,9 @@ def main() -> int:
                 note = "" if row.get("judged", True) else "   (not judged: ill-conditioned)"
                 print(f"  {row['name']:<26} size dev {row['trad_dev_um']:+8.2f} -> {row['iabc_dev_um']:+7.2f} um"
                       + ("" if good else "   FAIL") + note)
+        r["unmet"] = unmet
+        unmet_per_seed.append((s, len(unmet), judged))
+        print(f"  criteria unmet: {len(unmet)} of {judged}")
     if a.rotary:
         import tempfile
         from pathlib import Path
@@ -259,6 +272,11 @@ def main() -> int:
                           f"{m['spread_um']:6.2f} um  radius {m['max_radius_dev_um']:6.2f} um  turn "
                           f"{m['turn_rmse_ratio']:.2f} x  {'ok' if good else 'MISS'}")
                 results[[x["seed"] for x in results].index(s)]["rotary"] = r["methods"]
+    if unmet_per_seed:
+        n_unmet = sum(u for _, u, _ in unmet_per_seed)
+        n_judged = sum(j for _, _, j in unmet_per_seed)
+        print(f"\ncriteria unmet, seeds {' / '.join(str(s) for s, _, _ in unmet_per_seed)}: "
+              f"{' / '.join(str(u) for _, u, _ in unmet_per_seed)} ({n_unmet} of {n_judged})")
     print(f"\nall criteria met: {ok}")
     if a.json:
         with open(a.json, "w") as f:
