@@ -206,13 +206,12 @@ def main() -> int:
     a = ap.parse_args()
     print(f"machine: {machine()}")
     results, ok = [], True
-    unmet_per_seed: list[tuple[int, int, int]] = []  # (seed, unmet, judged)
+    unmet_per_seed: list[tuple[int, int, int]] = []  # (seed, unmet, judged); ok = none unmet
     for s in a.seeds:
         r = run_seed(s, a.preset, a.field, a.freeform, tuple(a.layers) if a.layers else None,
                      tuple(a.lengthwise), a.unseen_fill, a.passes)
         results.append(r)
         ratio = r["rmse_iabc_um"] / r["rmse_trad_um"]
-        ok &= ratio <= 0.4
         unmet = [] if ratio <= 0.4 else ["calibration sphere RMSE"]
         judged = 1
         print(f"\nseed {s} (hand-eye c = {r['hand_eye_c']:.3f} rad, model {r['model']}, "
@@ -230,18 +229,17 @@ def main() -> int:
         for row in r["rows"]:
             rd = abs(row["iabc_dev_um"]) / abs(row["trad_dev_um"])
             good = size_ok(row["iabc_dev_um"], row["trad_dev_um"])
-            ok &= good
             judged += 1
-            unmet += [] if good else [row["name"]]
+            if not good:
+                unmet.append(row["name"])
             print(f"  {row['name']:<16} deviation trad {row['trad_dev_um']:+8.2f} um  IABC {row['iabc_dev_um']:+7.2f} um"
                   f"  |ratio| {rd:.3f}   RMSE {row['trad_rmse_um']:6.2f} -> {row['iabc_rmse_um']:5.2f} um"
                   + ("" if good else "   FAIL"))
         for row in r["freeform"]:
-            good = freeform_ok(row)
-            ok &= good
-            if row.get("judged", True):
-                judged += 1
-                unmet += [] if good else [row["name"]]
+            good = freeform_ok(row)  # True for the rows not judged
+            judged += bool(row.get("judged", True))
+            if not good:
+                unmet.append(row["name"])
             if "trad_form_um" in row:
                 print(f"  {row['name']:<26} form {row['trad_form_um']:6.2f} -> {row['iabc_form_um']:6.2f} um"
                       f"  offset {row['trad_off_um']:+7.2f} -> {row['iabc_off_um']:+7.2f} um"
@@ -251,6 +249,7 @@ def main() -> int:
                 print(f"  {row['name']:<26} size dev {row['trad_dev_um']:+8.2f} -> {row['iabc_dev_um']:+7.2f} um"
                       + ("" if good else "   FAIL") + note)
         r["unmet"] = unmet
+        ok &= not unmet
         unmet_per_seed.append((s, len(unmet), judged))
         print(f"  criteria unmet: {len(unmet)} of {judged}")
     if a.rotary:
